@@ -1,0 +1,1 @@
+"""Trajectory optimization and MPC for the planar quadrotor (pure numpy/scipy)."""

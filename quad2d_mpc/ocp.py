@@ -1,0 +1,434 @@
+"""The horizon-N optimal control problem and its QP data with a fixed sparsity.
+
+Decision vector ``z = [y; s]`` with ``y = [x0, u0, x1, u1, ..., x(N-1), u(N-1), xN]``
+(``8N + 6`` entries, SPEC §2) and, only when the altitude constraint is soft,
+one slack ``s_j >= 0`` per constrained step (``py_k + s_j >= py_min``).
+
+Cost (the ½ applies to every term)::
+
+    J(z) = ½ Σ_k (x_k - xr_k)ᵀ Q (x_k - xr_k) + ½ Σ_k (u_k - ur_k)ᵀ R (u_k - ur_k)
+         + ½ (x_N - xr_N)ᵀ Q_N (x_N - xr_N) + w1 Σ s + ½ w2 Σ s²
+
+so ``J = ½ (z - zr)ᵀ diag(p) (z - zr) + w1 Σ s``: the Hessian is constant and
+diagonal.  Equality constraints ``c0 = x0 - x_init``,
+``c(k+1) = x(k+1) - x(k) - dt f(x(k), u(k))``.
+
+The constraint Jacobian is assembled as a CSC matrix whose pattern is made
+once; each SQP iteration only overwrites its ``data`` with values computed in
+one vectorized call over the horizon.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+import scipy.sparse as sp
+
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.model import (
+    CONTROL_DIM,
+    PY,
+    STATE_DIM,
+    THETA,
+    QuadrotorParams,
+    discrete_jacobians,
+    euler_step,
+)
+
+STAGE_DIM = STATE_DIM + CONTROL_DIM  # one (x_k, u_k) block of y
+
+# The report's tuned weight set (SPEC §2) and its initial identity set.
+TUNED_STATE_WEIGHTS = (31.25, 0.03125, 31.25, 0.03125, 3.125, 0.03125)
+TUNED_CONTROL_WEIGHTS = (0.75, 0.75)
+
+
+def _check_diagonal(name: str, values, size: int) -> tuple[float, ...]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.size != size:
+        raise InvalidParameterError(name, f"expected {size} entries, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidParameterError(name, f"entries must be finite, got {arr.tolist()}")
+    if np.any(arr < 0.0):
+        raise InvalidParameterError(name, f"entries must be >= 0, got {arr.tolist()}")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Diagonals of Q (6), R (2) and the terminal weight Q_N (6); all >= 0."""
+
+    state: tuple[float, ...] = TUNED_STATE_WEIGHTS
+    control: tuple[float, ...] = TUNED_CONTROL_WEIGHTS
+    terminal: tuple[float, ...] = TUNED_STATE_WEIGHTS
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "state", _check_diagonal("state_weights", self.state, STATE_DIM))
+        object.__setattr__(
+            self, "control", _check_diagonal("control_weights", self.control, CONTROL_DIM)
+        )
+        object.__setattr__(
+            self, "terminal", _check_diagonal("terminal_weights", self.terminal, STATE_DIM)
+        )
+
+    @classmethod
+    def named(cls, name: str) -> CostWeights:
+        """``tuned`` (the report's tuned Q, R; Q_N = Q) or ``identity`` (Q = I6, R = I2)."""
+        if name == "tuned":
+            return cls()
+        if name == "identity":
+            return cls((1.0,) * STATE_DIM, (1.0,) * CONTROL_DIM, (1.0,) * STATE_DIM)
+        raise InvalidParameterError("weights", f"{name!r} is not one of tuned, identity")
+
+
+class AltitudeMode(str, Enum):
+    HARD = "hard"  # py_k >= py_min as a bound (offline planner)
+    SOFT = "soft"  # exact L1 + quadratic penalty on a slack (MPC, SPEC §4)
+    OFF = "off"
+
+
+@dataclass(frozen=True)
+class AltitudeConstraint:
+    """``py >= py_min`` (m) and, when soft, its penalty weights.
+
+    ``l1_penalty`` (cost per m of violation per step) must exceed the
+    constraint's multiplier for the penalty to be exact; ``l2_penalty`` adds
+    curvature so the QP stays strictly convex in the slacks.
+    """
+
+    mode: AltitudeMode = AltitudeMode.HARD
+    py_min: float = 0.0
+    l1_penalty: float = 1000.0
+    l2_penalty: float = 100.0
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "mode", AltitudeMode(self.mode))
+        except ValueError:
+            raise InvalidParameterError(
+                "altitude_mode", f"{self.mode!r} is not one of hard, soft, off"
+            ) from None
+        for name in ("py_min", "l1_penalty", "l2_penalty"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise InvalidParameterError(name, f"must be a finite number, got {value!r}")
+        if self.l1_penalty < 0.0 or self.l2_penalty < 0.0:
+            raise InvalidParameterError("l1_penalty", "penalty weights must be >= 0")
+
+
+@dataclass
+class QPData:
+    """One SQP subproblem in the step ``d`` (qpsolvers' convention).
+
+    minimize ½ dᵀ P d + gᵀ d  s.t.  A d = b,  G d <= h,  lb <= d <= ub.
+    ``G``/``h`` are ``None`` when there is no general inequality.
+    """
+
+    P: sp.csc_matrix
+    g: np.ndarray
+    A: sp.csc_matrix
+    b: np.ndarray
+    G: sp.csc_matrix | None
+    h: np.ndarray | None
+    lb: np.ndarray
+    ub: np.ndarray
+
+
+@dataclass
+class Multipliers:
+    """KKT multipliers: ``eq`` (n_eq,), ``ineq`` (n_ineq,) >= 0, ``box`` (n_z,)."""
+
+    eq: np.ndarray
+    ineq: np.ndarray
+    box: np.ndarray
+
+    def blend(self, other: Multipliers, alpha: float) -> Multipliers:
+        """``self + alpha (other - self)``: the multipliers after a step of length alpha."""
+        return Multipliers(
+            self.eq + alpha * (other.eq - self.eq),
+            self.ineq + alpha * (other.ineq - self.ineq),
+            self.box + alpha * (other.box - self.box),
+        )
+
+
+def _structural_pattern(params: QuadrotorParams) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean masks of the structural nonzeros of the discrete Jacobians.
+
+    Evaluated at a generic point where no entry vanishes by accident
+    (sin and cos nonzero, unequal nonzero thrusts).
+    """
+    x = np.zeros(STATE_DIM)
+    x[THETA] = 0.7
+    u = np.array([1.3, 2.9])
+    ad, bd = discrete_jacobians(x, u, params)
+    return ad != 0.0, bd != 0.0
+
+
+class TrajectoryProblem:
+    """The NLP of SPEC §2 (and §4 with a soft altitude constraint) for one horizon.
+
+    Args:
+        params: model parameters (dt, mass, thrust bounds, ...).
+        horizon: number of steps N (>= 2); there are N controls and N+1 states.
+        weights: cost diagonals.
+        altitude: the ``py >= py_min`` constraint.
+
+    The reference (``set_reference``) and the initial state
+    (``set_initial_state``) are inputs that may change between solves without
+    changing any sparsity pattern.
+    """
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        horizon: int,
+        weights: CostWeights | None = None,
+        altitude: AltitudeConstraint | None = None,
+    ):
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 2:
+            raise InvalidParameterError("horizon", f"must be an integer >= 2, got {horizon!r}")
+        self.params = params
+        self.horizon = N = int(horizon)
+        self.weights = weights or CostWeights()
+        self.altitude = altitude or AltitudeConstraint()
+
+        self.n_y = STAGE_DIM * N + STATE_DIM
+        self.state_index = (
+            np.arange(N + 1)[:, None] * STAGE_DIM + np.arange(STATE_DIM)[None, :]
+        )  # (N+1, 6) position of x_k[i] in z
+        self.control_index = (
+            np.arange(N)[:, None] * STAGE_DIM + STATE_DIM + np.arange(CONTROL_DIM)[None, :]
+        )  # (N, 2)
+        # py at steps 0 and 1 is fixed by x_init (py1 = py0 + dt vy0): rows on
+        # them are redundant or unsatisfiable, so only steps 2..N get one.
+        mode = self.altitude.mode
+        self.altitude_steps = np.arange(2, N + 1) if mode is not AltitudeMode.OFF else np.arange(0)
+        self.n_slack = self.altitude_steps.size if mode is AltitudeMode.SOFT else 0
+        self.slack_index = self.n_y + np.arange(self.n_slack)
+        self.n_z = self.n_y + self.n_slack
+        self.n_eq = STATE_DIM * (N + 1)
+        self.n_ineq = self.n_slack
+
+        self._build_cost()
+        self._build_bounds()
+        self._build_eq_pattern()
+        self._build_ineq()
+        self.x_init = np.zeros(STATE_DIM)
+        self.set_reference(np.zeros((N + 1, STATE_DIM)))
+
+    # ------------------------------------------------------------------ set-up
+    def _build_cost(self) -> None:
+        p = np.zeros(self.n_z)
+        p[self.state_index[:-1]] = self.weights.state
+        p[self.state_index[-1]] = self.weights.terminal
+        p[self.control_index] = self.weights.control
+        p[self.slack_index] = self.altitude.l2_penalty
+        self.hessian_diag = p
+        self.P = sp.diags(p, format="csc")
+        self.linear_cost = np.zeros(self.n_z)
+        self.linear_cost[self.slack_index] = self.altitude.l1_penalty
+
+    def _build_bounds(self) -> None:
+        lb = np.full(self.n_z, -np.inf)
+        ub = np.full(self.n_z, np.inf)
+        lb[self.control_index] = self.params.thrust_min
+        ub[self.control_index] = self.params.thrust_max
+        lb[self.slack_index] = 0.0
+        # Bounds the QP carries; the violation also counts the hard py bound
+        # at steps 0 and 1 (SPEC §2: every bound), which no step can change.
+        self.lb_qp, self.ub_qp = lb.copy(), ub
+        if self.altitude.mode is AltitudeMode.HARD:
+            self.lb_qp[self.state_index[self.altitude_steps, PY]] = self.altitude.py_min
+            lb[self.state_index[:, PY]] = self.altitude.py_min
+        self.lb_violation = lb
+
+    def _build_eq_pattern(self) -> None:
+        N = self.horizon
+        mask_a, mask_b = _structural_pattern(self.params)
+        self._a_rows, self._a_cols = np.nonzero(mask_a)
+        self._b_rows, self._b_cols = np.nonzero(mask_b)
+        k = np.arange(N)[:, None]
+        row0 = STATE_DIM * (k + 1)
+        eye = np.arange(STATE_DIM)[None, :]
+        rows = [
+            np.arange(STATE_DIM),  # c0 = x0 - x_init
+            (row0 + eye).ravel(),  # +I on x(k+1)
+            (row0 + self._a_rows[None, :]).ravel(),  # -Ad on x(k)
+            (row0 + self._b_rows[None, :]).ravel(),  # -Bd on u(k)
+        ]
+        cols = [
+            np.arange(STATE_DIM),
+            self.state_index[1:].ravel(),
+            (self.state_index[:-1, :][:, self._a_cols]).ravel(),
+            (self.control_index[:, self._b_cols]).ravel(),
+        ]
+        rows_all = np.concatenate(rows)
+        cols_all = np.concatenate(cols)
+        nnz = rows_all.size
+        # Tag every COO entry with its position, convert once, and keep the
+        # map so later updates write straight into the CSC data array.
+        tagged = sp.coo_matrix(
+            (np.arange(1, nnz + 1, dtype=float), (rows_all, cols_all)),
+            shape=(self.n_eq, self.n_z),
+        ).tocsc()
+        if tagged.nnz != nnz:
+            raise AssertionError("duplicate entries in the constraint Jacobian pattern")
+        self._eq_perm = tagged.data.astype(np.int64) - 1
+        n_block = N * STATE_DIM
+        # The identity entries (c0 and the +I on x(k+1)) never change.
+        self._eq_values = np.ones(nnz)
+        self._eq_slices = (
+            slice(STATE_DIM + n_block, STATE_DIM + n_block + N * self._a_rows.size),
+            slice(STATE_DIM + n_block + N * self._a_rows.size, nnz),
+        )
+        self.A_eq = tagged
+        self.A_eq.data = np.zeros(nnz)
+
+    def _build_ineq(self) -> None:
+        if self.n_ineq == 0:
+            self.G = None
+            return
+        j = np.arange(self.n_slack)
+        py_cols = self.state_index[self.altitude_steps, PY]
+        # -(py + dpy) - (s + ds) <= -py_min  <=>  py + s >= py_min
+        self.G = sp.csc_matrix(
+            (np.full(2 * self.n_slack, -1.0), (np.r_[j, j], np.r_[py_cols, self.slack_index])),
+            shape=(self.n_ineq, self.n_z),
+        )
+
+    # ------------------------------------------------------------------ inputs
+    def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray | None = None) -> None:
+        """Desired states (N+1, 6) and controls (N, 2, default 0) for the horizon."""
+        x_ref = np.asarray(x_ref, dtype=float)
+        N = self.horizon
+        if x_ref.shape != (N + 1, STATE_DIM):
+            raise InvalidInputError(f"x_ref must have shape {(N + 1, STATE_DIM)}, got {x_ref.shape}")
+        z_ref = np.zeros(self.n_z)
+        z_ref[self.state_index] = x_ref
+        if u_ref is not None:
+            u_ref = np.asarray(u_ref, dtype=float)
+            if u_ref.shape != (N, CONTROL_DIM):
+                raise InvalidInputError(f"u_ref must have shape {(N, CONTROL_DIM)}, got {u_ref.shape}")
+            z_ref[self.control_index] = u_ref
+        if not np.all(np.isfinite(z_ref)):
+            raise InvalidInputError("reference contains non-finite values")
+        self.x_ref = x_ref.copy()
+        self.z_ref = z_ref
+        residual = -self.hessian_diag * z_ref
+        self._cost_constant = 0.5 * float(np.dot(self.hessian_diag * z_ref, z_ref))
+        self._q = residual + self.linear_cost  # J = ½ zᵀPz + qᵀz + const
+
+    def set_initial_state(self, x_init: np.ndarray) -> None:
+        """The measured state that ``c0 = x0 - x_init`` pins, shape (6,)."""
+        x_init = np.asarray(x_init, dtype=float).reshape(-1)
+        if x_init.shape != (STATE_DIM,) or not np.all(np.isfinite(x_init)):
+            raise InvalidInputError(f"x_init must be 6 finite numbers, got {x_init!r}")
+        self.x_init = x_init.copy()
+
+    # --------------------------------------------------------------- functions
+    def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (N+1, 6) and controls (N, 2) of a decision vector."""
+        return z[self.state_index], z[self.control_index]
+
+    def pack(self, x: np.ndarray, u: np.ndarray, slack: np.ndarray | None = None) -> np.ndarray:
+        """Inverse of :meth:`split`; slacks default to the smallest feasible ones."""
+        z = np.zeros(self.n_z)
+        z[self.state_index] = x
+        z[self.control_index] = u
+        if self.n_slack:
+            if slack is None:
+                slack = np.maximum(0.0, self.altitude.py_min - z[self.state_index[self.altitude_steps, PY]])
+            z[self.slack_index] = slack
+        return z
+
+    def cost(self, z: np.ndarray) -> float:
+        """J(z) including its constant term."""
+        return float(0.5 * np.dot(self.hessian_diag * z, z) + np.dot(self._q, z) + self._cost_constant)
+
+    def gradient(self, z: np.ndarray) -> np.ndarray:
+        return self.hessian_diag * z + self._q
+
+    def constraints(self, z: np.ndarray) -> np.ndarray:
+        """Equality residuals c(z), shape (6 (N+1),)."""
+        x, u = self.split(z)
+        c = np.empty((self.horizon + 1, STATE_DIM))
+        c[0] = x[0] - self.x_init
+        c[1:] = x[1:] - euler_step(x[:-1], u, self.params)
+        return c.ravel()
+
+    def inequalities(self, z: np.ndarray) -> np.ndarray:
+        """General inequality values ``G z`` (their bound is ``-py_min``)."""
+        if self.n_ineq == 0:
+            return np.zeros(0)
+        return -(z[self.state_index[self.altitude_steps, PY]] + z[self.slack_index])
+
+    def violation(self, z: np.ndarray) -> float:
+        """Total violation ``||c||_1 + Σ max(0, bound excess)`` (SPEC §2)."""
+        v = float(np.abs(self.constraints(z)).sum())
+        v += float(np.maximum(0.0, self.lb_violation - z).sum())
+        v += float(np.maximum(0.0, z - self.ub_qp).sum())
+        if self.n_ineq:
+            v += float(np.maximum(0.0, self.inequalities(z) + self.altitude.py_min).sum())
+        return v
+
+    def eq_jacobian(self, z: np.ndarray) -> sp.csc_matrix:
+        """∇c(z) as CSC; the returned matrix is shared and overwritten by the next call."""
+        x, u = self.split(z)
+        ad, bd = discrete_jacobians(x[:-1], u, self.params)
+        values = self._eq_values
+        values[self._eq_slices[0]] = -ad[:, self._a_rows, self._a_cols].ravel()
+        values[self._eq_slices[1]] = -bd[:, self._b_rows, self._b_cols].ravel()
+        self.A_eq.data[:] = values[self._eq_perm]
+        return self.A_eq
+
+    def qp(self, z: np.ndarray) -> QPData:
+        """The SQP subproblem at z (Gauss-Newton: the Hessian is the cost's P)."""
+        A = self.eq_jacobian(z)
+        if self.n_ineq:
+            h = -self.inequalities(z) - self.altitude.py_min
+        else:
+            h = None
+        return QPData(
+            P=self.P,
+            g=self.gradient(z),
+            A=A,
+            b=-self.constraints(z),
+            G=self.G,
+            h=h,
+            lb=self.lb_qp - z,
+            ub=self.ub_qp - z,
+        )
+
+    def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:
+        """``||∇J + ∇cᵀ λ + Gᵀ μ + ν||_∞`` at z: the KKT stationarity residual."""
+        r = self.gradient(z) + self.eq_jacobian(z).T @ multipliers.eq + multipliers.box
+        if self.n_ineq:
+            r = r + self.G.T @ multipliers.ineq
+        return float(np.max(np.abs(r)))
+
+    def zero_multipliers(self) -> Multipliers:
+        return Multipliers(np.zeros(self.n_eq), np.zeros(self.n_ineq), np.zeros(self.n_z))
+
+    # ----------------------------------------------------------- initial guess
+    def initial_guess(self, kind: str = "zero") -> np.ndarray:
+        """``zero`` (the report's flat guess y = 0) or ``hover`` (x = x_init, u = m g / 2)."""
+        if kind == "zero":
+            return np.zeros(self.n_z)
+        if kind == "hover":
+            x = np.repeat(self.x_init[None, :], self.horizon + 1, axis=0)
+            u = np.full((self.horizon, CONTROL_DIM), self.params.hover_thrust)
+            return self.pack(x, u)
+        raise InvalidParameterError("initial_guess", f"{kind!r} is not one of zero, hover")
+
+    def shift(self, z: np.ndarray) -> np.ndarray:
+        """Warm start for the next tick: drop stage 0, repeat the last stage."""
+        x, u = self.split(z)
+        x_next = np.vstack([x[1:], x[-1:]])
+        u_next = np.vstack([u[1:], u[-1:]])
+        slack = None
+        if self.n_slack:
+            slack = np.r_[z[self.slack_index][1:], z[self.slack_index][-1:]]
+        return self.pack(x_next, u_next, slack)
+

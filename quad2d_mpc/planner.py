@@ -1,0 +1,73 @@
+"""Offline optimization of the looping trajectory (the report's Part 1)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
+from quad2d_mpc.qp_backend import QpsolversBackend
+from quad2d_mpc.reference import ReferenceMode, loop_reference
+from quad2d_mpc.sqp import SQPResult, SQPSettings, solve_sqp
+from quad2d_sim.model import STATE_DIM, QuadrotorParams
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Everything that defines one planning run.
+
+    Attributes:
+        horizon: number of steps N (N controls, N+1 states).
+        weights: ``tuned`` or ``identity`` (SPEC §2).
+        initial_guess: ``zero`` (the report's y = 0) or ``hover``.
+        altitude: enforce ``py >= 0`` as a hard constraint (the default) or not.
+        solver: qpsolvers solver name.
+        x_init: initial state, 6 numbers.
+        reference_mode: ``repeat`` or ``hold`` beyond the first loop.
+    """
+
+    horizon: int = 100
+    weights: str = "tuned"
+    initial_guess: str = "zero"
+    altitude: bool = True
+    solver: str = "osqp"
+    x_init: tuple[float, ...] = (0.0,) * STATE_DIM
+    reference_mode: str = ReferenceMode.REPEAT.value
+    params: QuadrotorParams = field(default_factory=QuadrotorParams)
+    sqp: SQPSettings = field(default_factory=lambda: SQPSettings(max_iterations=500))
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["x_init"] = list(self.x_init)
+        return d
+
+
+@dataclass
+class PlanResult:
+    config: PlanConfig
+    problem: TrajectoryProblem
+    sqp: SQPResult
+    t: np.ndarray  # (N+1,) s
+    x_ref: np.ndarray  # (N+1, 6)
+
+
+def build_plan_problem(config: PlanConfig) -> TrajectoryProblem:
+    """The loop NLP of SPEC §2 for ``config`` (reference and x_init set)."""
+    altitude = AltitudeConstraint(mode=AltitudeMode.HARD if config.altitude else AltitudeMode.OFF)
+    problem = TrajectoryProblem(
+        config.params, config.horizon, CostWeights.named(config.weights), altitude
+    )
+    problem.set_reference(loop_reference(0, config.horizon + 1, config.reference_mode))
+    problem.set_initial_state(np.asarray(config.x_init, dtype=float))
+    return problem
+
+
+def plan_loop(config: PlanConfig | None = None, backend=None) -> PlanResult:
+    """Optimize the loop; never raises for a numerical failure (see ``result.sqp.status``)."""
+    config = config or PlanConfig()
+    problem = build_plan_problem(config)
+    backend = backend or QpsolversBackend(config.solver)
+    result = solve_sqp(problem, problem.initial_guess(config.initial_guess), config.sqp, backend)
+    t = config.params.dt * np.arange(config.horizon + 1)
+    return PlanResult(config, problem, result, t, problem.x_ref.copy())

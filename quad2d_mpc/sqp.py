@@ -1,0 +1,253 @@
+"""SQP with the filter line search of SPEC §2 (the report's Algorithm 1, fixed).
+
+Fixes over the report's algorithm: the step length restarts at 1 every
+iteration; the filter keeps the best cost and the best violation *seen so
+far* and accepts a trial point that improves either; the stop needs both a
+small violation and a small KKT stationarity (or a small scaled step), not
+feasibility alone.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from quad2d_mpc.ocp import Multipliers, TrajectoryProblem
+from quad2d_mpc.qp_backend import QpsolversBackend
+from quad2d_sim.errors import InvalidParameterError
+
+
+class SQPStatus(str, Enum):
+    CONVERGED = "converged"
+    MAX_ITERATIONS = "max_iterations"
+    LINE_SEARCH_FAILED = "line_search_failed"
+    QP_FAILED = "qp_failed"
+    BUDGET_EXHAUSTED = "budget_exhausted"  # stopped by the caller's time budget
+
+
+@dataclass(frozen=True)
+class SQPSettings:
+    """Iteration and line search settings.
+
+    Attributes:
+        max_iterations: SQP iteration cap (>= 1).
+        tolerance: bound on the total violation V and on the stationarity.
+        step_tolerance: the scaled step ``||d||_inf / (1 + ||z||_inf)`` that
+            also counts as stationary once V < tolerance.
+        rho: step reduction factor of the line search, in (0, 1).
+        alpha_min: smallest step tried before the line search gives up.
+        time_budget: wall-clock seconds after which the SQP returns its
+            current iterate (``None``: no limit).
+    """
+
+    max_iterations: int = 100
+    tolerance: float = 1e-4
+    step_tolerance: float = 1e-6
+    rho: float = 0.5
+    alpha_min: float = 1e-6
+    time_budget: float | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, int) or self.max_iterations < 1:
+            raise InvalidParameterError("max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}")
+        for name in ("tolerance", "step_tolerance", "alpha_min"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
+                raise InvalidParameterError(name, f"must be a finite number > 0, got {v!r}")
+        if not isinstance(self.rho, (int, float)) or not 0.0 < self.rho < 1.0:
+            raise InvalidParameterError("rho", f"must be in (0, 1), got {self.rho!r}")
+        if self.alpha_min >= 1.0:
+            raise InvalidParameterError("alpha_min", f"must be < 1, got {self.alpha_min!r}")
+        if self.time_budget is not None and (
+            not isinstance(self.time_budget, (int, float))
+            or not math.isfinite(self.time_budget)
+            or self.time_budget <= 0.0
+        ):
+            raise InvalidParameterError("time_budget", f"must be > 0 s, got {self.time_budget!r}")
+
+
+class Filter:
+    """The set of (cost, violation) pairs accepted so far.
+
+    A trial point is acceptable when, against every stored pair, it has a
+    lower cost or a lower violation, i.e. no point seen so far is at least as
+    good in both.  (Keeping only the componentwise minimum of all pairs, a
+    stricter reading, rejects almost every Gauss-Newton step once an early
+    infeasible iterate has a low cost: the SQP then crawls with tiny steps.)
+    """
+
+    def __init__(self) -> None:
+        self._costs: list[float] = []
+        self._violations: list[float] = []
+
+    def acceptable(self, cost: float, violation: float) -> bool:
+        if not (math.isfinite(cost) and math.isfinite(violation)):
+            return False
+        return all(cost < c or violation < v for c, v in zip(self._costs, self._violations))
+
+    def add(self, cost: float, violation: float) -> None:
+        """Store an accepted pair, dropping the pairs it dominates."""
+        keep = [
+            (c, v) for c, v in zip(self._costs, self._violations) if c < cost or v < violation
+        ]
+        keep.append((cost, violation))
+        self._costs = [c for c, _ in keep]
+        self._violations = [v for _, v in keep]
+
+    def __len__(self) -> int:
+        return len(self._costs)
+
+
+@dataclass
+class IterationRecord:
+    """One SQP iteration: step length taken, the new point's figures, QP timing."""
+
+    alpha: float
+    cost: float
+    violation: float
+    stationarity: float
+    step_norm: float
+    qp_time: float
+    qp_iterations: int
+    assembly_time: float
+    line_search_time: float
+
+
+@dataclass
+class SQPResult:
+    """What :func:`solve_sqp` returns; ``z`` is always a complete, finite iterate."""
+
+    status: SQPStatus
+    z: np.ndarray
+    x: np.ndarray  # (N+1, 6)
+    u: np.ndarray  # (N, 2)
+    cost: float
+    violation: float
+    stationarity: float
+    iterations: int
+    multipliers: Multipliers
+    wall_time: float
+    qp_status: str
+    history: list[IterationRecord] = field(default_factory=list)
+
+    @property
+    def converged(self) -> bool:
+        return self.status is SQPStatus.CONVERGED
+
+    def history_arrays(self) -> dict[str, np.ndarray]:
+        """The per-iteration history as arrays keyed by field name."""
+        names = IterationRecord.__dataclass_fields__.keys()
+        return {n: np.array([getattr(r, n) for r in self.history], dtype=float) for n in names}
+
+
+def solve_sqp(
+    problem: TrajectoryProblem,
+    z0: np.ndarray,
+    settings: SQPSettings | None = None,
+    backend: QpsolversBackend | None = None,
+    multipliers: Multipliers | None = None,
+) -> SQPResult:
+    """Run the SQP from ``z0`` on ``problem`` (its reference and x_init already set).
+
+    Args:
+        problem: the NLP.
+        z0: initial guess, shape (problem.n_z,).
+        settings: iteration settings.
+        backend: QP solver; qpsolvers + OSQP when omitted.
+        multipliers: initial multiplier estimate (warm start), zeros if omitted.
+
+    A failed QP or line search ends the run with that status and the last
+    accepted iterate; no exception escapes for a numerical failure.
+    """
+    settings = settings or SQPSettings()
+    backend = backend or QpsolversBackend()
+    start = time.perf_counter()
+    z = np.array(z0, dtype=float)
+    if z.shape != (problem.n_z,) or not np.all(np.isfinite(z)):
+        raise InvalidParameterError("z0", f"must be {problem.n_z} finite numbers")
+    lam = multipliers if multipliers is not None else problem.zero_multipliers()
+    cost = problem.cost(z)
+    violation = problem.violation(z)
+    stationarity = math.inf
+    filt = Filter()
+    history: list[IterationRecord] = []
+    status = SQPStatus.MAX_ITERATIONS
+    qp_status = "not run"
+
+    for _ in range(settings.max_iterations):
+        if settings.time_budget is not None and time.perf_counter() - start > settings.time_budget:
+            status = SQPStatus.BUDGET_EXHAUSTED
+            break
+        t0 = time.perf_counter()
+        qp = problem.qp(z)
+        t1 = time.perf_counter()
+        res = backend.solve(qp)
+        qp_status = res.status
+        if not res.found:
+            status = SQPStatus.QP_FAILED
+            break
+        step = res.step
+        step_norm = float(np.max(np.abs(step))) / (1.0 + float(np.max(np.abs(z))))
+        if violation < settings.tolerance and step_norm < settings.step_tolerance:
+            # The QP at z returns (almost) no step: z is a KKT point and the
+            # QP's multipliers are its multipliers.
+            lam = res.multipliers
+            stationarity = problem.stationarity(z, lam)
+            status = SQPStatus.CONVERGED
+            break
+
+        t2 = time.perf_counter()
+        alpha = 1.0
+        accepted = False
+        while alpha >= settings.alpha_min:
+            trial = z + alpha * step
+            trial_cost = problem.cost(trial)
+            trial_violation = problem.violation(trial)
+            if filt.acceptable(trial_cost, trial_violation):
+                accepted = True
+                break
+            alpha *= settings.rho
+        t3 = time.perf_counter()
+        if not accepted:
+            status = SQPStatus.LINE_SEARCH_FAILED
+            break
+        filt.add(trial_cost, trial_violation)
+        z, cost, violation = trial, trial_cost, trial_violation
+        lam = lam.blend(res.multipliers, alpha)
+        stationarity = problem.stationarity(z, lam)
+        history.append(
+            IterationRecord(
+                alpha=alpha,
+                cost=cost,
+                violation=violation,
+                stationarity=stationarity,
+                step_norm=step_norm,
+                qp_time=res.solve_time,
+                qp_iterations=res.iterations,
+                assembly_time=t1 - t0,
+                line_search_time=t3 - t2,
+            )
+        )
+        if violation < settings.tolerance and stationarity < settings.tolerance:
+            status = SQPStatus.CONVERGED
+            break
+
+    x, u = problem.split(z)
+    return SQPResult(
+        status=status,
+        z=z,
+        x=x,
+        u=u,
+        cost=cost,
+        violation=violation,
+        stationarity=stationarity,
+        iterations=len(history),
+        multipliers=lam,
+        wall_time=time.perf_counter() - start,
+        qp_status=qp_status,
+        history=history,
+    )
