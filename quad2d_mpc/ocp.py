@@ -304,13 +304,17 @@ class TrajectoryProblem:
         x_ref = np.asarray(x_ref, dtype=float)
         N = self.horizon
         if x_ref.shape != (N + 1, STATE_DIM):
-            raise InvalidInputError(f"x_ref must have shape {(N + 1, STATE_DIM)}, got {x_ref.shape}")
+            raise InvalidInputError(
+                f"x_ref must have shape {(N + 1, STATE_DIM)}, got {x_ref.shape}"
+            )
         z_ref = np.zeros(self.n_z)
         z_ref[self.state_index] = x_ref
         if u_ref is not None:
             u_ref = np.asarray(u_ref, dtype=float)
             if u_ref.shape != (N, CONTROL_DIM):
-                raise InvalidInputError(f"u_ref must have shape {(N, CONTROL_DIM)}, got {u_ref.shape}")
+                raise InvalidInputError(
+                    f"u_ref must have shape {(N, CONTROL_DIM)}, got {u_ref.shape}"
+                )
             z_ref[self.control_index] = u_ref
         if not np.all(np.isfinite(z_ref)):
             raise InvalidInputError("reference contains non-finite values")
@@ -339,13 +343,17 @@ class TrajectoryProblem:
         z[self.control_index] = u
         if self.n_slack:
             if slack is None:
-                slack = np.maximum(0.0, self.altitude.py_min - z[self.state_index[self.altitude_steps, PY]])
+                slack = np.maximum(
+                    0.0, self.altitude.py_min - z[self.state_index[self.altitude_steps, PY]]
+                )
             z[self.slack_index] = slack
         return z
 
     def cost(self, z: np.ndarray) -> float:
         """J(z) including its constant term."""
-        return float(0.5 * np.dot(self.hessian_diag * z, z) + np.dot(self._q, z) + self._cost_constant)
+        return float(
+            0.5 * np.dot(self.hessian_diag * z, z) + np.dot(self._q, z) + self._cost_constant
+        )
 
     def gradient(self, z: np.ndarray) -> np.ndarray:
         return self.hessian_diag * z + self._q
@@ -431,4 +439,3 @@ class TrajectoryProblem:
         if self.n_slack:
             slack = np.r_[z[self.slack_index][1:], z[self.slack_index][-1:]]
         return self.pack(x_next, u_next, slack)
-

@@ -13,24 +13,36 @@ import numpy as np
 from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop
 from quad2d_mpc.sqp import SQPSettings
 from quad2d_sim.errors import Quad2dError
-from quad2d_sim.model import CONTROL_NAMES, STATE_NAMES, THETA, PY
+from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="quad2d-plan",
-        description="Optimize the planar quadrotor's looping trajectory with SQP + filter line search.",
+        description="Optimize the planar quadrotor's loop with SQP and a filter line search.",
     )
-    parser.add_argument("--weights", choices=["tuned", "identity"], default="tuned",
-                        help="cost weight set (default: tuned, the report's Q/R)")
-    parser.add_argument("-N", "--horizon", type=int, default=100, help="number of steps (default 100)")
-    parser.add_argument("--initial-guess", choices=["zero", "hover"], default="zero",
-                        help="SQP start: the flat guess y = 0 (default) or hover")
+    parser.add_argument(
+        "--weights",
+        choices=["tuned", "identity"],
+        default="tuned",
+        help="cost weight set (default: tuned, the report's Q/R)",
+    )
+    parser.add_argument(
+        "-N", "--horizon", type=int, default=100, help="number of steps (default 100)"
+    )
+    parser.add_argument(
+        "--initial-guess",
+        choices=["zero", "hover"],
+        default="zero",
+        help="SQP start: the flat guess y = 0 (default) or hover",
+    )
     parser.add_argument("--no-altitude", action="store_true", help="drop the py >= 0 constraint")
     parser.add_argument("--solver", default="osqp", help="qpsolvers solver name (default osqp)")
     parser.add_argument("--max-iterations", type=int, default=500, help="SQP iteration cap")
     parser.add_argument("--reference-mode", choices=["repeat", "hold"], default="repeat")
-    parser.add_argument("--out", type=Path, default=Path("plan"), help="output folder (default ./plan)")
+    parser.add_argument(
+        "--out", type=Path, default=Path("plan"), help="output folder (default ./plan)"
+    )
     parser.add_argument("--no-animation", action="store_true", help="skip the GIF/MP4 (faster)")
     return parser
 
@@ -47,8 +59,14 @@ def write_trajectory(result: PlanResult, out: Path) -> list[Path]:
         writer.writerow(header)
         for k, t in enumerate(result.t):
             controls = [repr(float(v)) for v in u[k]] if k < len(u) else ["", ""]
-            writer.writerow([repr(float(t)), *(repr(float(v)) for v in x[k]), *controls,
-                             *(repr(float(v)) for v in result.x_ref[k])])
+            writer.writerow(
+                [
+                    repr(float(t)),
+                    *(repr(float(v)) for v in x[k]),
+                    *controls,
+                    *(repr(float(v)) for v in result.x_ref[k]),
+                ]
+            )
     return [npz, path]
 
 
@@ -86,12 +104,24 @@ def write_outputs(result: PlanResult, out: Path, animation: bool = True) -> list
     written.append(summary)
     params = result.config.params
     r = result.sqp
-    written += figures.plot_states(result.t, r.x, result.x_ref, out, prefix="state",
-                                   title="SQP trajectory")
-    written.append(figures.plot_controls(result.t[:-1], r.u, params.thrust_min, params.thrust_max,
-                                         out / "controls.png", title="SQP controls"))
-    written.append(figures.plot_convergence(r.history_arrays(), out / "convergence.png",
-                                            title="SQP + filter line search"))
+    written += figures.plot_states(
+        result.t, r.x, result.x_ref, out, prefix="state", title="SQP trajectory"
+    )
+    written.append(
+        figures.plot_controls(
+            result.t[:-1],
+            r.u,
+            params.thrust_min,
+            params.thrust_max,
+            out / "controls.png",
+            title="SQP controls",
+        )
+    )
+    written.append(
+        figures.plot_convergence(
+            r.history_arrays(), out / "convergence.png", title="SQP + filter line search"
+        )
+    )
     written.append(figures.plot_path(r.x, result.x_ref, out / "path.png", title="SQP path"))
     if animation:
         written += figures.animate(r.x, r.u, params, out, stem="animation", x_ref=result.x_ref)
@@ -117,8 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     written = write_outputs(result, args.out, animation=not args.no_animation)
     s = summary_dict(result)
     print(
-        f"quad2d-plan: {s['status']} after {s['iterations']} SQP iterations in {s['wall_time_s']:.3f} s\n"
-        f"  cost {s['cost']:.6f}  violation {s['violation']:.2e}  stationarity {s['stationarity']:.2e}\n"
+        f"quad2d-plan: {s['status']} after {s['iterations']} SQP iterations "
+        f"in {s['wall_time_s']:.3f} s\n"
+        f"  cost {s['cost']:.6f}  violation {s['violation']:.2e}  "
+        f"stationarity {s['stationarity']:.2e}\n"
         f"  final theta {s['final_theta_rad']:.3f} rad  min py {s['min_py_m']:.2e} m  "
         f"thrust [{s['thrust_min_N']:.3f}, {s['thrust_max_N']:.3f}] N\n"
         f"  wrote {len(written)} files to {args.out}/"

@@ -52,8 +52,14 @@ class SQPSettings:
     time_budget: float | None = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, int) or self.max_iterations < 1:
-            raise InvalidParameterError("max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}")
+        if (
+            isinstance(self.max_iterations, bool)
+            or not isinstance(self.max_iterations, int)
+            or self.max_iterations < 1
+        ):
+            raise InvalidParameterError(
+                "max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}"
+            )
         for name in ("tolerance", "step_tolerance", "alpha_min"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
@@ -91,9 +97,7 @@ class Filter:
 
     def add(self, cost: float, violation: float) -> None:
         """Store an accepted pair, dropping the pairs it dominates."""
-        keep = [
-            (c, v) for c, v in zip(self._costs, self._violations) if c < cost or v < violation
-        ]
+        keep = [(c, v) for c, v in zip(self._costs, self._violations) if c < cost or v < violation]
         keep.append((cost, violation))
         self._costs = [c for c, _ in keep]
         self._violations = [v for _, v in keep]
@@ -177,6 +181,7 @@ def solve_sqp(
     history: list[IterationRecord] = []
     status = SQPStatus.MAX_ITERATIONS
     qp_status = "not run"
+    warm_step = None
 
     for _ in range(settings.max_iterations):
         if settings.time_budget is not None and time.perf_counter() - start > settings.time_budget:
@@ -185,12 +190,14 @@ def solve_sqp(
         t0 = time.perf_counter()
         qp = problem.qp(z)
         t1 = time.perf_counter()
-        res = backend.solve(qp)
+        # Successive Gauss-Newton steps shrink geometrically with nearly the
+        # same direction: the last step is a good primal start for the QP.
+        res = backend.solve(qp, warm_step)
         qp_status = res.status
         if not res.found:
             status = SQPStatus.QP_FAILED
             break
-        step = res.step
+        step = warm_step = res.step
         step_norm = float(np.max(np.abs(step))) / (1.0 + float(np.max(np.abs(z))))
         if violation < settings.tolerance and step_norm < settings.step_tolerance:
             # The QP at z returns (almost) no step: z is a KKT point and the

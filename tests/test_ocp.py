@@ -6,7 +6,7 @@ import pytest
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, TrajectoryProblem
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import QuadrotorParams, euler_step, discrete_jacobians
+from quad2d_sim.model import QuadrotorParams, discrete_jacobians, euler_step
 
 N = 4
 
@@ -20,30 +20,32 @@ def dense_reference(params, weights, x_ref, x_init, z):
     const = 0.0
     c = np.zeros(6 * (N + 1))
     A = np.zeros((6 * (N + 1), n))
-    xs = [z[8 * k: 8 * k + 6] for k in range(N + 1)]
-    us = [z[8 * k + 6: 8 * k + 8] for k in range(N)]
+    xs = [z[8 * k : 8 * k + 6] for k in range(N + 1)]
+    us = [z[8 * k + 6 : 8 * k + 8] for k in range(N)]
     for k in range(N + 1):
         W = QN if k == N else Q
-        P[8 * k: 8 * k + 6, 8 * k: 8 * k + 6] = W
-        q[8 * k: 8 * k + 6] = -W @ x_ref[k]
+        P[8 * k : 8 * k + 6, 8 * k : 8 * k + 6] = W
+        q[8 * k : 8 * k + 6] = -W @ x_ref[k]
         const += 0.5 * x_ref[k] @ W @ x_ref[k]
         if k < N:
-            P[8 * k + 6: 8 * k + 8, 8 * k + 6: 8 * k + 8] = R
+            P[8 * k + 6 : 8 * k + 8, 8 * k + 6 : 8 * k + 8] = R
     c[:6] = xs[0] - x_init
     A[:6, :6] = np.eye(6)
     for k in range(N):
         rows = slice(6 * (k + 1), 6 * (k + 2))
         c[rows] = xs[k + 1] - euler_step(xs[k], us[k], params)
         ad, bd = discrete_jacobians(xs[k], us[k], params)
-        A[rows, 8 * (k + 1): 8 * (k + 1) + 6] = np.eye(6)
-        A[rows, 8 * k: 8 * k + 6] = -ad
-        A[rows, 8 * k + 6: 8 * k + 8] = -bd
+        A[rows, 8 * (k + 1) : 8 * (k + 1) + 6] = np.eye(6)
+        A[rows, 8 * k : 8 * k + 6] = -ad
+        A[rows, 8 * k + 6 : 8 * k + 8] = -bd
     cost = 0.5 * z @ P @ z + q @ z + const
     return P, P @ z + q, cost, c, A
 
 
-@pytest.mark.parametrize("weights", [CostWeights(), CostWeights.named("identity"),
-                                     CostWeights(terminal=(5.0, 0, 5.0, 0, 1.0, 0))])
+@pytest.mark.parametrize(
+    "weights",
+    [CostWeights(), CostWeights.named("identity"), CostWeights(terminal=(5.0, 0, 5.0, 0, 1.0, 0))],
+)
 def test_sparse_qp_equals_dense_construction(weights):
     params = QuadrotorParams()
     problem = TrajectoryProblem(params, N, weights)

@@ -5,13 +5,23 @@ import pytest
 
 from quad2d_mpc.reference import N_WAVE, loop_reference
 from quad2d_sim.errors import InvalidParameterError
-from quad2d_sim.model import PX, PY, THETA, VX, VY, OMEGA
+from quad2d_sim.model import OMEGA, PX, PY, THETA, VX, VY
 
 
 @pytest.mark.parametrize(
     "k, corner",
-    [(0, (0, 0)), (19, (0, 0)), (20, (1, 3)), (39, (1, 3)), (40, (0, 3)), (59, (0, 3)),
-     (60, (-1, 3)), (79, (-1, 3)), (80, (0, 0)), (99, (0, 0))],
+    [
+        (0, (0, 0)),
+        (19, (0, 0)),
+        (20, (1, 3)),
+        (39, (1, 3)),
+        (40, (0, 3)),
+        (59, (0, 3)),
+        (60, (-1, 3)),
+        (79, (-1, 3)),
+        (80, (0, 0)),
+        (99, (0, 0)),
+    ],
 )
 def test_loop_corners(k, corner):
     ref = loop_reference(k, 1)[0]

@@ -39,9 +39,14 @@ def test_filter_drops_dominated_pairs():
 
 
 def test_settings_refuse_bad_values():
-    for kwargs, name in [({"rho": 1.0}, "rho"), ({"rho": 0.0}, "rho"),
-                         ({"alpha_min": 0.0}, "alpha_min"), ({"max_iterations": 0}, "max_iterations"),
-                         ({"tolerance": float("nan")}, "tolerance"), ({"time_budget": -1.0}, "time_budget")]:
+    for kwargs, name in [
+        ({"rho": 1.0}, "rho"),
+        ({"rho": 0.0}, "rho"),
+        ({"alpha_min": 0.0}, "alpha_min"),
+        ({"max_iterations": 0}, "max_iterations"),
+        ({"tolerance": float("nan")}, "tolerance"),
+        ({"time_budget": -1.0}, "time_budget"),
+    ]:
         with pytest.raises(InvalidParameterError, match=name):
             SQPSettings(**kwargs)
 
@@ -80,8 +85,9 @@ def test_loop_plan_is_a_kkt_point(loop_plan):
         lo.append(np.full(idx.size, -np.inf if sign < 0 else 0.0))
         hi.append(np.full(idx.size, 0.0 if sign < 0 else np.inf))
     M = np.hstack(cols)
-    fit = lsq_linear(M, -grad, bounds=(np.concatenate(lo), np.concatenate(hi)), method="bvls",
-                     lsmr_tol="auto")
+    fit = lsq_linear(
+        M, -grad, bounds=(np.concatenate(lo), np.concatenate(hi)), method="bvls", lsmr_tol="auto"
+    )
     residual = np.max(np.abs(M @ fit.x + grad))
     assert residual < 1e-4
     assert np.max(np.abs(grad)) > 1.0  # not trivially stationary: constraints carry the load

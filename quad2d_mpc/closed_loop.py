@@ -1,0 +1,57 @@
+"""Offline closed loop: the MPC against the simulator core, no middleware."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from quad2d_mpc.mpc import MPCController
+from quad2d_sim.model import CONTROL_DIM, PX, PY, STATE_DIM
+from quad2d_sim.simulation import SimulatorCore
+
+
+@dataclass
+class ClosedLoopRun:
+    x: np.ndarray  # (steps+1, 6) states, row k at time k dt
+    u: np.ndarray  # (steps, 2) commands applied
+    x_ref: np.ndarray  # (steps+1, 6)
+    solve_time: np.ndarray  # (steps,) s
+    sqp_iterations: np.ndarray  # (steps,)
+    converged: np.ndarray  # (steps,) bool
+    fallbacks: int
+    pushes: dict
+
+
+def run_closed_loop(
+    controller: MPCController, x0, steps: int, pushes: dict | None = None
+) -> ClosedLoopRun:
+    """``steps`` ticks: command from state k, Euler step, then the push of step k if any."""
+    pushes = pushes or {}
+    sim = SimulatorCore(controller.params, np.asarray(x0, dtype=float))
+    xs = np.zeros((steps + 1, STATE_DIM))
+    us = np.zeros((steps, CONTROL_DIM))
+    times = np.zeros(steps)
+    iters = np.zeros(steps, dtype=int)
+    conv = np.zeros(steps, dtype=bool)
+    fallbacks = 0
+    xs[0] = sim.state
+    for k in range(steps):
+        out = controller.step(sim.state, k)
+        us[k] = out.command
+        times[k] = out.solve_time
+        iters[k] = out.result.iterations if out.result else 0
+        conv[k] = bool(out.result and out.result.converged)
+        fallbacks += int(out.fallback)
+        sim.step(out.command)
+        if k in pushes:
+            sim.apply_disturbance(pushes[k])
+        xs[k + 1] = sim.state
+    x_ref = controller._reference(0, steps + 1)
+    return ClosedLoopRun(xs, us, x_ref, times, iters, conv, fallbacks, pushes)
+
+
+def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> float:
+    """RMSE of the (px, py) distance to the reference, m."""
+    d = x[:, [PX, PY]] - x_ref[:, [PX, PY]]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))

@@ -1,0 +1,219 @@
+"""Receding-horizon MPC on the SQP (the report's Part 2, SPEC §4).
+
+Pure numpy: no middleware.  One :meth:`MPCController.step` per tick takes the
+measured state and the step index of the reference and returns a command that
+is always finite and within the thrust bounds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
+from quad2d_mpc.qp_backend import OsqpBackend, QpsolversBackend
+from quad2d_mpc.reference import loop_reference, parse_reference_mode
+from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
+
+# A reference provider maps (first step, count) to desired states (count, 6).
+ReferenceFn = Callable[[int, int], np.ndarray]
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """MPC settings.
+
+    Attributes:
+        horizon: H, steps predicted (H controls, H+1 states).
+        weights: Q, R and the terminal weight (default Q; the report had none).
+        altitude: ``py >= py_min``, soft by default (exact L1 + quadratic
+            penalty): after a downward push near the ground the hard version
+            has no solution at the first predicted steps.
+        reference_mode: ``repeat`` or ``hold``.
+        sqp: SQP settings per tick; ``max_iterations`` is the iteration
+            budget and ``time_budget`` the wall-clock one (None in lockstep).
+        solver: ``osqp-persistent`` (one warm-started OSQP workspace) or a
+            qpsolvers solver name.
+    """
+
+    horizon: int = 50
+    weights: CostWeights = field(default_factory=CostWeights)
+    altitude: AltitudeConstraint = field(
+        default_factory=lambda: AltitudeConstraint(mode=AltitudeMode.SOFT)
+    )
+    reference_mode: str = "repeat"
+    sqp: SQPSettings = field(default_factory=lambda: SQPSettings(max_iterations=30))
+    solver: str = "osqp-persistent"
+
+    def __post_init__(self) -> None:
+        parse_reference_mode(self.reference_mode)
+
+
+@dataclass
+class MPCOutput:
+    """One tick's answer.
+
+    Attributes:
+        command: thrusts [u1, u2] in N, finite and within bounds.
+        plan: predicted states (H+1, 6) behind the command.
+        reference: the reference window (H+1, 6).
+        result: the SQP result (None when the solve raised before starting).
+        fallback: True when the command comes from the previous plan (or hover).
+        reason: why a fallback was used, or "".
+        solve_time: wall time of the tick, s.
+        clamped: True when the command had to be clamped into bounds.
+    """
+
+    command: np.ndarray
+    plan: np.ndarray
+    reference: np.ndarray
+    result: SQPResult | None
+    fallback: bool
+    reason: str
+    solve_time: float
+    clamped: bool
+
+
+def make_backend(solver: str):
+    if solver == "osqp-persistent":
+        return OsqpBackend()
+    return QpsolversBackend(solver)
+
+
+class MPCController:
+    """SQP-based MPC with a warm start shifted from the previous tick."""
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        config: MPCConfig | None = None,
+        reference: ReferenceFn | None = None,
+    ):
+        self.params = params
+        self.config = config or MPCConfig()
+        self.problem = TrajectoryProblem(
+            params, self.config.horizon, self.config.weights, self.config.altitude
+        )
+        mode = self.config.reference_mode
+        self._reference = reference or (lambda start, count: loop_reference(start, count, mode))
+        self.backend = make_backend(self.config.solver)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start (cold start on the next tick)."""
+        self._last_z: np.ndarray | None = None
+        self._last_multipliers = None
+        self._last_step: int | None = None
+        if hasattr(self.backend, "reset"):
+            self.backend.reset()
+
+    def _warm_start(self, x: np.ndarray, step: int) -> np.ndarray:
+        p = self.problem
+        if self._last_z is not None and self._last_step == step - 1:
+            z0 = p.shift(self._last_z)
+        elif self._last_z is not None and self._last_step == step:
+            z0 = self._last_z.copy()
+        else:
+            xs = np.repeat(x[None, :], p.horizon + 1, axis=0)
+            us = np.full((p.horizon, CONTROL_DIM), self.params.hover_thrust)
+            z0 = p.pack(xs, us)
+        z0[p.state_index[0]] = x  # the measured state satisfies c0 exactly
+        return z0
+
+    def _fallback(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Previous plan shifted by the steps elapsed, or hover if there is none."""
+        p = self.problem
+        if self._last_z is not None and self._last_step is not None and step >= self._last_step:
+            z = self._last_z
+            for _ in range(min(step - self._last_step, p.horizon)):
+                z = p.shift(z)
+            xs, us = p.split(z)
+            return us[0].copy(), xs
+        hover = np.full(CONTROL_DIM, self.params.hover_thrust)
+        return hover, np.zeros((p.horizon + 1, STATE_DIM))
+
+    def step(self, x: np.ndarray, step: int, settings: SQPSettings | None = None) -> MPCOutput:
+        """Solve the horizon problem at measured state ``x`` (6,) for reference step ``step``.
+
+        Raises:
+            InvalidInputError: ``x`` is not 6 finite numbers or ``step`` < 0;
+                the controller's state is unchanged.
+        """
+        start = time.perf_counter()
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
+            raise InvalidInputError(f"state must be 6 finite numbers, got {x!r}")
+        if step < 0:
+            raise InvalidInputError(f"step must be >= 0, got {step}")
+        p = self.problem
+        reference = self._reference(step, p.horizon + 1)
+        p.set_reference(reference)
+        p.set_initial_state(x)
+        z0 = self._warm_start(x, step)
+        result = solve_sqp(p, z0, settings or self.config.sqp, self.backend, self._last_multipliers)
+        usable = result.iterations > 0 or result.status is SQPStatus.CONVERGED
+        _, us = p.split(result.z)
+        reason = ""
+        if usable and np.all(np.isfinite(result.z)):
+            command, plan = us[0].copy(), result.x
+            self._last_z, self._last_step = result.z.copy(), step
+            self._last_multipliers = result.multipliers
+            fallback = False
+        else:
+            reason = f"SQP {result.status.value} ({result.qp_status})"
+            command, plan = self._fallback(step)
+            fallback = True
+            self._last_multipliers = None
+            if hasattr(self.backend, "reset"):
+                self.backend.reset()
+        clamped_command = clamp_command(command, self.params)
+        return MPCOutput(
+            command=clamped_command,
+            plan=plan,
+            reference=reference,
+            result=result,
+            fallback=fallback,
+            reason=reason,
+            solve_time=time.perf_counter() - start,
+            clamped=bool(np.any(clamped_command != command)),
+        )
+
+
+def clamp_command(u: np.ndarray, params: QuadrotorParams) -> np.ndarray:
+    """Thrusts clipped into [thrust_min, thrust_max]; non-finite entries become hover."""
+    u = np.asarray(u, dtype=float).copy()
+    u[~np.isfinite(u)] = params.hover_thrust
+    return np.clip(u, params.thrust_min, params.thrust_max)
+
+
+def trajectory_reference(path, reference_mode: str = "hold") -> ReferenceFn:
+    """A reference provider from a ``quad2d-plan`` ``trajectory.npz`` (its ``x``).
+
+    Beyond the file's last state the reference holds that state (``hold``) or
+    repeats the loop shape (``repeat``: positions periodic, theta advanced by
+    the file's total turn per period).
+    """
+    data = np.load(path)
+    if "x" not in data:
+        raise InvalidParameterError("trajectory_file", f"{path} has no array 'x'")
+    states = np.asarray(data["x"], dtype=float)
+    if states.ndim != 2 or states.shape[1] != STATE_DIM or not np.all(np.isfinite(states)):
+        raise InvalidParameterError("trajectory_file", f"{path}: 'x' must be finite (T, 6)")
+    mode = parse_reference_mode(reference_mode).value
+    period = states.shape[0] - 1
+
+    def provider(start: int, count: int) -> np.ndarray:
+        k = np.arange(start, start + count)
+        if mode == "hold":
+            return states[np.minimum(k, period)]
+        loops, phase = np.divmod(k, period)
+        out = states[phase].copy()
+        out[:, 4] += loops * (states[-1, 4] - states[0, 4])
+        return out
+
+    return provider

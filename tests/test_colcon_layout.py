@@ -1,0 +1,86 @@
+"""colcon builds the package where `ros2 run quad2d <exe>` looks for it."""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXECUTABLES = ["plan"]
+
+
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory):
+    colcon = shutil.which("colcon") or str(Path(sys.executable).with_name("colcon"))
+    if not Path(colcon).exists():
+        pytest.skip("colcon is not installed (pip install colcon-core colcon-ros)")
+    work = tmp_path_factory.mktemp("colcon")
+    src = work / "src" / "quad2d"
+    # Build from a copy so the checkout gets no build artefacts.
+    shutil.copytree(
+        ROOT,
+        src,
+        ignore=shutil.ignore_patterns(
+            ".git", ".venv", "build", "install", "log", "runs", "*.egg-info", "__pycache__", ".ros"
+        ),
+    )
+    subprocess.run(
+        [
+            colcon,
+            "--log-base",
+            str(work / "log"),
+            "build",
+            "--base-paths",
+            str(work / "src"),
+            "--build-base",
+            str(work / "build"),
+            "--install-base",
+            str(work / "install"),
+        ],
+        check=True,
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    return work / "install" / "quad2d"
+
+
+def test_ament_index_and_package_xml(colcon_install):
+    assert (colcon_install / "share/ament_index/resource_index/packages/quad2d").is_file()
+    assert (colcon_install / "share/quad2d/package.xml").is_file()
+
+
+@pytest.mark.parametrize("exe", EXECUTABLES)
+def test_executables_in_lib_quad2d(colcon_install, exe):
+    path = colcon_install / "lib" / "quad2d" / exe
+    assert path.is_file() and os.access(path, os.X_OK)
+    site = next((colcon_install / "lib").glob("python3*/site-packages"))
+    env = {
+        **os.environ,
+        "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+        "AMENT_PREFIX_PATH": str(colcon_install),
+    }
+    # What `ros2 run quad2d <exe>` does: find lib/<pkg>/<exe> under the prefix, run it.
+    done = subprocess.run(
+        [sys.executable, str(path), "--help"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd="/",
+    )
+    assert done.returncode == 0, done.stderr
+    assert "usage" in done.stdout.lower()
+    imported = subprocess.run(
+        [sys.executable, "-c", "import quad2d_mpc, sys; print(quad2d_mpc.__file__)"],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd="/",
+        timeout=60,
+    )
+    assert str(site) in imported.stdout  # the installed copy, not the checkout

@@ -1,0 +1,54 @@
+import json
+
+import numpy as np
+import pytest
+
+from quad2d_mpc.plan_cli import main
+
+
+def test_quad2d_plan_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "plan"
+    assert main(["--out", str(out), "-N", "100"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in (
+        "status",
+        "iterations",
+        "cost",
+        "violation",
+        "stationarity",
+        "wall_time_s",
+        "parameters",
+    ):
+        assert key in summary
+    assert summary["status"] == "converged"
+    assert summary["parameters"]["horizon"] == 100
+    data = np.load(out / "trajectory.npz")
+    assert data["t"].shape == (101,) and data["x"].shape == (101, 6)
+    assert data["u"].shape == (100, 2) and data["x_ref"].shape == (101, 6)
+    csv = np.genfromtxt(out / "trajectory.csv", delimiter=",", names=True)
+    np.testing.assert_allclose(csv["px"], data["x"][:, 0])
+    np.testing.assert_allclose(csv["u2"][:-1], data["u"][:, 1])
+    assert summary["cost"] == pytest.approx(float(summary["cost"]))
+    names = [
+        "state_px",
+        "state_vx",
+        "state_py",
+        "state_vy",
+        "state_theta",
+        "state_omega",
+        "controls",
+        "convergence",
+        "path",
+    ]
+    for name in names:
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert (out / "animation.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+    printed = capsys.readouterr().out
+    assert "converged" in printed and str(out) in printed
+
+
+def test_quad2d_plan_reports_bad_options(tmp_path, capsys):
+    assert main(["--out", str(tmp_path), "-N", "1"]) == 2
+    assert "horizon" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--weights", "heavy"])
