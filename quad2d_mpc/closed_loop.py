@@ -47,7 +47,7 @@ def run_closed_loop(
         if k in pushes:
             sim.apply_disturbance(pushes[k])
         xs[k + 1] = sim.state
-    x_ref = controller._reference(0, steps + 1)
+    x_ref = controller.reference(0, steps + 1)
     return ClosedLoopRun(xs, us, x_ref, times, iters, conv, fallbacks, pushes)
 
 

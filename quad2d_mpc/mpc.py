@@ -100,7 +100,9 @@ class MPCController:
             params, self.config.horizon, self.config.weights, self.config.altitude
         )
         mode = self.config.reference_mode
-        self._reference = reference or (lambda start, count: loop_reference(start, count, mode))
+        self.reference: ReferenceFn = reference or (
+            lambda start, count: loop_reference(start, count, mode)
+        )
         self.backend = make_backend(self.config.solver)
         self.reset()
 
@@ -151,11 +153,14 @@ class MPCController:
         if step < 0:
             raise InvalidInputError(f"step must be >= 0, got {step}")
         p = self.problem
-        reference = self._reference(step, p.horizon + 1)
+        reference = self.reference(step, p.horizon + 1)
         p.set_reference(reference)
         p.set_initial_state(x)
         z0 = self._warm_start(x, step)
-        result = solve_sqp(p, z0, settings or self.config.sqp, self.backend, self._last_multipliers)
+        multipliers = None
+        if self._last_multipliers is not None and self._last_step == step - 1:
+            multipliers = p.shift_multipliers(self._last_multipliers)
+        result = solve_sqp(p, z0, settings or self.config.sqp, self.backend, multipliers)
         usable = result.iterations > 0 or result.status is SQPStatus.CONVERGED
         _, us = p.split(result.z)
         reason = ""

@@ -100,8 +100,11 @@ class AltitudeConstraint:
 
     mode: AltitudeMode = AltitudeMode.HARD
     py_min: float = 0.0
-    l1_penalty: float = 1000.0
-    l2_penalty: float = 100.0
+    # 300 exceeds the largest py-bound multiplier we measured on the loop
+    # (about 108 on the offline plan), so the penalty is exact there; larger
+    # values made OSQP's iteration counts grow on the MPC QPs.
+    l1_penalty: float = 300.0
+    l2_penalty: float = 30.0
 
     def __post_init__(self) -> None:
         try:
@@ -285,6 +288,7 @@ class TrajectoryProblem:
         )
         self.A_eq = tagged
         self.A_eq.data = np.zeros(nnz)
+        self._jacobian_at: np.ndarray | None = None
 
     def _build_ineq(self) -> None:
         if self.n_ineq == 0:
@@ -382,7 +386,14 @@ class TrajectoryProblem:
         return v
 
     def eq_jacobian(self, z: np.ndarray) -> sp.csc_matrix:
-        """∇c(z) as CSC; the returned matrix is shared and overwritten by the next call."""
+        """∇c(z) as CSC; the returned matrix is shared and overwritten by the next call.
+
+        The SQP asks for it twice at each accepted point (stationarity, then
+        the next QP), so the values of the last point are kept.
+        """
+        if self._jacobian_at is not None and np.array_equal(self._jacobian_at, z):
+            return self.A_eq
+        self._jacobian_at = np.array(z, copy=True)
         x, u = self.split(z)
         ad, bd = discrete_jacobians(x[:-1], u, self.params)
         values = self._eq_values
@@ -431,11 +442,30 @@ class TrajectoryProblem:
         raise InvalidParameterError("initial_guess", f"{kind!r} is not one of zero, hover")
 
     def shift(self, z: np.ndarray) -> np.ndarray:
-        """Warm start for the next tick: drop stage 0, repeat the last stage."""
+        """Warm start for the next tick: drop stage 0, extend the end by one step.
+
+        The new last control repeats the old one and the new last state is its
+        Euler step from the old last state, so the tail stays dynamically
+        consistent.
+        """
         x, u = self.split(z)
-        x_next = np.vstack([x[1:], x[-1:]])
+        x_last = euler_step(x[-1], u[-1], self.params)
+        x_next = np.vstack([x[1:], x_last[None, :]])
         u_next = np.vstack([u[1:], u[-1:]])
         slack = None
         if self.n_slack:
             slack = np.r_[z[self.slack_index][1:], z[self.slack_index][-1:]]
         return self.pack(x_next, u_next, slack)
+
+    def shift_multipliers(self, m: Multipliers) -> Multipliers:
+        """The multipliers matching :meth:`shift` (stage 0 dropped, last stage repeated)."""
+        eq = m.eq.reshape(self.horizon + 1, STATE_DIM)
+        eq = np.vstack([eq[1:], eq[-1:]]).ravel()
+        ineq = np.r_[m.ineq[1:], m.ineq[-1:]] if self.n_ineq else m.ineq.copy()
+        box = np.zeros_like(m.box)
+        box[: self.n_y - STAGE_DIM] = m.box[STAGE_DIM : self.n_y]
+        box[self.n_y - STAGE_DIM : self.n_y] = m.box[self.n_y - STAGE_DIM : self.n_y]
+        if self.n_slack:
+            s = m.box[self.slack_index]
+            box[self.slack_index] = np.r_[s[1:], s[-1:]]
+        return Multipliers(eq, ineq, box)

@@ -27,6 +27,18 @@ DEFAULT_SOLVER_SETTINGS: dict[str, dict] = {
     },
 }
 
+# The persistent workspace is warm-started, so it stops early (every 5
+# iterations is checked) at a loose tolerance and relies on polishing for
+# the accurate active-set solution; when polishing fails it refines the same
+# solve to REFINE_EPS instead.
+PERSISTENT_OSQP_SETTINGS = {
+    **DEFAULT_SOLVER_SETTINGS["osqp"],
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
+    "check_termination": 5,
+}
+REFINE_EPS = 1e-4
+
 
 @dataclass
 class QPResult:
@@ -60,7 +72,13 @@ class QpsolversBackend:
         self.solver = solver
         self.settings = {**DEFAULT_SOLVER_SETTINGS.get(solver, {}), **(settings or {})}
 
-    def solve(self, qp: QPData, warm_step: np.ndarray | None = None) -> QPResult:
+    def solve(
+        self,
+        qp: QPData,
+        warm_step: np.ndarray | None = None,
+        warm_multipliers: Multipliers | None = None,
+    ) -> QPResult:
+        """Solve one QP; qpsolvers takes only a primal warm start."""
         problem = qpsolvers.Problem(qp.P, qp.g, qp.G, qp.h, qp.A, qp.b, qp.lb, qp.ub)
         start = time.perf_counter()
         try:
@@ -101,7 +119,7 @@ class OsqpBackend:
     solver = "osqp-persistent"
 
     def __init__(self, settings: dict | None = None):
-        self.settings = {**DEFAULT_SOLVER_SETTINGS["osqp"], **(settings or {})}
+        self.settings = {**PERSISTENT_OSQP_SETTINGS, **(settings or {})}
         self._workspace = None
         self._key = None
 
@@ -157,7 +175,17 @@ class OsqpBackend:
         if self._workspace is not None:
             self._y[:] = 0.0
 
-    def solve(self, qp: QPData, warm_step: np.ndarray | None = None) -> QPResult:
+    def solve(
+        self,
+        qp: QPData,
+        warm_step: np.ndarray | None = None,
+        warm_multipliers: Multipliers | None = None,
+    ) -> QPResult:
+        """Solve one QP, warm-started from ``warm_step`` (primal) and the duals.
+
+        The duals come from ``warm_multipliers`` when given (e.g. the shifted
+        multipliers of the previous tick), else from this workspace's last QP.
+        """
         start = time.perf_counter()
         key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
         if self._workspace is None or self._key[:3] != key:
@@ -166,8 +194,25 @@ class OsqpBackend:
             self._fill(qp)
             self._workspace.update(q=qp.g, l=self._l, u=self._u, Ax=self._values[self._perm])
         x0 = np.zeros(qp.g.size) if warm_step is None else warm_step
+        if warm_multipliers is not None:
+            ne, ni = self._n_eq, self._n_ineq
+            self._y[:ne] = warm_multipliers.eq
+            self._y[ne : ne + ni] = warm_multipliers.ineq
+            self._y[ne + ni :] = warm_multipliers.box[self._bounded]
         self._workspace.warm_start(x=x0, y=self._y)
         res = self._workspace.solve(raise_error=False)
+        refined = False
+        if (
+            res.info.status_val == 1
+            and self.settings.get("polishing")
+            and res.info.status_polish != 1
+        ):
+            refined = True
+            self._workspace.update_settings(eps_abs=REFINE_EPS, eps_rel=REFINE_EPS)
+            res = self._workspace.solve(raise_error=False)  # continues from the last iterate
+            self._workspace.update_settings(
+                eps_abs=self.settings["eps_abs"], eps_rel=self.settings["eps_rel"]
+            )
         elapsed = time.perf_counter() - start
         status = str(res.info.status)
         found = res.info.status_val == 1 and np.all(np.isfinite(res.x))  # OSQP_SOLVED
@@ -186,5 +231,5 @@ class OsqpBackend:
             status,
             elapsed,
             int(res.info.iter),
-            {"polish": int(res.info.status_polish)},
+            {"polish": int(res.info.status_polish), "refined": refined},
         )

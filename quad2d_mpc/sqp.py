@@ -192,7 +192,7 @@ def solve_sqp(
         t1 = time.perf_counter()
         # Successive Gauss-Newton steps shrink geometrically with nearly the
         # same direction: the last step is a good primal start for the QP.
-        res = backend.solve(qp, warm_step)
+        res = backend.solve(qp, warm_step, lam if warm_step is None else None)
         qp_status = res.status
         if not res.found:
             status = SQPStatus.QP_FAILED

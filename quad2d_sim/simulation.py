@@ -110,15 +110,34 @@ class SimulatorCore:
         self.counters.disturbances_applied += 1
 
 
+class PushSequence:
+    """The n-th push of a seeded sequence, for any n, in any order of asking.
+
+    Push n is the n-th draw of ``default_rng(seed).uniform(-amplitude, amplitude, 3)``.
+    """
+
+    def __init__(self, seed: int, amplitude: float = 1.0):
+        if not np.isfinite(amplitude) or amplitude < 0.0:
+            raise InvalidParameterError("amplitude", f"must be finite and >= 0, got {amplitude}")
+        self.seed, self.amplitude = int(seed), float(amplitude)
+        self._rng = np.random.default_rng(self.seed)
+        self._draws: list[np.ndarray] = []
+
+    def push(self, n: int) -> np.ndarray:
+        while len(self._draws) <= n:
+            self._draws.append(self._rng.uniform(-self.amplitude, self.amplitude, 3))
+        return self._draws[n].copy()
+
+
 def disturbance_schedule(
     steps: int, seed: int, amplitude: float = 1.0, period_steps: int = 25
 ) -> dict[int, np.ndarray]:
     """Pushes of SPEC §4: after the step from i to i+1 with ``i % period == 0``.
 
-    Returns {i: (dvx, dvy, domega)} drawn from U(-amplitude, amplitude) with
-    ``numpy.random.default_rng(seed)``, three draws per push in step order.
+    Returns {i: (dvx, dvy, domega)}; push n (at i = n * period) is the n-th
+    draw of :class:`PushSequence` (U(-amplitude, amplitude) on each entry).
     """
     if period_steps < 1:
         raise InvalidParameterError("period_steps", f"must be >= 1, got {period_steps}")
-    rng = np.random.default_rng(seed)
-    return {i: rng.uniform(-amplitude, amplitude, 3) for i in range(0, steps, period_steps)}
+    sequence = PushSequence(seed, amplitude)
+    return {i: sequence.push(i // period_steps) for i in range(0, steps, period_steps)}

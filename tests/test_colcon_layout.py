@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-EXECUTABLES = ["plan"]
+EXECUTABLES = ["plan", "simulator", "mpc", "disturbance"]
 
 
 @pytest.fixture(scope="module")
@@ -65,16 +65,25 @@ def test_executables_in_lib_quad2d(colcon_install, exe):
         "AMENT_PREFIX_PATH": str(colcon_install),
     }
     # What `ros2 run quad2d <exe>` does: find lib/<pkg>/<exe> under the prefix, run it.
+    if exe == "plan":
+        args = ["--help"]
+    else:  # a node: it starts, reads its parameters and refuses a bad one by name
+        bad = "period_steps:=0" if exe == "disturbance" else "dt:=-1.0"
+        args = ["--ros-args", "-p", bad]
     done = subprocess.run(
-        [sys.executable, str(path), "--help"],
+        [sys.executable, str(path), *args],
         env=env,
         capture_output=True,
         text=True,
         timeout=60,
         cwd="/",
     )
-    assert done.returncode == 0, done.stderr
-    assert "usage" in done.stdout.lower()
+    if exe == "plan":
+        assert done.returncode == 0, done.stderr
+        assert "usage" in done.stdout.lower()
+    else:
+        assert done.returncode == 2, done.stderr
+        assert args[-1].split(":=")[0] in done.stderr
     imported = subprocess.run(
         [sys.executable, "-c", "import quad2d_mpc, sys; print(quad2d_mpc.__file__)"],
         env=env,

@@ -1,0 +1,275 @@
+"""``mpc`` node: answers every ``quad2d/state`` with a ``quad2d/thrust`` command.
+
+Thin adapter around :class:`quad2d_mpc.tick.MPCTicker`: parameters in,
+messages converted by :mod:`quad2d_msgs_util`, one ``on_state`` per state,
+command, plan, reference and diagnostics out.  The state callback only
+stores the message and triggers a guard condition; the solve runs in that
+guard condition's callback.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import qpsolvers
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry, Path
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
+from quad2d_mpc.ocp import (
+    TUNED_CONTROL_WEIGHTS,
+    TUNED_STATE_WEIGHTS,
+    AltitudeConstraint,
+    CostWeights,
+)
+from quad2d_mpc.sqp import SQPSettings
+from quad2d_mpc.tick import MPCTicker, budget_from_fraction
+from quad2d_msgs_util import (
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
+    diagnostic_array,
+    diagnostic_status,
+    odometry_to_state,
+    states_to_path,
+    thrust_to_msg,
+    time_to_nanoseconds,
+)
+from quad2d_sim.base_node import (
+    CONTROL_QOS,
+    DEFAULT_QOS,
+    DIAGNOSTICS_TOPIC,
+    PLAN_TOPIC,
+    REFERENCE_TOPIC,
+    STATE_TOPIC,
+    THRUST_TOPIC,
+    ParameterSet,
+    ParamSpec,
+    model_param_specs,
+    params_from,
+    run_node,
+)
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+
+
+def mpc_param_specs() -> list[ParamSpec]:
+    return model_param_specs() + [
+        ParamSpec("horizon", 50, "prediction horizon H, steps (structural)", 2, 500, True),
+        ParamSpec("state_weights", list(TUNED_STATE_WEIGHTS), "diagonal of Q", 0.0, 1e6, length=6),
+        ParamSpec(
+            "control_weights", list(TUNED_CONTROL_WEIGHTS), "diagonal of R", 0.0, 1e6, length=2
+        ),
+        ParamSpec(
+            "terminal_weights",
+            list(TUNED_STATE_WEIGHTS),
+            "diagonal of the terminal weight (default Q; the report had none)",
+            0.0,
+            1e6,
+            length=6,
+        ),
+        ParamSpec(
+            "altitude_constraint",
+            "soft",
+            "py >= py_min: soft (exact penalty), hard, off",
+            choices=("soft", "hard", "off"),
+        ),
+        ParamSpec("py_min", 0.0, "lowest allowed altitude, m", -100.0, 100.0),
+        ParamSpec(
+            "altitude_l1_penalty",
+            AltitudeConstraint().l1_penalty,
+            "exact (L1) penalty per m below py_min per step",
+            0.0,
+            1e7,
+        ),
+        ParamSpec(
+            "altitude_l2_penalty",
+            AltitudeConstraint().l2_penalty,
+            "quadratic penalty on the altitude slack",
+            0.0,
+            1e7,
+        ),
+        ParamSpec(
+            "reference_mode",
+            "repeat",
+            "after the first loop: repeat or hold",
+            choices=("repeat", "hold"),
+        ),
+        ParamSpec(
+            "trajectory_file", "", "track this quad2d-plan trajectory.npz instead of the loop"
+        ),
+        ParamSpec(
+            "max_sqp_iterations", 30, "SQP iterations per tick (the lockstep budget)", 1, 1000
+        ),
+        ParamSpec(
+            "sqp_tolerance", 1e-4, "violation / stationarity / scaled step tolerance", 1e-12, 1.0
+        ),
+        ParamSpec("line_search_rho", 0.5, "step reduction factor of the line search", 1e-3, 0.999),
+        ParamSpec("line_search_alpha_min", 1e-6, "smallest step tried", 1e-12, 0.5),
+        ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
+        ParamSpec(
+            "tick_budget_fraction",
+            0.5,
+            "realtime wall-clock budget per tick, fraction of dt",
+            0.01,
+            1.0,
+        ),
+        ParamSpec(
+            "solver",
+            "osqp-persistent",
+            "osqp-persistent or a qpsolvers solver name",
+            choices=("osqp-persistent", *qpsolvers.available_solvers),
+        ),
+    ]
+
+
+def build_ticker(values: dict[str, Any]) -> MPCTicker:
+    """A ticker from the node's parameter values; InvalidParameterError names the bad one."""
+    params = params_from(values)
+    weights = CostWeights(
+        values["state_weights"], values["control_weights"], values["terminal_weights"]
+    )
+    altitude = AltitudeConstraint(
+        values["altitude_constraint"],
+        values["py_min"],
+        values["altitude_l1_penalty"],
+        values["altitude_l2_penalty"],
+    )
+    tol = values["sqp_tolerance"]
+    sqp = SQPSettings(
+        max_iterations=values["max_sqp_iterations"],
+        tolerance=tol,
+        step_tolerance=tol,
+        rho=values["line_search_rho"],
+        alpha_min=values["line_search_alpha_min"],
+    )
+    config = MPCConfig(
+        values["horizon"], weights, altitude, values["reference_mode"], sqp, values["solver"]
+    )
+    reference = None
+    if values["trajectory_file"]:
+        try:
+            reference = trajectory_reference(values["trajectory_file"], values["reference_mode"])
+        except OSError as exc:
+            raise InvalidParameterError("trajectory_file", str(exc)) from None
+    try:
+        budget = budget_from_fraction(params.dt, values["tick_budget_fraction"])
+    except ValueError as exc:
+        raise InvalidParameterError("tick_budget_fraction", str(exc)) from None
+    controller = MPCController(params, config, reference)
+    return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
+
+
+class MpcNode(Node):
+    """Subscribes ``quad2d/state``; publishes thrust, plan, reference and diagnostics."""
+
+    def __init__(self, **kwargs):
+        super().__init__("mpc", **kwargs)
+        self._params = ParameterSet(self, mpc_param_specs(), build_ticker, self._reconfigure)
+        self.ticker: MPCTicker = self._params.config
+        self._pending: Odometry | None = None
+        self.thrust_pub = self.create_publisher(Float64MultiArray, THRUST_TOPIC, CONTROL_QOS)
+        self.plan_pub = self.create_publisher(Path, PLAN_TOPIC, DEFAULT_QOS)
+        self.reference_pub = self.create_publisher(Path, REFERENCE_TOPIC, DEFAULT_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
+        self._solve_gc = self.create_guard_condition(self._solve_pending)
+        self.create_subscription(Odometry, STATE_TOPIC, self._on_state, CONTROL_QOS)
+        # A command published before the simulator's subscription has matched
+        # would be lost and stall a lockstep run: hold the state until then.
+        self.create_timer(0.02, self._retry_unmatched)
+        self.get_logger().info(
+            f"mpc ready: horizon {self.ticker.controller.config.horizon}, "
+            f"{'lockstep' if self.ticker.lockstep else 'realtime'}, "
+            f"solver {self.ticker.controller.config.solver}"
+        )
+
+    def _reconfigure(self, ticker: MPCTicker) -> None:
+        ticker.counters = self.ticker.counters
+        self.ticker = ticker
+        self.get_logger().info("parameters changed: controller rebuilt, warm start reset")
+
+    def _on_state(self, msg: Odometry) -> None:
+        self._pending = msg  # the newest state wins; the solve runs in _solve_pending
+        self._solve_gc.trigger()
+
+    def _retry_unmatched(self) -> None:
+        if self._pending is not None:
+            self._solve_gc.trigger()
+
+    def _solve_pending(self) -> None:
+        if self._pending is None or self.thrust_pub.get_subscription_count() == 0:
+            return
+        msg, self._pending = self._pending, None
+        ticker = self.ticker
+        stamp_ns = time_to_nanoseconds(msg.header.stamp)
+        if ticker.is_duplicate(stamp_ns):
+            ticker.counters.duplicates += 1
+            return
+        try:
+            x = odometry_to_state(msg, theta_hint=ticker.theta_hint(ticker.step_of(stamp_ns)))
+        except InvalidInputError as exc:
+            ticker.counters.rejected_states += 1
+            self.get_logger().error(f"state rejected, not solving: {exc}")
+            self._publish_diagnostics(stamp_ns, LEVEL_ERROR, f"state rejected: {exc}", {})
+            return
+        tick = ticker.on_state(stamp_ns, x)
+        if tick is None:
+            return
+        out = tick.output
+        self.thrust_pub.publish(thrust_to_msg(out.command))
+        t0 = stamp_ns * 1e-9
+        dt = ticker.controller.params.dt
+        if not out.fallback:
+            self.plan_pub.publish(states_to_path(out.plan, t0, dt))
+        self.reference_pub.publish(states_to_path(out.reference, t0, dt))
+        self._report(tick)
+
+    def _report(self, tick) -> None:
+        out, r, c = tick.output, tick.output.result, self.ticker.counters
+        if out.fallback:
+            level, message = LEVEL_ERROR, f"fallback command: {out.reason}"
+        elif tick.deadline_missed:
+            level, message = LEVEL_WARN, "deadline missed"
+        elif not r.converged:
+            level, message = LEVEL_WARN, f"SQP {r.status.value}, best iterate used"
+        elif tick.time_jump:
+            level, message = LEVEL_WARN, "time jumped backwards: warm start reset"
+        else:
+            level, message = LEVEL_OK, "converged"
+        values = {
+            "step": tick.step,
+            "state_stamp_ns": tick.stamp_ns,
+            "solve_time_ms": out.solve_time * 1e3,
+            "sqp_iterations": r.iterations,
+            "sqp_status": r.status.value,
+            "qp_status": r.qp_status,
+            "cost": r.cost,
+            "violation": r.violation,
+            "stationarity": r.stationarity,
+            "u1": float(out.command[0]),
+            "u2": float(out.command[1]),
+            "budget_ms": (self.ticker.tick_budget or 0.0) * 1e3,
+            "deadline_misses": c.deadline_misses,
+            "fallbacks": c.fallbacks,
+            "not_converged": c.not_converged,
+            "time_jumps": c.time_jumps,
+            "rejected_states": c.rejected_states,
+            "duplicate_states": c.duplicates,
+            "ticks": c.ticks,
+        }
+        self._publish_diagnostics(tick.stamp_ns, level, message, values)
+
+    def _publish_diagnostics(self, stamp_ns: int, level: int, message: str, values: dict) -> None:
+        name = f"{self.get_namespace().rstrip('/')}/{self.get_name()}".lstrip("/")
+        status = diagnostic_status(name, level, message, values, hardware_id="quad2d")
+        self.diag_pub.publish(diagnostic_array([status], max(stamp_ns, 0) * 1e-9))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(MpcNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

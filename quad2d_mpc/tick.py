@@ -1,0 +1,112 @@
+"""The MPC node's logic without the messages: one :class:`MPCTicker` per controller.
+
+Maps a state's stamp to the reference step, answers each step once, resets
+the warm start when time jumps backwards, and applies the tick budget:
+iterations only in lockstep (machine-independent results), wall time as
+well in realtime.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from quad2d_mpc.mpc import MPCController, MPCOutput
+from quad2d_sim.model import THETA
+
+
+@dataclass
+class TickCounters:
+    ticks: int = 0
+    duplicates: int = 0
+    time_jumps: int = 0
+    deadline_misses: int = 0
+    fallbacks: int = 0
+    not_converged: int = 0
+    rejected_states: int = 0
+
+
+@dataclass
+class TickResult:
+    step: int
+    stamp_ns: int
+    output: MPCOutput
+    deadline_missed: bool
+    time_jump: bool
+
+
+@dataclass
+class MPCTicker:
+    """Drives ``controller`` from stamped states.
+
+    Attributes:
+        controller: the MPC.
+        lockstep: budget in SQP iterations only (deterministic) when True.
+        tick_budget: wall-clock budget per tick in realtime, s.
+        counters: running counts for diagnostics.
+    """
+
+    controller: MPCController
+    lockstep: bool = False
+    tick_budget: float | None = None
+    counters: TickCounters = field(default_factory=TickCounters)
+    _last_step: int | None = None
+    _last_theta: float | None = None
+
+    @property
+    def dt_ns(self) -> int:
+        return int(round(self.controller.params.dt * 1e9))
+
+    def step_of(self, stamp_ns: int) -> int:
+        """Reference step of a state stamped ``stamp_ns`` (sim time)."""
+        return int(round(stamp_ns / self.dt_ns))
+
+    def theta_hint(self, step: int) -> float:
+        """Where to unwrap a received angle: the last one if consecutive, else the reference."""
+        if (
+            self._last_theta is not None
+            and self._last_step is not None
+            and step == self._last_step + 1
+        ):
+            return self._last_theta
+        return float(self.controller.reference(step, 1)[0, THETA])
+
+    def is_duplicate(self, stamp_ns: int) -> bool:
+        return self._last_step is not None and self.step_of(stamp_ns) == self._last_step
+
+    def on_state(self, stamp_ns: int, x: np.ndarray) -> TickResult | None:
+        """Answer the state ``x`` (theta unwrapped) stamped ``stamp_ns``; None for a duplicate."""
+        step = self.step_of(stamp_ns)
+        if self._last_step is not None and step == self._last_step:
+            self.counters.duplicates += 1
+            return None
+        jump = self._last_step is not None and step < self._last_step
+        if jump:
+            self.counters.time_jumps += 1
+            self.controller.reset()
+        settings = self.controller.config.sqp
+        if not self.lockstep and self.tick_budget is not None:
+            settings = replace(settings, time_budget=self.tick_budget)
+        output = self.controller.step(x, step, settings)
+        self._last_step, self._last_theta = step, float(x[THETA])
+        self.counters.ticks += 1
+        self.counters.fallbacks += int(output.fallback)
+        converged = output.result is not None and output.result.converged
+        self.counters.not_converged += int(not converged)
+        missed = (not self.lockstep) and output.solve_time > self.controller.params.dt
+        self.counters.deadline_misses += int(missed)
+        return TickResult(step, stamp_ns, output, missed, jump)
+
+    def reset(self) -> None:
+        self._last_step = None
+        self._last_theta = None
+        self.controller.reset()
+
+
+def budget_from_fraction(dt: float, fraction: float) -> float:
+    """Wall-clock budget of one tick, s: ``fraction`` of the step (0 < fraction <= 1)."""
+    if not (0.0 < fraction <= 1.0) or not math.isfinite(fraction):
+        raise ValueError(f"tick budget fraction must be in (0, 1], got {fraction}")
+    return dt * fraction

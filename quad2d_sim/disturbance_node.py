@@ -1,0 +1,102 @@
+"""``disturbance`` node: velocity pushes on ``quad2d/disturbance`` on sim time.
+
+It follows ``quad2d/state``: for the state stamped k dt with
+k % period_steps == 0 it publishes the push to apply after the step from k
+to k+1, stamped k dt.  Push n (at step n * period_steps) is the n-th draw
+of ``numpy.random.default_rng(seed).uniform(-amplitude, amplitude, 3)``, the
+same sequence as :func:`quad2d_sim.simulation.disturbance_schedule`, however
+late the node starts.  A state stamp going backwards restarts the sequence.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from geometry_msgs.msg import TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+
+from quad2d_msgs_util import disturbance_to_msg, time_to_nanoseconds
+from quad2d_sim.base_node import (
+    CONTROL_QOS,
+    DISTURBANCE_TOPIC,
+    STATE_TOPIC,
+    ParameterSet,
+    ParamSpec,
+    run_node,
+)
+from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.simulation import PushSequence
+
+
+def disturbance_param_specs() -> list[ParamSpec]:
+    return [
+        ParamSpec("dt", 0.04, "simulator step, s (structural)", 1e-4, 1.0, read_only=True),
+        ParamSpec("period_steps", 25, "steps between pushes", 1, 10**6),
+        ParamSpec(
+            "amplitude", 1.0, "pushes are U(-amplitude, amplitude) on vx, vy, omega", 0.0, 1e3
+        ),
+        ParamSpec("seed", 0, "random seed (reproducible sequence)", 0, 2**31 - 1),
+        ParamSpec("enabled", True, "publish pushes at all"),
+    ]
+
+
+def build_disturbance_config(values: dict[str, Any]) -> dict[str, Any]:
+    if values["period_steps"] < 1:
+        raise InvalidParameterError("period_steps", "must be >= 1")
+    return dict(values)
+
+
+class DisturbanceNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("disturbance", **kwargs)
+        self._params = ParameterSet(
+            self, disturbance_param_specs(), build_disturbance_config, self._reconfigure
+        )
+        self._sequence = self._new_sequence()
+        self._last_step: int | None = None
+        self.published = 0
+        self.pub = self.create_publisher(TwistStamped, DISTURBANCE_TOPIC, CONTROL_QOS)
+        self.create_subscription(Odometry, STATE_TOPIC, self._on_state, CONTROL_QOS)
+        self._unsent: list[TwistStamped] = []
+        # Pushes wait until the simulator's subscription has matched (no loss).
+        self.create_timer(0.02, self._flush)
+
+    def _flush(self) -> None:
+        if self._unsent and self.pub.get_subscription_count() > 0:
+            for msg in self._unsent:
+                self.pub.publish(msg)
+            self.published += len(self._unsent)
+            self._unsent.clear()
+
+    def _new_sequence(self) -> PushSequence:
+        cfg = self._params.config
+        return PushSequence(cfg["seed"], cfg["amplitude"])
+
+    def _reconfigure(self, cfg: dict[str, Any]) -> None:
+        self._sequence = self._new_sequence()
+        self._last_step = None
+
+    def _on_state(self, msg: Odometry) -> None:
+        cfg = self._params.config
+        stamp_ns = time_to_nanoseconds(msg.header.stamp)
+        step = int(round(stamp_ns / (cfg["dt"] * 1e9)))
+        if self._last_step is not None and step < self._last_step:
+            self._sequence = self._new_sequence()  # the simulator restarted
+        elif self._last_step is not None and step == self._last_step:
+            return  # a re-sent state: its push (if any) is out already
+        self._last_step = step
+        if not cfg["enabled"] or step % cfg["period_steps"] != 0:
+            return
+        push = self._sequence.push(step // cfg["period_steps"])
+        self._unsent.append(disturbance_to_msg(push, stamp_ns * 1e-9))
+        self._flush()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(DisturbanceNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,305 @@
+"""``simulator`` node: integrates the quadrotor and publishes ``quad2d/state`` and ``/clock``.
+
+Modes (read-only parameter ``mode``):
+
+* ``realtime``: a wall-clock timer steps every ``dt`` with a zero-order hold of
+  the latest valid command (hover thrust until the first one arrives); ticks
+  without a fresh command are counted as stale.
+* ``lockstep``: state k is published, then the simulator waits for the
+  command answering it (the first valid thrust message after state k) and,
+  when ``lockstep_disturbance_period`` P > 0 and k % P == 0, for the
+  disturbance stamped k dt; only then does it step, apply that push and
+  publish state k+1.  State 0 goes out once the state topic has a
+  subscriber, and an unanswered state is re-sent every
+  ``lockstep_resend_period`` s (the MPC answers a stamp only once).  A run
+  is therefore reproducible exactly, however fast the controller is.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+from quad2d_msgs_util import (
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
+    clock_msg,
+    diagnostic_array,
+    diagnostic_status,
+    msg_to_disturbance,
+    msg_to_thrust,
+    state_to_odometry,
+    time_to_nanoseconds,
+)
+from quad2d_sim.base_node import (
+    CLOCK_TOPIC,
+    CONTROL_QOS,
+    DEFAULT_QOS,
+    DIAGNOSTICS_TOPIC,
+    DISTURBANCE_TOPIC,
+    STATE_TOPIC,
+    THRUST_TOPIC,
+    ParameterSet,
+    ParamSpec,
+    model_param_specs,
+    params_from,
+    run_node,
+)
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.model import STATE_DIM
+from quad2d_sim.simulation import SimulatorCore, validate_disturbance
+
+
+def simulator_param_specs() -> list[ParamSpec]:
+    return model_param_specs() + [
+        ParamSpec(
+            "initial_state",
+            [0.0] * STATE_DIM,
+            "x0 = [px, vx, py, vy, theta, omega]",
+            -1e6,
+            1e6,
+            read_only=True,
+            length=STATE_DIM,
+        ),
+        ParamSpec(
+            "mode",
+            "realtime",
+            "realtime (wall timer) or lockstep (waits for commands)",
+            choices=("realtime", "lockstep"),
+            read_only=True,
+        ),
+        ParamSpec(
+            "steps", 0, "stop stepping after this many steps (0: run until stopped)", 0, 10**9
+        ),
+        ParamSpec(
+            "command_warn_timeout", 0.2, "s without a valid command before WARN", 1e-3, 3600.0
+        ),
+        ParamSpec(
+            "command_error_timeout", 1.0, "s without a valid command before ERROR", 1e-3, 3600.0
+        ),
+        ParamSpec(
+            "lockstep_disturbance_period",
+            0,
+            "lockstep: wait for the push stamped k dt when k % period == 0 (0: none)",
+            0,
+            10**6,
+            read_only=True,
+        ),
+        ParamSpec("max_push", 10.0, "largest accepted |velocity increment| of a push", 0.0, 1e6),
+        ParamSpec(
+            "lockstep_resend_period",
+            1.0,
+            "lockstep: re-send an unanswered state after, s",
+            1e-3,
+            3600.0,
+        ),
+        ParamSpec(
+            "lockstep_wait_subscribers",
+            1,
+            "lockstep: publish state 0 once the state topic has this many matched subscribers",
+            1,
+            1000,
+        ),
+        ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
+    ]
+
+
+def build_simulator_config(values: dict[str, Any]) -> dict[str, Any]:
+    params = params_from(values)
+    if values["command_error_timeout"] < values["command_warn_timeout"]:
+        raise InvalidParameterError("command_error_timeout", "must be >= command_warn_timeout")
+    return {**values, "params": params}
+
+
+class SimulatorNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("simulator", **kwargs)
+        self._params = ParameterSet(
+            self, simulator_param_specs(), build_simulator_config, self._reconfigure
+        )
+        cfg = self._params.config
+        self.core = SimulatorCore(cfg["params"], np.array(cfg["initial_state"]))
+        self.lockstep = cfg["mode"] == "lockstep"
+        self.held_command = np.full(2, cfg["params"].hover_thrust)
+        self.fresh_command = False
+        self.stale_ticks = 0
+        self.unexpected_commands = 0
+        self.finished = False
+        self._last_command_wall = time.monotonic()
+        self._pushes: dict[int, np.ndarray] = {}  # step -> push (lockstep); realtime: any key
+        self._awaiting: bool = False  # lockstep: a state is out, its answer not yet in
+        self._answer: np.ndarray | None = None
+        self._sent_at = 0.0
+        self._last_level = LEVEL_OK
+
+        self.state_pub = self.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
+        self.clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, DEFAULT_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
+        self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._on_thrust, CONTROL_QOS)
+        self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
+        self._advance_gc = self.create_guard_condition(self._advance)
+        dt = cfg["params"].dt
+        if self.lockstep:
+            self.create_timer(0.02, self._lockstep_watchdog)
+        else:
+            self._publish_state()
+            self.create_timer(dt, self._realtime_tick)
+        self.get_logger().info(
+            f"simulator ready: {cfg['mode']}, dt {dt} s, steps {cfg['steps'] or 'unbounded'}"
+        )
+
+    # ---------------------------------------------------------------- params
+    def _reconfigure(self, cfg: dict[str, Any]) -> None:
+        self.core.params = cfg["params"]
+
+    @property
+    def cfg(self) -> dict[str, Any]:
+        return self._params.config
+
+    # -------------------------------------------------------------- inputs
+    def _on_thrust(self, msg: Float64MultiArray) -> None:
+        try:
+            u = msg_to_thrust(msg)
+        except InvalidInputError as exc:
+            self.core.counters.rejected_commands += 1
+            self.get_logger().warn(f"thrust command rejected, last valid one kept: {exc}")
+            return
+        self._last_command_wall = time.monotonic()
+        if self.lockstep:
+            if self._awaiting and self._answer is None:
+                self._answer = u
+                self._advance_gc.trigger()
+            else:
+                self.unexpected_commands += 1
+            return
+        self.held_command = u
+        self.fresh_command = True
+
+    def _on_disturbance(self, msg: TwistStamped) -> None:
+        try:
+            push = validate_disturbance(msg_to_disturbance(msg), self.cfg["max_push"])
+        except InvalidInputError as exc:
+            self.core.counters.rejected_disturbances += 1
+            self.get_logger().warn(f"disturbance rejected: {exc}")
+            return
+        step = int(round(time_to_nanoseconds(msg.header.stamp) / (self.core.params.dt * 1e9)))
+        if step in self._pushes:
+            self._pushes[step] = self._pushes[step] + push
+        else:
+            self._pushes[step] = push
+        if self.lockstep:
+            self._advance_gc.trigger()
+
+    # ------------------------------------------------------------- stepping
+    def _done(self) -> bool:
+        return self.cfg["steps"] > 0 and self.core.step_index >= self.cfg["steps"]
+
+    def _step_and_publish(self, u: np.ndarray, pushes: list[np.ndarray]) -> None:
+        self.core.step(u)  # validated already; saturation counted in the core
+        for push in pushes:
+            self.core.apply_disturbance(push, self.cfg["max_push"])
+        self._publish_state()
+        if self._done() and not self.finished:
+            self.finished = True
+            self.get_logger().info(f"finished: {self.core.step_index} steps, stepping stops")
+            self._publish_diagnostics(force=True)
+
+    def _publish_state(self) -> None:
+        t = self.core.time
+        self.clock_pub.publish(clock_msg(t))
+        self.state_pub.publish(state_to_odometry(self.core.state, t))
+        self._sent_at = time.monotonic()
+        if self.core.step_index % self.cfg["diagnostics_period"] == 0:
+            self._publish_diagnostics()
+
+    def _realtime_tick(self) -> None:
+        if self.finished or self._done():
+            return
+        if not self.fresh_command:
+            self.stale_ticks += 1
+        self.fresh_command = False
+        pushes = list(self._pushes.values())
+        self._pushes.clear()
+        self._step_and_publish(self.held_command, pushes)
+
+    def _lockstep_watchdog(self) -> None:
+        if self.finished:
+            return
+        if not self._awaiting:
+            if self.state_pub.get_subscription_count() >= self.cfg["lockstep_wait_subscribers"]:
+                self._awaiting = True
+                self._publish_state()
+            return
+        if time.monotonic() - self._sent_at > self.cfg["lockstep_resend_period"]:
+            self.state_pub.publish(state_to_odometry(self.core.state, self.core.time))
+            self._sent_at = time.monotonic()
+        self._check_command_age()
+
+    def _advance(self) -> None:
+        if not self._awaiting or self._answer is None or self.finished:
+            return
+        k = self.core.step_index
+        period = self.cfg["lockstep_disturbance_period"]
+        if period > 0 and k % period == 0 and k not in self._pushes:
+            return  # the push for this step is still on its way
+        u, self._answer = self._answer, None
+        push = self._pushes.pop(k, None)
+        # The new state (also the last one, when finished) awaits its answer.
+        self._step_and_publish(u, [] if push is None else [push])
+
+    # --------------------------------------------------------- diagnostics
+    def _check_command_age(self) -> None:
+        age = time.monotonic() - self._last_command_wall
+        level = LEVEL_OK
+        if age > self.cfg["command_error_timeout"]:
+            level = LEVEL_ERROR
+        elif age > self.cfg["command_warn_timeout"]:
+            level = LEVEL_WARN
+        if level != self._last_level:
+            self._publish_diagnostics(force=True)
+
+    def _publish_diagnostics(self, force: bool = False) -> None:
+        age = time.monotonic() - self._last_command_wall
+        level, message = LEVEL_OK, "stepping"
+        if self.finished:
+            message = f"finished after {self.core.step_index} steps"
+        elif age > self.cfg["command_error_timeout"]:
+            level, message = LEVEL_ERROR, f"no valid command for {age:.2f} s"
+        elif age > self.cfg["command_warn_timeout"]:
+            level, message = LEVEL_WARN, f"no valid command for {age:.2f} s"
+        self._last_level = level
+        c = self.core.counters
+        values = {
+            "mode": self.cfg["mode"],
+            "step": self.core.step_index,
+            "sim_time_s": self.core.time,
+            "stale_ticks": self.stale_ticks,
+            "clamped_commands": c.clamped_commands,
+            "rejected_commands": c.rejected_commands,
+            "unexpected_commands": self.unexpected_commands,
+            "disturbances_applied": c.disturbances_applied,
+            "rejected_disturbances": c.rejected_disturbances,
+            "seconds_since_command": age,
+            "finished": self.finished,
+        }
+        name = f"{self.get_namespace().rstrip('/')}/{self.get_name()}".lstrip("/")
+        status = diagnostic_status(name, level, message, values, hardware_id="quad2d")
+        self.diag_pub.publish(diagnostic_array([status], self.core.time))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(SimulatorNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

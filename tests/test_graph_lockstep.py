@@ -1,0 +1,183 @@
+"""The three nodes in one process on an executor, lockstep, the report's scenario.
+
+Real rclpy over real DDS (isolated domain, localhost only), no launch files.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from geometry_msgs.msg import TwistStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from quad2d_mpc.closed_loop import tracking_rmse  # noqa: E402
+from quad2d_mpc.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
+from quad2d_mpc.reference import loop_reference  # noqa: E402
+from quad2d_msgs_util import (  # noqa: E402
+    msg_to_disturbance,
+    msg_to_thrust,
+    odometry_to_state,
+    state_to_odometry,
+    time_to_nanoseconds,
+)
+from quad2d_sim.base_node import CONTROL_QOS, DISTURBANCE_TOPIC, STATE_TOPIC, THRUST_TOPIC  # noqa: E402
+from quad2d_sim.disturbance_node import DisturbanceNode  # noqa: E402
+from quad2d_sim.model import PY, THETA  # noqa: E402
+from quad2d_sim.simulation import SimulatorCore, disturbance_schedule  # noqa: E402
+from quad2d_sim.simulator_node import SimulatorNode  # noqa: E402
+from tests.ros_helpers import ros_context, spin_until  # noqa: E402
+
+STEPS = 300
+SEED = 3
+
+
+class Recorder(Node):
+    """Collects what goes over the wire."""
+
+    def __init__(self, **kwargs):
+        super().__init__("test_recorder", **kwargs)
+        self.states: list[tuple[int, np.ndarray]] = []
+        self.thrusts: list[np.ndarray] = []
+        self.pushes: list[tuple[int, np.ndarray]] = []
+        self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
+        self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._thrust, CONTROL_QOS)
+        self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._push, CONTROL_QOS)
+
+    def _state(self, msg):
+        self.states.append((time_to_nanoseconds(msg.header.stamp), msg))
+
+    def _thrust(self, msg):
+        self.thrusts.append(msg_to_thrust(msg))
+
+    def _push(self, msg):
+        self.pushes.append((time_to_nanoseconds(msg.header.stamp), msg_to_disturbance(msg)))
+
+
+def run_graph(seed: int = SEED, steps: int = STEPS):
+    with ros_context() as ctx:
+        recorder = Recorder(context=ctx)
+        mpc = MpcNode(context=ctx, parameter_overrides=[Parameter("lockstep", value=True)])
+        dist = DisturbanceNode(context=ctx, parameter_overrides=[Parameter("seed", value=seed)])
+        sim = SimulatorNode(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("mode", value="lockstep"),
+                Parameter("steps", value=steps),
+                Parameter("lockstep_disturbance_period", value=25),
+                Parameter("lockstep_wait_subscribers", value=3),
+            ],
+        )
+        executor = SingleThreadedExecutor(context=ctx)
+        for node in (recorder, mpc, dist, sim):
+            executor.add_node(node)
+        try:
+            done = spin_until(
+                executor,
+                lambda: sim.finished and len(recorder.thrusts) >= steps + 1,
+                timeout=600.0,
+            )
+            assert done, f"lockstep run stalled at step {sim.core.step_index}"
+            spin_until(executor, lambda: False, timeout=0.3)  # let stragglers arrive
+            counters = mpc.ticker.counters
+            result = {
+                "stamps": [s for s, _ in recorder.states],
+                "states": [m for _, m in recorder.states],
+                "thrusts": np.array(recorder.thrusts),
+                "pushes": recorder.pushes,
+                "sim_state": sim.core.state.copy(),
+                "sim_counters": sim.core.counters,
+                "unexpected": sim.unexpected_commands,
+                "mpc_counters": counters,
+            }
+        finally:
+            executor.shutdown()
+            for node in (recorder, mpc, dist, sim):
+                node.destroy_node()
+    return result
+
+
+def offline_run(seed: int = SEED, steps: int = STEPS):
+    """The same scenario with the pure library: same ticker, same pushes, same conversions."""
+    values = {s.name: s.default for s in mpc_param_specs()}
+    values["lockstep"] = True
+    ticker = build_ticker(values)
+    params = ticker.controller.params
+    sim = SimulatorCore(params)
+    pushes = disturbance_schedule(steps, seed)
+    xs, us = [sim.state.copy()], []
+    for k in range(steps + 1):
+        stamp_ns = int(round(k * params.dt * 1e9))
+        msg = state_to_odometry(sim.state, stamp_ns * 1e-9)
+        x = odometry_to_state(msg, theta_hint=ticker.theta_hint(k))
+        u = ticker.on_state(stamp_ns, x).output.command
+        us.append(u)
+        if k == steps:
+            break
+        sim.step(u)
+        if k in pushes:
+            sim.apply_disturbance(pushes[k])
+        xs.append(sim.state.copy())
+    return np.array(xs), np.array(us)
+
+
+@pytest.fixture(scope="module")
+def graph_run():
+    return run_graph()
+
+
+def unwrapped_states(states):
+    out, hint = [], 0.0
+    for msg in states:
+        x = odometry_to_state(msg, theta_hint=hint)
+        hint = x[THETA]
+        out.append(x)
+    return np.array(out)
+
+
+def test_every_state_answered_once_and_commands_in_bounds(graph_run):
+    stamps = graph_run["stamps"]
+    assert len(stamps) == STEPS + 1  # states 0..300, none re-sent
+    assert stamps == [int(round(k * 0.04 * 1e9)) for k in range(STEPS + 1)]
+    u = graph_run["thrusts"]
+    assert u.shape == (STEPS + 1, 2)  # exactly one answer per state
+    assert graph_run["unexpected"] == 0 and graph_run["mpc_counters"].duplicates == 0
+    assert np.all(np.isfinite(u)) and u.min() >= 0.0 and u.max() <= 10.0
+    # The disturbance node answers state 300 too; that push is never applied.
+    expected = [int(round(k * 0.04e9)) for k in range(0, STEPS + 1, 25)]
+    assert [s for s, _ in graph_run["pushes"]] == expected
+    assert graph_run["sim_counters"].disturbances_applied == STEPS // 25
+
+
+def test_graph_equals_offline_simulation(graph_run):
+    x_off, u_off = offline_run()
+    x_graph = unwrapped_states(graph_run["states"])
+    np.testing.assert_allclose(x_graph, x_off, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(graph_run["thrusts"], u_off, atol=1e-9, rtol=0)
+
+
+def test_closed_loop_flies_three_loops(graph_run):
+    x = unwrapped_states(graph_run["states"])
+    x_ref = loop_reference(0, STEPS + 1)
+    assert abs(x[-1, THETA] - 6 * math.pi) < math.pi  # three full flips
+    assert tracking_rmse(x, x_ref) <= 0.85
+    assert x[:, PY].min() >= -0.05
+    for loop in range(3):  # a broken controller fails some loop badly
+        part = slice(100 * loop, 100 * loop + 100)
+        assert tracking_rmse(x[part], x_ref[part]) < 1.0
+
+
+def test_two_runs_are_identical(graph_run):
+    again = run_graph()
+    np.testing.assert_array_equal(again["thrusts"], graph_run["thrusts"])
+    np.testing.assert_array_equal(
+        unwrapped_states(again["states"]), unwrapped_states(graph_run["states"])
+    )
