@@ -161,7 +161,11 @@ class MPCController:
         if self._last_multipliers is not None and self._last_step == step - 1:
             multipliers = p.shift_multipliers(self._last_multipliers)
         result = solve_sqp(p, z0, settings or self.config.sqp, self.backend, multipliers)
-        usable = result.iterations > 0 or result.status is SQPStatus.CONVERGED
+        # The SQP's iterate is usable unless it failed before accepting any
+        # step: a budget that ran out first still leaves the warm start, the
+        # best iterate there is (its first control is the shifted plan's).
+        out_of_time = result.status is SQPStatus.BUDGET_EXHAUSTED and self._last_z is not None
+        usable = result.iterations > 0 or result.converged or out_of_time
         _, us = p.split(result.z)
         reason = ""
         if usable and np.all(np.isfinite(result.z)):

@@ -111,8 +111,8 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
         ParamSpec(
             "tick_budget_fraction",
-            0.5,
-            "realtime wall-clock budget per tick, fraction of dt",
+            0.35,
+            "realtime wall-clock budget per tick, fraction of dt (leaves room for the OS)",
             0.01,
             1.0,
         ),

@@ -38,6 +38,7 @@ PERSISTENT_OSQP_SETTINGS = {
     "check_termination": 5,
 }
 REFINE_EPS = 1e-4
+NO_TIME_LIMIT = 1e10  # s, OSQP's own default
 
 
 @dataclass
@@ -77,15 +78,22 @@ class QpsolversBackend:
         qp: QPData,
         warm_step: np.ndarray | None = None,
         warm_multipliers: Multipliers | None = None,
+        time_limit: float | None = None,
     ) -> QPResult:
-        """Solve one QP; qpsolvers takes only a primal warm start."""
+        """Solve one QP; qpsolvers takes only a primal warm start.
+
+        ``time_limit`` (s) is passed to OSQP; other solvers ignore it.
+        """
+        settings = dict(self.settings)
+        if time_limit is not None and self.solver == "osqp":
+            settings["time_limit"] = max(time_limit, 1e-4)
         problem = qpsolvers.Problem(qp.P, qp.g, qp.G, qp.h, qp.A, qp.b, qp.lb, qp.ub)
         start = time.perf_counter()
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 sol = qpsolvers.solve_problem(
-                    problem, solver=self.solver, initvals=warm_step, **self.settings
+                    problem, solver=self.solver, initvals=warm_step, **settings
                 )
         except Exception as exc:  # a solver crash is a failed QP, reported as a status
             return QPResult(False, None, None, f"exception: {exc}", time.perf_counter() - start)
@@ -122,6 +130,7 @@ class OsqpBackend:
         self.settings = {**PERSISTENT_OSQP_SETTINGS, **(settings or {})}
         self._workspace = None
         self._key = None
+        self._time_limit = NO_TIME_LIMIT
 
     def _setup(self, qp: QPData) -> None:
         import osqp
@@ -180,11 +189,13 @@ class OsqpBackend:
         qp: QPData,
         warm_step: np.ndarray | None = None,
         warm_multipliers: Multipliers | None = None,
+        time_limit: float | None = None,
     ) -> QPResult:
         """Solve one QP, warm-started from ``warm_step`` (primal) and the duals.
 
         The duals come from ``warm_multipliers`` when given (e.g. the shifted
         multipliers of the previous tick), else from this workspace's last QP.
+        ``time_limit`` (s) caps OSQP's run time for this solve.
         """
         start = time.perf_counter()
         key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
@@ -200,12 +211,18 @@ class OsqpBackend:
             self._y[ne : ne + ni] = warm_multipliers.ineq
             self._y[ne + ni :] = warm_multipliers.box[self._bounded]
         self._workspace.warm_start(x=x0, y=self._y)
+        # OSQP keeps settings between solves, so the limit is always set.
+        limit = NO_TIME_LIMIT if time_limit is None else max(time_limit, 1e-4)
+        if limit != self._time_limit:
+            self._workspace.update_settings(time_limit=limit)
+            self._time_limit = limit
         res = self._workspace.solve(raise_error=False)
         refined = False
         if (
             res.info.status_val == 1
             and self.settings.get("polishing")
             and res.info.status_polish != 1
+            and time_limit is None  # under a deadline the unpolished answer stands
         ):
             refined = True
             self._workspace.update_settings(eps_abs=REFINE_EPS, eps_rel=REFINE_EPS)

@@ -184,18 +184,24 @@ def solve_sqp(
     warm_step = None
 
     for _ in range(settings.max_iterations):
-        if settings.time_budget is not None and time.perf_counter() - start > settings.time_budget:
-            status = SQPStatus.BUDGET_EXHAUSTED
-            break
+        time_limit = None
+        if settings.time_budget is not None:
+            time_limit = settings.time_budget - (time.perf_counter() - start)
+            if time_limit <= 0.0:
+                status = SQPStatus.BUDGET_EXHAUSTED
+                break
         t0 = time.perf_counter()
         qp = problem.qp(z)
         t1 = time.perf_counter()
         # Successive Gauss-Newton steps shrink geometrically with nearly the
         # same direction: the last step is a good primal start for the QP.
-        res = backend.solve(qp, warm_step, lam if warm_step is None else None)
+        res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
         qp_status = res.status
         if not res.found:
-            status = SQPStatus.QP_FAILED
+            timed_out = (
+                time_limit is not None and time.perf_counter() - start >= settings.time_budget
+            )
+            status = SQPStatus.BUDGET_EXHAUSTED if timed_out else SQPStatus.QP_FAILED
             break
         step = warm_step = res.step
         step_norm = float(np.max(np.abs(step))) / (1.0 + float(np.max(np.abs(z))))

@@ -9,10 +9,13 @@ Modes (read-only parameter ``mode``):
   command answering it (the first valid thrust message after state k) and,
   when ``lockstep_disturbance_period`` P > 0 and k % P == 0, for the
   disturbance stamped k dt; only then does it step, apply that push and
-  publish state k+1.  State 0 goes out once the state topic has a
-  subscriber, and an unanswered state is re-sent every
+  publish state k+1.  An unanswered state is re-sent every
   ``lockstep_resend_period`` s (the MPC answers a stamp only once).  A run
   is therefore reproducible exactly, however fast the controller is.
+
+In both modes nothing happens until the state topic has
+``wait_for_subscribers`` matched subscribers (default 1, 0 = start at once):
+then state 0 goes out and stepping starts.
 """
 
 from __future__ import annotations
@@ -104,10 +107,10 @@ def simulator_param_specs() -> list[ParamSpec]:
             3600.0,
         ),
         ParamSpec(
-            "lockstep_wait_subscribers",
+            "wait_for_subscribers",
             1,
-            "lockstep: publish state 0 once the state topic has this many matched subscribers",
-            1,
+            "publish state 0 and start once the state topic has this many matched subscribers",
+            0,
             1000,
         ),
         ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
@@ -133,6 +136,7 @@ class SimulatorNode(Node):
         self.held_command = np.full(2, cfg["params"].hover_thrust)
         self.fresh_command = False
         self.stale_ticks = 0
+        self.last_stale_step = -1
         self.unexpected_commands = 0
         self.finished = False
         self._last_command_wall = time.monotonic()
@@ -149,10 +153,10 @@ class SimulatorNode(Node):
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
         self._advance_gc = self.create_guard_condition(self._advance)
         dt = cfg["params"].dt
+        self.started = False
         if self.lockstep:
             self.create_timer(0.02, self._lockstep_watchdog)
         else:
-            self._publish_state()
             self.create_timer(dt, self._realtime_tick)
         self.get_logger().info(
             f"simulator ready: {cfg['mode']}, dt {dt} s, steps {cfg['steps'] or 'unbounded'}"
@@ -222,11 +226,21 @@ class SimulatorNode(Node):
         if self.core.step_index % self.cfg["diagnostics_period"] == 0:
             self._publish_diagnostics()
 
+    def _subscribers_ready(self) -> bool:
+        return self.state_pub.get_subscription_count() >= self.cfg["wait_for_subscribers"]
+
     def _realtime_tick(self) -> None:
+        if not self.started:
+            if self._subscribers_ready():
+                self.started = True
+                self._last_command_wall = time.monotonic()
+                self._publish_state()
+            return
         if self.finished or self._done():
             return
         if not self.fresh_command:
             self.stale_ticks += 1
+            self.last_stale_step = self.core.step_index
         self.fresh_command = False
         pushes = list(self._pushes.values())
         self._pushes.clear()
@@ -236,8 +250,9 @@ class SimulatorNode(Node):
         if self.finished:
             return
         if not self._awaiting:
-            if self.state_pub.get_subscription_count() >= self.cfg["lockstep_wait_subscribers"]:
-                self._awaiting = True
+            if self._subscribers_ready():
+                self._awaiting = self.started = True
+                self._last_command_wall = time.monotonic()
                 self._publish_state()
             return
         if time.monotonic() - self._sent_at > self.cfg["lockstep_resend_period"]:
@@ -269,7 +284,7 @@ class SimulatorNode(Node):
             self._publish_diagnostics(force=True)
 
     def _publish_diagnostics(self, force: bool = False) -> None:
-        age = time.monotonic() - self._last_command_wall
+        age = time.monotonic() - self._last_command_wall if self.started else 0.0
         level, message = LEVEL_OK, "stepping"
         if self.finished:
             message = f"finished after {self.core.step_index} steps"
@@ -284,6 +299,7 @@ class SimulatorNode(Node):
             "step": self.core.step_index,
             "sim_time_s": self.core.time,
             "stale_ticks": self.stale_ticks,
+            "last_stale_step": self.last_stale_step,
             "clamped_commands": c.clamped_commands,
             "rejected_commands": c.rejected_commands,
             "unexpected_commands": self.unexpected_commands,

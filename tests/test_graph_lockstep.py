@@ -73,7 +73,7 @@ def run_graph(seed: int = SEED, steps: int = STEPS):
                 Parameter("mode", value="lockstep"),
                 Parameter("steps", value=steps),
                 Parameter("lockstep_disturbance_period", value=25),
-                Parameter("lockstep_wait_subscribers", value=3),
+                Parameter("wait_for_subscribers", value=3),
             ],
         )
         executor = SingleThreadedExecutor(context=ctx)

@@ -122,8 +122,10 @@ def test_shift_drops_the_first_stage():
     x, u = problem.split(problem.shift(z))
     x0, u0 = problem.split(z)
     np.testing.assert_array_equal(x[:-1], x0[1:])
-    np.testing.assert_array_equal(x[-1], x0[-1])
+    # the new last state is the Euler step of the old last state and control
+    np.testing.assert_allclose(x[-1], euler_step(x0[-1], u0[-1], problem.params))
     np.testing.assert_array_equal(u[:-1], u0[1:])
+    np.testing.assert_array_equal(u[-1], u0[-1])
 
 
 def test_bad_inputs_refused():

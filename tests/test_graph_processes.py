@@ -1,0 +1,153 @@
+"""The three executables as separate OS processes over DDS, realtime mode.
+
+Isolated domain, localhost discovery only; the test's own node observes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from quad2d_msgs_util import diagnostic_values, time_to_nanoseconds  # noqa: E402
+from quad2d_sim.base_node import (  # noqa: E402
+    CONTROL_QOS,
+    DEFAULT_QOS,
+    DIAGNOSTICS_TOPIC,
+    STATE_TOPIC,
+    THRUST_TOPIC,
+)
+from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
+
+STEPS = 260  # 10.4 s of sim time at dt = 0.04
+DT = 0.04
+
+
+class Observer(Node):
+    def __init__(self, **kwargs):
+        super().__init__("test_observer", **kwargs)
+        self.state_times: list[float] = []
+        self.state_steps: list[int] = []
+        self.thrusts = 0
+        self.mpc_diag: list[dict[str, str]] = []
+        self.sim_diag: list[dict[str, str]] = []
+        self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
+        self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._thrust, CONTROL_QOS)
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, DEFAULT_QOS)
+
+    def _state(self, msg):
+        self.state_times.append(time.monotonic())
+        self.state_steps.append(round(time_to_nanoseconds(msg.header.stamp) / (DT * 1e9)))
+
+    def _thrust(self, msg):
+        self.thrusts += 1
+
+    def _diag(self, msg):
+        for status in msg.status:
+            target = self.mpc_diag if status.name.endswith("mpc") else self.sim_diag
+            target.append(diagnostic_values(status))
+
+
+def start(module: str, env: dict, *ros_args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", module, "--ros-args", *ros_args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def stop(proc: subprocess.Popen, timeout: float = 15.0) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        return -999, out
+    return proc.returncode, out
+
+
+def test_realtime_graph_over_dds(tmp_path):
+    domain = fresh_domain_id()
+    env = {
+        **os.environ,
+        "ROS_DOMAIN_ID": str(domain),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "ROS_LOG_DIR": str(tmp_path / "log"),
+        "ROS_HOME": str(tmp_path),
+    }
+    procs = {}
+    with ros_context(domain) as ctx:
+        observer = Observer(context=ctx)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(observer)
+        try:
+            procs["mpc"] = start("quad2d_mpc.mpc_node", env)
+            procs["disturbance"] = start("quad2d_sim.disturbance_node", env)
+            assert spin_until(
+                executor, lambda: observer.count_subscribers(STATE_TOPIC) >= 3, 60.0
+            ), "mpc and disturbance did not come up"
+            # the simulator starts stepping once mpc, disturbance and observer listen
+            procs["simulator"] = start(
+                "quad2d_sim.simulator_node",
+                env,
+                "-p",
+                f"steps:={STEPS}",
+                "-p",
+                "wait_for_subscribers:=3",
+            )
+            finished = spin_until(
+                executor,
+                lambda: any(d.get("finished") == "True" for d in observer.sim_diag),
+                timeout=STEPS * DT + 60.0,
+            )
+            spin_until(executor, lambda: False, 0.5)
+            for name, proc in procs.items():
+                assert proc.poll() is None, f"{name} died:\n{proc.communicate()[0]}"
+        finally:
+            results = {name: stop(proc) for name, proc in procs.items()}
+            executor.shutdown()
+            observer.destroy_node()
+    assert finished, "the simulator never reported finishing"
+    for name, (code, out) in results.items():
+        assert code == 0, f"{name} did not shut down cleanly on SIGINT ({code}):\n{out}"
+
+    # state rate within 2 % of 1/dt, measured at the observer
+    times, steps = observer.state_times, observer.state_steps
+    assert steps == list(range(STEPS + 1))
+    rate = (len(times) - 1) / (times[-1] - times[0])
+    assert abs(rate - 1.0 / DT) <= 0.02 / DT, f"state rate {rate:.3f} Hz"
+
+    # Every state answered once, in order, within its deadline -- up to the
+    # stalls of this VM: a CPU-only loop here sees pauses of 20-90 ms a few
+    # times in 10 s (bench/jitter.py), and a state that arrives while the MPC
+    # is paused is superseded by the next one.  Allow 2 % for that.
+    answered = [int(d["step"]) for d in observer.mpc_diag if "step" in d]
+    solve_ms = sorted(float(d["solve_time_ms"]) for d in observer.mpc_diag if "step" in d)
+    print("MPC solve time ms: median", solve_ms[len(solve_ms) // 2], "max", solve_ms[-1])
+    assert answered[0] <= 2, "the MPC took too long to start answering"
+    assert answered == sorted(set(answered)), "a state was answered twice or out of order"
+    assert answered[-1] == STEPS
+    allowance = int(0.02 * (STEPS + 1))
+    assert len(answered) >= STEPS + 1 - allowance
+    last = observer.mpc_diag[-1]
+    assert int(last["deadline_misses"]) <= allowance
+    assert int(last["fallbacks"]) == 0
+    sim_last = observer.sim_diag[-1]
+    assert int(sim_last["stale_ticks"]) <= allowance + 2  # + start-up
+    assert int(sim_last["rejected_commands"]) == 0
