@@ -55,3 +55,39 @@ def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> float:
     """RMSE of the (px, py) distance to the reference, m."""
     d = x[:, [PX, PY]] - x_ref[:, [PX, PY]]
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def loop_metrics(
+    x: np.ndarray,
+    u: np.ndarray,
+    x_ref: np.ndarray,
+    thrust_bounds: tuple[float, float],
+    steps_per_loop: int = 100,
+) -> dict:
+    """The closed-loop figures the README and reports give.
+
+    Args:
+        x: states (T+1, 6); x_ref: reference (T+1, 6); u: commands (T, 2).
+        thrust_bounds: (thrust_min, thrust_max), N.
+        steps_per_loop: steps of one loop of the reference.
+
+    Returns: total and per-loop RMSE of (px, py) (m), max |theta - theta_ref|
+    (rad), min py (m), final theta (rad), thrust range (N) and the number of
+    commands outside the bounds.
+    """
+    n = x.shape[0]
+    loops = [
+        tracking_rmse(x[i : i + steps_per_loop], x_ref[i : i + steps_per_loop])
+        for i in range(0, n - 1, steps_per_loop)
+    ]
+    lo, hi = thrust_bounds
+    return {
+        "rmse_m": tracking_rmse(x, x_ref),
+        "rmse_per_loop_m": loops,
+        "max_abs_theta_error_rad": float(np.max(np.abs(x[:, 4] - x_ref[:, 4]))),
+        "final_theta_rad": float(x[-1, 4]),
+        "min_py_m": float(np.min(x[:, PY])),
+        "thrust_min_N": float(np.min(u)),
+        "thrust_max_N": float(np.max(u)),
+        "thrust_bound_violations": int(np.sum((u < lo) | (u > hi))),
+    }

@@ -47,7 +47,9 @@ class MPCConfig:
         default_factory=lambda: AltitudeConstraint(mode=AltitudeMode.SOFT)
     )
     reference_mode: str = "repeat"
-    sqp: SQPSettings = field(default_factory=lambda: SQPSettings(max_iterations=30))
+    sqp: SQPSettings = field(
+        default_factory=lambda: SQPSettings(max_iterations=30, step_tolerance=1e-4)
+    )
     solver: str = "osqp-persistent"
 
     def __post_init__(self) -> None:

@@ -19,12 +19,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
-from quad2d_mpc.ocp import (
-    TUNED_CONTROL_WEIGHTS,
-    TUNED_STATE_WEIGHTS,
-    AltitudeConstraint,
-    CostWeights,
-)
+from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
 from quad2d_mpc.sqp import SQPSettings
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_msgs_util import (
@@ -56,15 +51,15 @@ from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 
 
 def mpc_param_specs() -> list[ParamSpec]:
+    """The MPC node's parameters; defaults come from :class:`MPCConfig` (one source)."""
+    d = MPCConfig()
     return model_param_specs() + [
-        ParamSpec("horizon", 50, "prediction horizon H, steps (structural)", 2, 500, True),
-        ParamSpec("state_weights", list(TUNED_STATE_WEIGHTS), "diagonal of Q", 0.0, 1e6, length=6),
-        ParamSpec(
-            "control_weights", list(TUNED_CONTROL_WEIGHTS), "diagonal of R", 0.0, 1e6, length=2
-        ),
+        ParamSpec("horizon", d.horizon, "prediction horizon H, steps (structural)", 2, 500, True),
+        ParamSpec("state_weights", list(d.weights.state), "diagonal of Q", 0.0, 1e6, length=6),
+        ParamSpec("control_weights", list(d.weights.control), "diagonal of R", 0.0, 1e6, length=2),
         ParamSpec(
             "terminal_weights",
-            list(TUNED_STATE_WEIGHTS),
+            list(d.weights.terminal),
             "diagonal of the terminal weight (default Q; the report had none)",
             0.0,
             1e6,
@@ -72,28 +67,28 @@ def mpc_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec(
             "altitude_constraint",
-            "soft",
+            d.altitude.mode.value,
             "py >= py_min: soft (exact penalty), hard, off",
             choices=("soft", "hard", "off"),
         ),
-        ParamSpec("py_min", 0.0, "lowest allowed altitude, m", -100.0, 100.0),
+        ParamSpec("py_min", d.altitude.py_min, "lowest allowed altitude, m", -100.0, 100.0),
         ParamSpec(
             "altitude_l1_penalty",
-            AltitudeConstraint().l1_penalty,
+            d.altitude.l1_penalty,
             "exact (L1) penalty per m below py_min per step",
             0.0,
             1e7,
         ),
         ParamSpec(
             "altitude_l2_penalty",
-            AltitudeConstraint().l2_penalty,
+            d.altitude.l2_penalty,
             "quadratic penalty on the altitude slack",
             0.0,
             1e7,
         ),
         ParamSpec(
             "reference_mode",
-            "repeat",
+            d.reference_mode,
             "after the first loop: repeat or hold",
             choices=("repeat", "hold"),
         ),
@@ -101,13 +96,23 @@ def mpc_param_specs() -> list[ParamSpec]:
             "trajectory_file", "", "track this quad2d-plan trajectory.npz instead of the loop"
         ),
         ParamSpec(
-            "max_sqp_iterations", 30, "SQP iterations per tick (the lockstep budget)", 1, 1000
+            "max_sqp_iterations",
+            d.sqp.max_iterations,
+            "SQP iterations per tick (the lockstep budget)",
+            1,
+            1000,
         ),
         ParamSpec(
-            "sqp_tolerance", 1e-4, "violation / stationarity / scaled step tolerance", 1e-12, 1.0
+            "sqp_tolerance",
+            d.sqp.tolerance,
+            "violation / stationarity / scaled step tolerance",
+            1e-12,
+            1.0,
         ),
-        ParamSpec("line_search_rho", 0.5, "step reduction factor of the line search", 1e-3, 0.999),
-        ParamSpec("line_search_alpha_min", 1e-6, "smallest step tried", 1e-12, 0.5),
+        ParamSpec(
+            "line_search_rho", d.sqp.rho, "step reduction factor of the line search", 1e-3, 0.999
+        ),
+        ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
         ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
         ParamSpec(
             "tick_budget_fraction",
@@ -118,7 +123,7 @@ def mpc_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec(
             "solver",
-            "osqp-persistent",
+            d.solver,
             "osqp-persistent or a qpsolvers solver name",
             choices=("osqp-persistent", *qpsolvers.available_solvers),
         ),

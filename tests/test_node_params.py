@@ -1,0 +1,108 @@
+"""Parameters of the real nodes: refused at start with the name, refused at run time
+with the old value kept.  rclpy over a private context, no mocks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+import rclpy.exceptions  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from quad2d_mpc.mpc_node import MpcNode  # noqa: E402
+from quad2d_sim.disturbance_node import DisturbanceNode  # noqa: E402
+from quad2d_sim.errors import InvalidParameterError  # noqa: E402
+from quad2d_sim.simulator_node import SimulatorNode  # noqa: E402
+from tests.ros_helpers import ros_context  # noqa: E402
+
+START_ERRORS = (
+    InvalidParameterError,
+    rclpy.exceptions.ParameterException,
+    rclpy.exceptions.InvalidParameterTypeException,
+)
+
+BAD_AT_START = [
+    (SimulatorNode, "mass", 0.0),
+    (SimulatorNode, "mass", math.nan),
+    (SimulatorNode, "dt", -0.04),
+    (SimulatorNode, "thrust_max", -1.0),
+    (SimulatorNode, "mode", "fast"),
+    (SimulatorNode, "initial_state", [0.0, 1.0]),
+    (SimulatorNode, "steps", -5),
+    (SimulatorNode, "mass", "heavy"),
+    (MpcNode, "horizon", 1),
+    (MpcNode, "state_weights", [1.0, 1.0, 1.0, 1.0, 1.0, -1.0]),
+    (MpcNode, "control_weights", [1.0, math.inf]),
+    (MpcNode, "line_search_rho", 1.5),
+    (MpcNode, "reference_mode", "loop"),
+    (MpcNode, "solver", "not-a-solver"),
+    (MpcNode, "trajectory_file", "/nonexistent/trajectory.npz"),
+    (MpcNode, "tick_budget_fraction", 0.0),
+    (DisturbanceNode, "period_steps", 0),
+    (DisturbanceNode, "amplitude", -1.0),
+    (DisturbanceNode, "enabled", "yes"),
+]
+
+
+@pytest.mark.parametrize("node_cls, name, value", BAD_AT_START)
+def test_bad_value_at_start_is_refused_by_name(node_cls, name, value):
+    with ros_context() as ctx:
+        with pytest.raises(START_ERRORS) as info:
+            node = node_cls(context=ctx, parameter_overrides=[Parameter(name, value=value)])
+            node.destroy_node()
+        assert name in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "node_cls, name, bad, good",
+    [
+        (SimulatorNode, "thrust_max", 0.0, 9.0),  # 0 <= thrust_min
+        (SimulatorNode, "mass", math.nan, 0.6),
+        (SimulatorNode, "max_push", -1.0, 5.0),
+        (MpcNode, "state_weights", [1.0] * 5, [2.0] * 6),
+        (MpcNode, "max_sqp_iterations", 0, 12),
+        (MpcNode, "sqp_tolerance", math.inf, 1e-3),
+        (DisturbanceNode, "amplitude", math.nan, 2.0),
+    ],
+)
+def test_bad_value_at_run_time_keeps_the_old_one(node_cls, name, bad, good):
+    with ros_context() as ctx:
+        node = node_cls(context=ctx)
+        try:
+            old = node.get_parameter(name).value
+            result = node.set_parameters([Parameter(name, value=bad)])[0]
+            assert not result.successful and name in result.reason
+            assert node.get_parameter(name).value == old
+            assert node.set_parameters([Parameter(name, value=good)])[0].successful
+            assert node.get_parameter(name).value == good
+        finally:
+            node.destroy_node()
+
+
+def test_read_only_structural_parameters():
+    with ros_context() as ctx:
+        node = MpcNode(context=ctx)
+        try:
+            for name, value in (("horizon", 20), ("dt", 0.02)):
+                result = node.set_parameters([Parameter(name, value=value)])[0]
+                assert not result.successful
+            assert node.get_parameter("horizon").value == 50
+        finally:
+            node.destroy_node()
+
+
+def test_run_time_change_rebuilds_the_controller():
+    with ros_context() as ctx:
+        node = MpcNode(context=ctx)
+        try:
+            before = node.ticker
+            assert node.set_parameters([Parameter("control_weights", value=[2.0, 2.0])])[
+                0
+            ].successful
+            assert node.ticker is not before
+            assert node.ticker.controller.config.weights.control == (2.0, 2.0)
+        finally:
+            node.destroy_node()
