@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
-from quad2d_mpc.qp_backend import OsqpBackend, QpsolversBackend
+from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
@@ -37,8 +37,9 @@ class MPCConfig:
         reference_mode: ``repeat`` or ``hold``.
         sqp: SQP settings per tick; ``max_iterations`` is the iteration
             budget and ``time_budget`` the wall-clock one (None in lockstep).
-        solver: ``osqp-persistent`` (one warm-started OSQP workspace) or a
-            qpsolvers solver name.
+        solver: ``piqp-persistent`` (one PIQP interior-point workspace: steady
+            iteration counts, accurate steps), ``osqp-persistent`` (one
+            warm-started OSQP workspace) or a qpsolvers solver name.
     """
 
     horizon: int = 50
@@ -50,7 +51,7 @@ class MPCConfig:
     sqp: SQPSettings = field(
         default_factory=lambda: SQPSettings(max_iterations=30, step_tolerance=1e-4)
     )
-    solver: str = "osqp-persistent"
+    solver: str = "piqp-persistent"
 
     def __post_init__(self) -> None:
         parse_reference_mode(self.reference_mode)
@@ -79,12 +80,6 @@ class MPCOutput:
     reason: str
     solve_time: float
     clamped: bool
-
-
-def make_backend(solver: str):
-    if solver == "osqp-persistent":
-        return OsqpBackend()
-    return QpsolversBackend(solver)
 
 
 class MPCController:

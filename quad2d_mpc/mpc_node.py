@@ -12,7 +12,6 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-import qpsolvers
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
@@ -20,6 +19,7 @@ from std_msgs.msg import Float64MultiArray
 
 from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
+from quad2d_mpc.qp_backend import solver_choices
 from quad2d_mpc.sqp import SQPSettings
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_msgs_util import (
@@ -124,8 +124,8 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec(
             "solver",
             d.solver,
-            "osqp-persistent or a qpsolvers solver name",
-            choices=("osqp-persistent", *qpsolvers.available_solvers),
+            "QP solver: a persistent workspace or a qpsolvers solver name",
+            choices=solver_choices(),
         ),
     ]
 

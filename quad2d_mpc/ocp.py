@@ -289,6 +289,7 @@ class TrajectoryProblem:
         self.A_eq = tagged
         self.A_eq.data = np.zeros(nnz)
         self._jacobian_at: np.ndarray | None = None
+        self._eq_columns = np.repeat(np.arange(self.n_z), np.diff(self.A_eq.indptr))
 
     def _build_ineq(self) -> None:
         if self.n_ineq == 0:
@@ -422,9 +423,14 @@ class TrajectoryProblem:
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:
         """``||∇J + ∇cᵀ λ + Gᵀ μ + ν||_∞`` at z: the KKT stationarity residual."""
-        r = self.gradient(z) + self.eq_jacobian(z).T @ multipliers.eq + multipliers.box
+        A = self.eq_jacobian(z)
+        # Aᵀλ column by column on the fixed CSC pattern, without building Aᵀ.
+        r = np.bincount(
+            self._eq_columns, weights=A.data * multipliers.eq[A.indices], minlength=self.n_z
+        )
+        r += self.gradient(z) + multipliers.box
         if self.n_ineq:
-            r = r + self.G.T @ multipliers.ineq
+            r += self.G.T @ multipliers.ineq
         return float(np.max(np.abs(r)))
 
     def zero_multipliers(self) -> Multipliers:

@@ -37,7 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="SQP start: the flat guess y = 0 (default) or hover",
     )
     parser.add_argument("--no-altitude", action="store_true", help="drop the py >= 0 constraint")
-    parser.add_argument("--solver", default="osqp", help="qpsolvers solver name (default osqp)")
+    parser.add_argument(
+        "--solver",
+        default="osqp",
+        help="QP solver: osqp (qpsolvers, default), osqp-persistent, piqp-persistent, "
+        "or another qpsolvers solver",
+    )
     parser.add_argument("--max-iterations", type=int, default=500, help="SQP iteration cap")
     parser.add_argument("--reference-mode", choices=["repeat", "hold"], default="repeat")
     parser.add_argument(

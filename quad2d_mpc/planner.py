@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
-from quad2d_mpc.qp_backend import QpsolversBackend
+from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import ReferenceMode, loop_reference
 from quad2d_mpc.sqp import SQPResult, SQPSettings, solve_sqp
 from quad2d_sim.model import STATE_DIM, QuadrotorParams
@@ -22,7 +22,8 @@ class PlanConfig:
         weights: ``tuned`` or ``identity`` (SPEC §2).
         initial_guess: ``zero`` (the report's y = 0) or ``hover``.
         altitude: enforce ``py >= 0`` as a hard constraint (the default) or not.
-        solver: qpsolvers solver name.
+        solver: ``osqp`` (through qpsolvers, the default), any other qpsolvers
+            solver, or a persistent workspace: ``osqp-persistent``, ``piqp-persistent``.
         x_init: initial state, 6 numbers.
         reference_mode: ``repeat`` or ``hold`` beyond the first loop.
     """
@@ -67,7 +68,7 @@ def plan_loop(config: PlanConfig | None = None, backend=None) -> PlanResult:
     """Optimize the loop; never raises for a numerical failure (see ``result.sqp.status``)."""
     config = config or PlanConfig()
     problem = build_plan_problem(config)
-    backend = backend or QpsolversBackend(config.solver)
+    backend = backend or make_backend(config.solver)
     result = solve_sqp(problem, problem.initial_guess(config.initial_guess), config.sqp, backend)
     t = config.params.dt * np.arange(config.horizon + 1)
     return PlanResult(config, problem, result, t, problem.x_ref.copy())

@@ -10,6 +10,7 @@ import numpy as np
 import qpsolvers
 
 from quad2d_mpc.ocp import Multipliers, QPData
+from quad2d_sim.errors import InvalidParameterError
 
 # OSQP settings chosen for these SQP subproblems: tight tolerances so the
 # multipliers are good enough for a 1e-4 KKT test, polishing for an
@@ -65,10 +66,8 @@ class QpsolversBackend:
 
     def __init__(self, solver: str = "osqp", settings: dict | None = None):
         if solver not in qpsolvers.available_solvers:
-            from quad2d_sim.errors import InvalidParameterError
-
             raise InvalidParameterError(
-                "solver", f"{solver!r} is not installed; available: {qpsolvers.available_solvers}"
+                "solver", f"{solver!r} is not one of {', '.join(solver_choices())}"
             )
         self.solver = solver
         self.settings = {**DEFAULT_SOLVER_SETTINGS.get(solver, {}), **(settings or {})}
@@ -250,3 +249,84 @@ class OsqpBackend:
             int(res.info.iter),
             {"polish": int(res.info.status_polish), "refined": refined},
         )
+
+
+class PiqpBackend:
+    """One persistent PIQP (sparse interior point) workspace for a fixed pattern.
+
+    Set up on the first QP; later QPs only update the vectors and the
+    constraint values (PIQP re-uses the symbolic factorization).  Interior
+    point methods do not warm-start, but their iteration count barely moves
+    (about 12 here), which gives a tight tail and KKT-accurate steps.
+    """
+
+    solver = "piqp-persistent"
+
+    def __init__(self, settings: dict | None = None):
+        self.settings = {"eps_abs": 1e-8, "eps_rel": 1e-9, **(settings or {})}
+        self._workspace = None
+        self._key = None
+
+    def reset(self) -> None:
+        """Nothing to forget: each solve starts from PIQP's own initial point."""
+
+    def _setup(self, qp: QPData, lb: np.ndarray, ub: np.ndarray) -> None:
+        import piqp
+
+        self._workspace = piqp.SparseSolver()
+        self._workspace.settings.verbose = False
+        for name, value in self.settings.items():
+            setattr(self._workspace.settings, name, value)
+        if qp.G is not None:
+            self._h_lower = np.full(qp.h.size, -np.inf)
+            self._workspace.setup(qp.P, qp.g, qp.A, qp.b, qp.G, self._h_lower, qp.h, lb, ub)
+        else:
+            self._workspace.setup(qp.P, qp.g, qp.A, qp.b, None, None, None, lb, ub)
+        self._key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+
+    def solve(
+        self,
+        qp: QPData,
+        warm_step: np.ndarray | None = None,
+        warm_multipliers: Multipliers | None = None,
+        time_limit: float | None = None,
+    ) -> QPResult:
+        """Solve one QP (the warm start arguments are accepted and unused)."""
+        import piqp
+
+        start = time.perf_counter()
+        key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        if self._workspace is None or self._key != key:
+            self._setup(qp, qp.lb, qp.ub)
+        elif qp.G is not None:
+            self._workspace.update(c=qp.g, A=qp.A, b=qp.b, h_u=qp.h, x_l=qp.lb, x_u=qp.ub)
+        else:
+            self._workspace.update(c=qp.g, A=qp.A, b=qp.b, x_l=qp.lb, x_u=qp.ub)
+        status = self._workspace.solve()
+        elapsed = time.perf_counter() - start
+        r = self._workspace.result
+        iterations = int(r.info.iter)
+        if status != piqp.PIQP_SOLVED or not np.all(np.isfinite(r.x)):
+            return QPResult(False, None, None, str(status), elapsed, iterations)
+        # qpsolvers' signs: G multipliers >= 0, box multipliers > 0 at the upper bound.
+        multipliers = Multipliers(
+            eq=np.array(r.y),
+            ineq=np.array(r.z_u - r.z_l) if qp.G is not None else np.zeros(0),
+            box=np.array(r.z_bu - r.z_bl),
+        )
+        return QPResult(True, np.array(r.x), multipliers, "solved", elapsed, iterations)
+
+
+PERSISTENT_BACKENDS = {"osqp-persistent": OsqpBackend, "piqp-persistent": PiqpBackend}
+
+
+def solver_choices() -> tuple[str, ...]:
+    """Every name :func:`make_backend` accepts."""
+    return (*PERSISTENT_BACKENDS, *qpsolvers.available_solvers)
+
+
+def make_backend(solver: str):
+    """A QP backend by name: a persistent workspace, or a qpsolvers solver."""
+    if solver in PERSISTENT_BACKENDS:
+        return PERSISTENT_BACKENDS[solver]()
+    return QpsolversBackend(solver)

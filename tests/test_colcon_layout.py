@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-EXECUTABLES = ["plan", "simulator", "mpc", "disturbance"]
+EXECUTABLES = ["plan", "simulator", "mpc", "disturbance", "record", "report", "demo"]
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_executables_in_lib_quad2d(colcon_install, exe):
         "AMENT_PREFIX_PATH": str(colcon_install),
     }
     # What `ros2 run quad2d <exe>` does: find lib/<pkg>/<exe> under the prefix, run it.
-    if exe == "plan":
+    if exe in ("plan", "record", "report", "demo"):
         args = ["--help"]
     else:  # a node: it starts, reads its parameters and refuses a bad one by name
         bad = "period_steps:=0" if exe == "disturbance" else "dt:=-1.0"
@@ -78,7 +78,7 @@ def test_executables_in_lib_quad2d(colcon_install, exe):
         timeout=60,
         cwd="/",
     )
-    if exe == "plan":
+    if args == ["--help"]:
         assert done.returncode == 0, done.stderr
         assert "usage" in done.stdout.lower()
     else:

@@ -1,0 +1,79 @@
+"""The persistent workspaces and the qpsolvers path agree on the same QPs."""
+
+import numpy as np
+import pytest
+
+from quad2d_mpc.mpc import MPCConfig
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.planner import PlanConfig, build_plan_problem
+from quad2d_mpc.qp_backend import QpsolversBackend, make_backend, solver_choices
+
+# A tight reference through qpsolvers.  The QPs are nearly flat along some
+# directions (objective changes of 1e-9 for step changes of 4e-4), so the
+# optimal objective is compared tightly and the steps loosely.
+TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 400000}
+TOLERANCE = {"osqp": 2e-3, "osqp-persistent": 2e-3, "piqp-persistent": 1e-3}
+
+
+def objective(qp, d):
+    return 0.5 * d @ (qp.P @ d) + qp.g @ d
+
+
+def assert_feasible(qp, d, tol=1e-6):
+    np.testing.assert_allclose(qp.A @ d, qp.b, atol=tol)
+    assert np.all(d >= qp.lb - tol) and np.all(d <= qp.ub + tol)
+    if qp.G is not None:
+        assert np.all(qp.G @ d <= qp.h + tol)
+
+
+from quad2d_mpc.reference import loop_reference
+from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.model import QuadrotorParams
+
+
+def mpc_qps(count=4):
+    """QPs of the soft-altitude MPC problem at a few perturbed hover guesses."""
+    cfg = MPCConfig(horizon=20)
+    problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, cfg.altitude)
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(count):
+        problem.set_reference(loop_reference(10 * k, cfg.horizon + 1))
+        x0 = rng.normal(scale=0.2, size=6)
+        x0[2] = abs(x0[2])
+        problem.set_initial_state(x0)
+        z = problem.initial_guess("hover") + rng.normal(scale=0.05, size=problem.n_z)
+        qp = problem.qp(z)
+        out.append((problem, z, qp))
+    return out
+
+
+@pytest.mark.parametrize("solver", ["osqp-persistent", "piqp-persistent"])
+def test_persistent_backend_matches_qpsolvers(solver):
+    reference = QpsolversBackend("osqp", TIGHT)
+    persistent = make_backend(solver)
+    for problem, z, qp in mpc_qps():
+        a = reference.solve(qp)
+        b = persistent.solve(qp)  # the same workspace across QPs: values updated only
+        assert a.found and b.found
+        np.testing.assert_allclose(b.step, a.step, atol=TOLERANCE[solver])
+        assert_feasible(qp, b.step)
+        assert objective(qp, b.step) == pytest.approx(objective(qp, a.step), rel=1e-6, abs=1e-6)
+        np.testing.assert_allclose(b.multipliers.eq, a.multipliers.eq, rtol=1e-2, atol=1e-2)
+
+
+def test_plan_qp_same_step_on_every_backend():
+    problem = build_plan_problem(PlanConfig(horizon=30))
+    qp = problem.qp(problem.initial_guess("hover"))
+    reference = QpsolversBackend("osqp", TIGHT).solve(qp).step
+    for name in ("osqp", "osqp-persistent", "piqp-persistent"):
+        step = make_backend(name).solve(qp).step
+        np.testing.assert_allclose(step, reference, atol=TOLERANCE[name])
+        assert_feasible(qp, step)
+        assert objective(qp, step) == pytest.approx(objective(qp, reference), rel=1e-6)
+
+
+def test_unknown_solver_is_refused():
+    with pytest.raises(InvalidParameterError, match="solver"):
+        make_backend("simplex-by-hand")
+    assert "piqp-persistent" in solver_choices() and "osqp" in solver_choices()
