@@ -7,6 +7,9 @@ from quad2d_mpc.mpc import MPCConfig
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import QpsolversBackend, make_backend, solver_choices
+from quad2d_mpc.reference import loop_reference
+from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.model import QuadrotorParams
 
 # A tight reference through qpsolvers.  The QPs are nearly flat along some
 # directions (objective changes of 1e-9 for step changes of 4e-4), so the
@@ -25,10 +28,6 @@ def assert_feasible(qp, d, tol=1e-6):
     if qp.G is not None:
         assert np.all(qp.G @ d <= qp.h + tol)
 
-
-from quad2d_mpc.reference import loop_reference
-from quad2d_sim.errors import InvalidParameterError
-from quad2d_sim.model import QuadrotorParams
 
 
 def mpc_qps(count=4):
@@ -52,7 +51,7 @@ def mpc_qps(count=4):
 def test_persistent_backend_matches_qpsolvers(solver):
     reference = QpsolversBackend("osqp", TIGHT)
     persistent = make_backend(solver)
-    for problem, z, qp in mpc_qps():
+    for _problem, _z, qp in mpc_qps():
         a = reference.solve(qp)
         b = persistent.solve(qp)  # the same workspace across QPs: values updated only
         assert a.found and b.found
