@@ -22,7 +22,8 @@ $(STAMP): setup.cfg setup.py package.xml
 	$(PY) -m pip install --quiet -e ".[ros,test,crosscheck]"
 	touch $(STAMP)
 
-demo: plan
+demo: $(STAMP)
+	$(VENV)/bin/quad2d-demo $(DEMO_ARGS)
 
 plan: $(STAMP)
 	$(VENV)/bin/quad2d-plan --out $(OUT)

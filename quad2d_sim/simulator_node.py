@@ -154,6 +154,9 @@ class SimulatorNode(Node):
         self._advance_gc = self.create_guard_condition(self._advance)
         dt = cfg["params"].dt
         self.started = False
+        # Diagnostics also go out at 1 Hz of wall time (the diagnostic_updater
+        # convention), so a late subscriber still learns the state, e.g. finished.
+        self.create_timer(1.0, self._publish_diagnostics)
         if self.lockstep:
             self.create_timer(0.02, self._lockstep_watchdog)
         else:

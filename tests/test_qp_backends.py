@@ -29,7 +29,6 @@ def assert_feasible(qp, d, tol=1e-6):
         assert np.all(qp.G @ d <= qp.h + tol)
 
 
-
 def mpc_qps(count=4):
     """QPs of the soft-altitude MPC problem at a few perturbed hover guesses."""
     cfg = MPCConfig(horizon=20)

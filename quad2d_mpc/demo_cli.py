@@ -1,0 +1,248 @@
+"""``quad2d-demo``: the whole closed loop as separate processes, recorded and reported.
+
+Starts the recorder, the MPC, the disturbance node and the simulator as four
+OS processes talking over DDS, runs the report's scenario (x0 = 0, 300 steps,
+a push every 25 steps), stops them with SIGINT, and writes the bag and the
+report into ``--out`` (default ``runs/<timestamp>/``).
+
+The demo's processes use their own DDS domain (``--domain-id``, default one
+derived from the PID) and, unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set in
+the environment already, ``LOCALHOST`` discovery: everything runs on this
+machine, so nothing needs to leave it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+NODES = {
+    "recorder": "quad2d_sim.record_node",
+    "mpc": "quad2d_mpc.mpc_node",
+    "disturbance": "quad2d_sim.disturbance_node",
+    "simulator": "quad2d_sim.simulator_node",
+}
+STOP_ORDER = ("simulator", "disturbance", "mpc", "recorder")
+
+
+class DemoError(RuntimeError):
+    """A demo process failed; the message names it."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="quad2d-demo", description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=300, help="simulation steps (default 300)")
+    p.add_argument("--seed", type=int, default=3, help="disturbance seed (default 3)")
+    p.add_argument("--amplitude", type=float, default=1.0, help="push amplitude (default 1)")
+    p.add_argument("--no-disturbance", action="store_true", help="no pushes")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="lockstep hand-shake: exact, reproducible, as fast as the MPC allows",
+    )
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<time>/)")
+    p.add_argument("--domain-id", type=int, default=None, help="DDS domain of the demo")
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    p.add_argument("--no-animation", action="store_true", help="skip the GIF in the report")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help="give up after this many seconds of running (default: generous)",
+    )
+    return p
+
+
+def demo_env(out: Path, domain_id: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["ROS_HOME"] = str(out / "ros")
+    env["ROS_LOG_DIR"] = str(out / "ros" / "log")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def node_args(name: str, args, out: Path) -> list[str]:
+    lockstep = "true" if args.lockstep else "false"
+    if name == "recorder":
+        return ["-o", str(out / "bag"), "--storage", args.storage]
+    if name == "mpc":
+        return ["--ros-args", "-p", f"lockstep:={lockstep}"]
+    if name == "disturbance":
+        enabled = "false" if args.no_disturbance else "true"
+        return [
+            "--ros-args",
+            "-p",
+            f"seed:={args.seed}",
+            "-p",
+            f"amplitude:={args.amplitude}",
+            "-p",
+            f"enabled:={enabled}",
+        ]
+    period = 0 if (args.no_disturbance or not args.lockstep) else 25
+    return [
+        "--ros-args",
+        "-p",
+        f"steps:={args.steps}",
+        "-p",
+        f"mode:={'lockstep' if args.lockstep else 'realtime'}",
+        "-p",
+        f"lockstep_disturbance_period:={period}",
+        # mpc, disturbance and recorder must listen before state 0 goes out
+        "-p",
+        "wait_for_subscribers:=3",
+    ]
+
+
+def start(name: str, args, out: Path, env: dict[str, str]) -> subprocess.Popen:
+    log = open(out / f"{name}.log", "w")  # noqa: SIM115 - closed by the caller via proc
+    cmd = [sys.executable, "-m", NODES[name], *node_args(name, args, out)]
+    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
+def stop(procs: dict[str, subprocess.Popen], timeout: float = 15.0) -> dict[str, int]:
+    codes = {}
+    for name in STOP_ORDER:
+        proc = procs.get(name)
+        if proc is None:
+            continue
+        if proc.poll() is None:
+            if name == "recorder":
+                time.sleep(0.3)  # let the last messages reach the bag
+            proc.send_signal(signal.SIGINT)
+        try:
+            codes[name] = proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            codes[name] = proc.wait()
+    return codes
+
+
+class Progress:
+    """Follows /diagnostics in the demo process: sim time, loop, solve time, finished."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        from quad2d_sim.base_node import DEFAULT_QOS, DIAGNOSTICS_TOPIC
+
+        self._rclpy = rclpy
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id, args=[])
+        self.node = rclpy.create_node("quad2d_demo_progress", context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.sim: dict[str, str] = {}
+        self.solve_ms: list[float] = []
+        self.node.create_subscription(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag, DEFAULT_QOS
+        )
+
+    def _on_diag(self, msg) -> None:
+        from quad2d_msgs_util import diagnostic_values
+
+        for status in msg.status:
+            values = diagnostic_values(status)
+            if status.name.endswith("simulator"):
+                self.sim = values
+            elif status.name.endswith("mpc") and "solve_time_ms" in values:
+                self.solve_ms.append(float(values["solve_time_ms"]))
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.05, max(end - time.monotonic(), 0.0)))
+
+    @property
+    def finished(self) -> bool:
+        return self.sim.get("finished") == "True"
+
+    def line(self, steps: int) -> str:
+        t = float(self.sim.get("sim_time_s", 0.0))
+        k = int(self.sim.get("step", 0))
+        recent = sorted(self.solve_ms[-25:])
+        solve = f"{recent[len(recent) // 2]:.1f} ms" if recent else "-"
+        return (
+            f"  sim time {t:6.2f} s  step {k:4d}/{steps}  loop {min(k // 100 + 1, 3)}  "
+            f"MPC solve (median of last 25) {solve}"
+        )
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.ctx)
+
+
+def run_demo(args) -> Path:
+    out = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    domain_id = args.domain_id if args.domain_id is not None else 30 + os.getpid() % 70
+    env = demo_env(out, domain_id)
+    os.environ.update(
+        {
+            k: env[k]
+            for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_HOME", "ROS_LOG_DIR")
+        }
+    )
+    print(
+        f"quad2d-demo: {args.steps} steps, {'lockstep' if args.lockstep else 'realtime'}, "
+        f"domain {domain_id}, output {out}/"
+    )
+    progress = Progress(domain_id)
+    procs: dict[str, subprocess.Popen] = {}
+    timeout = args.timeout or (args.steps * 0.04 * (20 if args.lockstep else 1) + 120)
+    try:
+        for name in ("recorder", "mpc", "disturbance", "simulator"):
+            procs[name] = start(name, args, out, env)
+        start_time, last_print = time.monotonic(), 0.0
+        while not progress.finished:
+            progress.spin(0.1)
+            for name, proc in procs.items():
+                if proc.poll() is not None:
+                    log = (out / f"{name}.log").read_text()[-2000:]
+                    raise DemoError(f"the {name} process died (exit {proc.returncode}):\n{log}")
+            now = time.monotonic()
+            if now - last_print > 1.0:
+                print(progress.line(args.steps), flush=True)
+                last_print = now
+            if now - start_time > timeout:
+                raise DemoError(f"no finish after {timeout:.0f} s; simulator said {progress.sim}")
+        print(progress.line(args.steps), flush=True)
+        progress.spin(0.5)  # the last answers and diagnostics
+    finally:
+        codes = stop(procs)
+        progress.close()
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad:
+        raise DemoError(f"processes did not stop cleanly: {bad} (logs in {out}/)")
+    from quad2d_mpc.report_cli import build_report
+
+    build_report(out / "bag", out / "report", animation=not args.no_animation)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        out = run_demo(args)
+    except DemoError as exc:
+        print(f"quad2d-demo: FAILED: {exc}", file=sys.stderr)
+        return 1
+    summary = (out / "report" / "summary.md").read_text()
+    print(f"\nquad2d-demo: done. Bag: {out / 'bag'}  Report: {out / 'report'}/\n")
+    print(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

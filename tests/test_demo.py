@@ -1,0 +1,65 @@
+"""`quad2d-demo` end to end: four OS processes over DDS, a bag, a report."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+from tests.ros_helpers import fresh_domain_id  # noqa: E402
+
+
+def run_demo(tmp_path, *args, timeout=240):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "quad2d_mpc.demo_cli",
+            "--domain-id",
+            str(fresh_domain_id()),
+            "--out",
+            str(tmp_path / "run"),
+            *args,
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=tmp_path,
+    )
+
+
+def test_short_demo_records_and_reports(tmp_path):
+    done = run_demo(tmp_path, "--steps", "60", "--no-animation")
+    assert done.returncode == 0, done.stdout + done.stderr
+    run = tmp_path / "run"
+    summary = json.loads((run / "report" / "summary.json").read_text())
+    assert (run / "bag" / "metadata.yaml").is_file()
+    counts = summary["topic_counts"] if "topic_counts" in summary else summary["message_counts"]
+    state_topic = next(t for t in counts if t.endswith("quad2d/state"))
+    assert counts[state_topic] == 61  # states 0..60: none lost between simulator and bag
+    assert summary["thrust_bound_violations"] == 0
+    assert "report" in done.stdout and "RMSE" in done.stdout
+    assert "sim time" in done.stdout  # progress was shown
+
+
+def test_lockstep_demo_is_reproducible(tmp_path):
+    a = run_demo(tmp_path / "a", "--steps", "40", "--lockstep", "--no-animation")
+    b = run_demo(tmp_path / "b", "--steps", "40", "--lockstep", "--no-animation")
+    assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
+    sa = json.loads((tmp_path / "a" / "run" / "report" / "summary.json").read_text())
+    sb = json.loads((tmp_path / "b" / "run" / "report" / "summary.json").read_text())
+    assert sa["rmse_m"] == sb["rmse_m"] and sa["min_py_m"] == sb["min_py_m"]
+
+
+def test_demo_names_the_process_that_died(tmp_path):
+    done = run_demo(tmp_path, "--steps", "-5", "--no-animation", timeout=120)
+    assert done.returncode == 1
+    assert "simulator" in done.stderr and "died" in done.stderr

@@ -1,0 +1,493 @@
+"""Tests for quad2d_mpc.report_cli: bags written here with rosbags, reports checked against them.
+
+The bags are built from arrays computed in the test (the pure simulator driven
+open loop, or states made up directly), with messages built field by field
+from the mapping of SPEC §6, so the report's readings are compared with
+numbers that did not go through the code under test.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from PIL import Image
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from quad2d_mpc import report_cli
+from quad2d_mpc.closed_loop import loop_metrics, tracking_rmse
+from quad2d_mpc.reference import loop_reference
+from quad2d_sim.model import PX, PY, STATE_DIM, STATE_NAMES, THETA, VX, VY, QuadrotorParams
+from quad2d_sim.simulation import SimulatorCore
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+T = TS.types
+DT_NS = 40_000_000  # 0.04 s
+WALL0_NS = 1_700_000_000 * 10**9  # the recorder's clock: wall time
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+ODOM = "nav_msgs/msg/Odometry"
+THRUST = "std_msgs/msg/Float64MultiArray"
+TWIST = "geometry_msgs/msg/TwistStamped"
+DIAG = "diagnostic_msgs/msg/DiagnosticArray"
+CLOCK = "rosgraph_msgs/msg/Clock"
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _time(ns: int):
+    return T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+
+
+def _header(ns: int, frame: str = "world"):
+    return T["std_msgs/msg/Header"](stamp=_time(ns), frame_id=frame)
+
+
+def _vec(x=0.0, y=0.0, z=0.0):
+    return T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))
+
+
+def odometry(x: np.ndarray, stamp_ns: int):
+    """SPEC §6: position (px, py, 0), theta about z, world-frame velocities."""
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(x[PX]), y=float(x[PY]), z=0.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](
+            x=0.0, y=0.0, z=math.sin(x[THETA] / 2), w=math.cos(x[THETA] / 2)
+        ),
+    )
+    twist = T["geometry_msgs/msg/Twist"](linear=_vec(x[VX], x[VY]), angular=_vec(z=x[5]))
+    return T[ODOM](
+        header=_header(stamp_ns),
+        child_frame_id="quad2d/base_link",
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
+    )
+
+
+def thrust(u: np.ndarray):
+    dim = T["std_msgs/msg/MultiArrayDimension"](label="rotor", size=2, stride=2)
+    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0)
+    return T[THRUST](layout=layout, data=np.asarray(u, dtype=np.float64))
+
+
+def push(dv: np.ndarray, stamp_ns: int):
+    return T[TWIST](
+        header=_header(stamp_ns),
+        twist=T["geometry_msgs/msg/Twist"](linear=_vec(dv[0], dv[1]), angular=_vec(z=dv[2])),
+    )
+
+
+def diagnostics(name: str, level: int, values: dict, stamp_ns: int):
+    kv = [T["diagnostic_msgs/msg/KeyValue"](key=k, value=str(v)) for k, v in values.items()]
+    status = T["diagnostic_msgs/msg/DiagnosticStatus"](
+        level=level, name=name, message="", hardware_id="quad2d", values=kv
+    )
+    return T[DIAG](header=_header(stamp_ns, ""), status=[status])
+
+
+def clock(stamp_ns: int):
+    return T[CLOCK](clock=_time(stamp_ns))
+
+
+# --------------------------------------------------------------------------- runs and bags
+
+
+@dataclass
+class Recorded:
+    """A synthetic run and what was written of it."""
+
+    x: np.ndarray  # (T, 6) states, row k at step first_step + k
+    u: np.ndarray  # (T - 1, 2) commands, u[k] answers state k
+    first_step: int = 0
+    pushes: dict[int, np.ndarray] = field(default_factory=dict)  # step -> dv
+    solve_ms: np.ndarray | None = None  # (T - 1,) one MPC tick per command
+    iterations: np.ndarray | None = None
+    budget_ms: float = 14.0
+    resend: tuple[int, ...] = ()  # steps whose state is recorded twice (lockstep re-send)
+    counts: dict[str, int] = field(default_factory=dict)  # topic -> messages written
+
+    @property
+    def steps(self) -> np.ndarray:
+        return self.first_step + np.arange(self.x.shape[0])
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.steps * DT_NS / 1e9
+
+    def deadline_misses(self) -> np.ndarray:
+        return np.cumsum(self.solve_ms > self.budget_ms)
+
+
+def simulated_run(steps: int = 250, seed: int = 0) -> Recorded:
+    """Open-loop flight of the pure simulator: climbing, rocking, two pushes."""
+    params = QuadrotorParams()
+    rng = np.random.default_rng(seed)
+    k = np.arange(steps)
+    u = np.empty((steps, 2))
+    u[:, 0] = params.hover_thrust + 0.4 + 0.3 * np.sin(0.1 * k)
+    u[:, 1] = params.hover_thrust + 0.4 - 0.3 * np.sin(0.1 * k)
+    u[17] = [10.5, -0.25]  # two commands out of the bounds (the simulator clamps them)
+    pushes = {50: np.array([0.3, -0.2, 0.5]), 150: np.array([-0.4, 0.1, -0.3])}
+    sim = SimulatorCore(params, np.zeros(STATE_DIM))
+    x = [sim.state.copy()]
+    for i in range(steps):
+        sim.step(u[i])
+        if i in pushes:
+            sim.apply_disturbance(pushes[i])
+        x.append(sim.state.copy())
+    return Recorded(
+        x=np.array(x),
+        u=u,
+        pushes=pushes,
+        solve_ms=rng.gamma(4.0, 2.0, steps),
+        iterations=rng.integers(1, 8, steps),
+        resend=(10,),
+    )
+
+
+def write_bag(
+    path,
+    run: Recorded,
+    storage: StoragePlugin = StoragePlugin.MCAP,
+    namespace: str = "",
+    with_state: bool = True,
+    mpc_name: str = "mpc",
+    writer: Writer | None = None,
+    conns: dict | None = None,
+    offset_ns: int = 0,
+) -> None:
+    """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
+
+    Per step k: state k (again if re-sent), /clock, the push stamped k dt, the
+    command answering state k, the MPC's diagnostics for it, and every 25 steps
+    the simulator's.  ``writer`` (with its ``conns``, topic -> connection) adds
+    to an open bag, for several robots in one bag.
+    """
+    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    own = writer is None
+    if own:
+        writer = Writer(path, version=9, storage_plugin=storage)
+        writer.open()
+    conns = {} if conns is None else conns
+
+    def put(topic: str, msgtype: str, msg, time_ns: int) -> None:
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, msgtype, typestore=TS)
+        writer.write(conns[topic], time_ns, TS.serialize_cdr(msg, msgtype))
+        run.counts[topic] = run.counts.get(topic, 0) + 1
+
+    sim_name = f"{namespace.strip('/')}/simulator".lstrip("/")
+    mpc_full = f"{namespace.strip('/')}/{mpc_name}".lstrip("/")
+    for i, step in enumerate(run.steps):
+        stamp = int(step) * DT_NS
+        wall = WALL0_NS + offset_ns + i * DT_NS  # 10 us slots within the step
+        if with_state:
+            put(f"{ns}/quad2d/state", ODOM, odometry(run.x[i], stamp), wall)
+            if int(step) in run.resend:
+                put(f"{ns}/quad2d/state", ODOM, odometry(run.x[i], stamp), wall + 10_000)
+        put("/clock", CLOCK, clock(stamp), wall + 20_000)
+        if int(step) in run.pushes:
+            put(
+                f"{ns}/quad2d/disturbance", TWIST, push(run.pushes[int(step)], stamp), wall + 30_000
+            )
+        if i < run.u.shape[0]:
+            put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 40_000)
+            if run.solve_ms is not None:
+                values = {
+                    "step": int(step),
+                    "state_stamp_ns": stamp,
+                    "solve_time_ms": repr(float(run.solve_ms[i])),
+                    "sqp_iterations": int(run.iterations[i]),
+                    "budget_ms": run.budget_ms,
+                    "deadline_misses": int(run.deadline_misses()[i]),
+                    "fallbacks": 0,
+                    "not_converged": 1,
+                }
+                level = 1 if run.solve_ms[i] > run.budget_ms else 0
+                put(
+                    "/diagnostics", DIAG, diagnostics(mpc_full, level, values, stamp), wall + 50_000
+                )
+        if int(step) % 25 == 0:
+            sim_values = {"mode": "lockstep", "step": int(step), "clamped_commands": 1}
+            put("/diagnostics", DIAG, diagnostics(sim_name, 0, sim_values, stamp), wall + 60_000)
+    if own:
+        writer.close()
+
+
+def _png_ok(path) -> bool:
+    if not path.is_file() or path.read_bytes()[:8] != PNG_SIGNATURE:
+        return False
+    with Image.open(path) as img:
+        pixels = np.asarray(img.convert("L"), dtype=float)
+    # Non-trivial: a real figure, with axes, lines and text, not a blank canvas.
+    return min(pixels.shape) >= 200 and pixels.std() > 5.0 and path.stat().st_size > 10_000
+
+
+@pytest.fixture(scope="module")
+def sim_run() -> Recorded:
+    return simulated_run()
+
+
+@pytest.fixture(scope="module", params=[StoragePlugin.MCAP, StoragePlugin.SQLITE3], ids=str)
+def sim_bag(request, tmp_path_factory, sim_run):
+    path = tmp_path_factory.mktemp("bags") / f"run_{request.param.name.lower()}"
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    write_bag(path, run, storage=request.param)
+    return path, run, request.param
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_read_run_returns_the_recorded_arrays(sim_bag) -> None:
+    path, run, storage = sim_bag
+    r = report_cli.read_run(path)
+    assert r.storage == {StoragePlugin.MCAP: "mcap", StoragePlugin.SQLITE3: "sqlite3"}[storage]
+    assert r.namespace == ""
+    assert r.topics["state"] == "/quad2d/state"
+    np.testing.assert_allclose(r.states, run.x, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(r.stamps, run.t)
+    assert r.duplicate_states == len(run.resend) == 1
+    assert r.infer_dt() == 0.04
+    np.testing.assert_array_equal(r.steps(0.04), run.steps)
+    np.testing.assert_array_equal(r.commands, run.u)
+    np.testing.assert_array_equal(r.command_stamps, run.t[:-1])  # command k answers state k
+    assert np.all(np.diff(r.command_receive_times) > 0)
+    np.testing.assert_array_equal(r.push_stamps, [50 * 0.04, 150 * 0.04])
+    np.testing.assert_array_equal(r.pushes, [run.pushes[50], run.pushes[150]])
+    assert r.topic_counts == run.counts
+    mpc = r.mpc_diagnostics()
+    assert len(mpc) == run.u.shape[0]
+    assert [float(m.values["solve_time_ms"]) for m in mpc] == run.solve_ms.tolist()
+    assert {m.level for m in mpc} == {0, 1}
+    assert len(r.simulator_diagnostics()) == 11  # steps 0, 25, ..., 250
+
+
+def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path) -> None:
+    path, run, _ = sim_bag
+    out = tmp_path / "report"
+    s = report_cli.build_report(path, out, animation=False)
+
+    expected = {f"state_{n}.png" for n in STATE_NAMES} | {
+        "controls.png",
+        "path.png",
+        "solve_time.png",
+        "solve_time_hist.png",
+        "sqp_iterations.png",
+        "summary.json",
+        "summary.md",
+    }
+    assert {p.name for p in out.iterdir()} == expected
+    assert set(s["files"]) == expected
+    for name in expected - {"summary.json", "summary.md"}:
+        assert _png_ok(out / name), name
+    assert json.loads((out / "summary.json").read_text()) == s
+
+    # Tracking figures: loop_metrics on the arrays that were written.
+    x_ref = loop_reference(0, run.x.shape[0])
+    m = loop_metrics(run.x, run.u, x_ref, (0.0, 10.0))
+    assert s["rmse_m"] == pytest.approx(m["rmse_m"], abs=1e-12)
+    assert s["rmse_m"] == pytest.approx(tracking_rmse(run.x, x_ref), abs=1e-12)
+    assert len(s["rmse_per_loop_m"]) == 3  # 251 states: 100 + 100 + 51
+    np.testing.assert_allclose(s["rmse_per_loop_m"], m["rmse_per_loop_m"], atol=1e-12)
+    np.testing.assert_allclose(
+        s["rmse_per_loop_m"][1], tracking_rmse(run.x[100:200], x_ref[100:200]), atol=1e-12
+    )
+    assert s["loop_first_steps"] == [0, 100, 200]
+    assert s["max_abs_theta_error_rad"] == pytest.approx(
+        np.max(np.abs(run.x[:, THETA] - x_ref[:, THETA])), abs=1e-12
+    )
+    assert s["min_py_m"] == pytest.approx(run.x[:, PY].min(), abs=1e-12)
+    assert s["final_theta_rad"] == pytest.approx(run.x[-1, THETA], abs=1e-12)
+    assert s["thrust_min_N"] == -0.25 and s["thrust_max_N"] == 10.5
+    assert s["thrust_bound_violations"] == 2
+    assert s["thrust_bounds_N"] == [0.0, 10.0]
+
+    # Solve times and counters: from the diagnostics that were written.
+    assert s["mpc_ticks"] == run.u.shape[0]
+    assert s["solve_time_ms"]["median"] == pytest.approx(np.median(run.solve_ms), abs=1e-12)
+    assert s["solve_time_ms"]["p99"] == pytest.approx(np.percentile(run.solve_ms, 99), abs=1e-12)
+    assert s["solve_time_ms"]["max"] == run.solve_ms.max()
+    assert s["sqp_iterations"]["max"] == run.iterations.max()
+    assert s["budget_ms"] == 14.0
+    assert s["deadline_misses"] == int(np.sum(run.solve_ms > 14.0)) > 0
+    assert s["fallbacks"] == 0 and s["not_converged"] == 1
+    assert s["simulator_last_diagnostics"]["step"] == "250"
+    assert s["simulator_mode"] == "lockstep"
+
+    # Counts and times.
+    assert s["topic_counts"] == run.counts
+    assert s["topic_counts"]["/quad2d/state"] == run.x.shape[0] + 1  # one re-sent
+    assert s["states"] == run.x.shape[0] == 251
+    assert s["duplicate_states"] == 1
+    assert s["dt_s"] == 0.04 and s["first_step"] == 0 and s["last_step"] == 250
+    assert s["missing_steps"] == 0
+    assert s["sim_time_span_s"] == pytest.approx(10.0, abs=1e-12)
+    assert s["pushes"] == 2 and s["push_times_s"] == [2.0, 6.0]
+    assert s["commands"] == 250
+
+    md = (out / "summary.md").read_text()
+    assert f"{s['rmse_m']:.4f} m" in md
+    for rmse in s["rmse_per_loop_m"]:
+        assert f"{rmse:.4f} m" in md
+    assert "| `/quad2d/state` | `nav_msgs/msg/Odometry` | 252 |" in md
+
+
+def test_both_storages_and_a_bare_mcap_file_read_the_same(tmp_path, sim_run) -> None:
+    runs = []
+    for storage in (StoragePlugin.MCAP, StoragePlugin.SQLITE3):
+        bag = tmp_path / storage.name.lower()
+        write_bag(bag, Recorded(**{**sim_run.__dict__, "counts": {}}), storage=storage)
+        runs.append(report_cli.read_run(bag))
+    bare = tmp_path / "bare.mcap"  # rosbags also reads a lone MCAP file, without metadata.yaml
+    shutil.copy(tmp_path / "mcap" / "mcap.mcap", bare)
+    runs.append(report_cli.read_run(bare))
+    assert [r.storage for r in runs] == ["mcap", "sqlite3", "mcap"]
+    first = runs[0]
+    for other in runs[1:]:
+        for name in ("stamps", "states", "commands", "command_stamps", "push_stamps", "pushes"):
+            np.testing.assert_array_equal(getattr(other, name), getattr(first, name), name)
+        assert other.topic_counts == first.topic_counts
+        assert other.diagnostics == first.diagnostics
+    assert report_cli.build_report(bare, animation=False)["states"] == 251
+    assert (tmp_path / "bare_report" / "summary.md").is_file()  # next to a bag file
+
+
+@pytest.mark.parametrize("rate", [0.9, -1.3])  # rad per step, both directions, < pi
+def test_theta_is_unwrapped_across_several_turns(tmp_path, rate) -> None:
+    n = 120
+    x = np.zeros((n, STATE_DIM))
+    x[:, PX] = np.linspace(0.0, 1.0, n)
+    x[:, THETA] = 0.3 + rate * np.arange(n)  # about 17 and 25 turns
+    run = Recorded(x=x, u=np.full((n - 1, 2), 2.45))
+    bag = tmp_path / "spin"
+    write_bag(bag, run)
+    r = report_cli.read_run(bag)
+    np.testing.assert_allclose(r.states[:, THETA], x[:, THETA], rtol=0, atol=1e-9)
+    s = report_cli.build_report(bag, tmp_path / "out", animation=False)
+    ref = loop_reference(0, n)
+    assert s["theta_shift_turns"] == 0
+    assert s["final_theta_rad"] == pytest.approx(x[-1, THETA], abs=1e-9)
+    assert s["max_abs_theta_error_rad"] == pytest.approx(
+        np.max(np.abs(x[:, THETA] - ref[:, THETA])), abs=1e-9
+    )
+    assert s["mpc_ticks"] == 0 and s["solve_time_ms"]["median"] is None
+    assert "solve_time.png" not in s["files"]
+
+
+def test_a_recording_started_mid_run_is_put_on_the_reference_turn(tmp_path) -> None:
+    # Steps 330..389 of the repeating loop: theta_ref = 2 pi k / 100, 3.3 to 3.89 turns.
+    first, n = 330, 60
+    steps = first + np.arange(n)
+    x = loop_reference(first, n).copy()
+    x[:, THETA] += 0.05 * np.sin(0.2 * steps)
+    x[:, PY] += 0.1
+    run = Recorded(x=x, u=np.full((n - 1, 2), 2.45), first_step=first)
+    bag = tmp_path / "late"
+    write_bag(bag, run, storage=StoragePlugin.SQLITE3)
+    s = report_cli.build_report(bag, tmp_path / "out", animation=False)
+    assert s["first_step"] == first and s["last_step"] == first + n - 1
+    assert s["theta_shift_turns"] == 3  # the wrapped first angle is about 0.3 turns
+    assert s["max_abs_theta_error_rad"] == pytest.approx(
+        np.max(np.abs(0.05 * np.sin(0.2 * steps))), abs=1e-9
+    )
+    assert s["rmse_m"] == pytest.approx(0.1, abs=1e-12)
+    assert s["sim_time_start_s"] == pytest.approx(first * 0.04, abs=1e-12)
+    assert s["loop_first_steps"] == [first]
+
+
+def test_a_bag_without_the_state_topic_exits_2(tmp_path, capsys) -> None:
+    bag = tmp_path / "no_state"
+    write_bag(bag, Recorded(x=np.zeros((5, STATE_DIM)), u=np.full((4, 2), 2.45)), with_state=False)
+    assert report_cli.main([str(bag), "--no-animation"]) == 2
+    err = capsys.readouterr().err
+    assert "quad2d-report:" in err and "no quad2d/state topic" in err
+    assert "/quad2d/thrust" in err  # lists what the bag has
+    assert not (bag / "report").exists()
+
+    assert report_cli.main([str(tmp_path / "missing"), "--no-animation"]) == 2
+    assert "no such bag" in capsys.readouterr().err
+
+
+def test_namespaces_are_matched_by_suffix(tmp_path, capsys) -> None:
+    bag = tmp_path / "two_robots"
+    runs = {}
+    writer = Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns = {}
+    for j, name in enumerate(("robot1", "robot2")):
+        x = np.zeros((40, STATE_DIM))
+        x[:, PY] = 1.0 + j  # robot2 flies one metre higher
+        solve = np.full(39, 3.0 + 4.0 * j)
+        runs[name] = Recorded(
+            x=x, u=np.full((39, 2), 2.0 + j), solve_ms=solve, iterations=np.full(39, 2 + j)
+        )
+        write_bag(
+            bag, runs[name], namespace=name, writer=writer, conns=conns, offset_ns=100_000 * (j + 1)
+        )
+    writer.close()
+
+    assert report_cli.main([str(bag), "--no-animation"]) == 2
+    assert "several state topics" in capsys.readouterr().err
+
+    r = report_cli.read_run(bag, namespace="/robot2")
+    assert r.namespace == "robot2" and r.topics["thrust"] == "/robot2/quad2d/thrust"
+    np.testing.assert_array_equal(r.states, runs["robot2"].x)
+    assert {m.name for m in r.mpc_diagnostics()} == {"robot2/mpc"}
+    assert {m.name for m in r.simulator_diagnostics()} == {"robot2/simulator"}
+
+    out = tmp_path / "robot2_report"
+    code = report_cli.main([str(bag), "--namespace", "robot2", "--out", str(out), "--no-animation"])
+    assert code == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["min_py_m"] == 2.0 and s["thrust_min_N"] == 3.0
+    assert s["solve_time_ms"]["median"] == 7.0 and s["mpc_ticks"] == 39
+    assert s["budget_ms"] == 14.0 and s["deadline_misses"] == 0
+
+
+def test_a_namespaced_bag_alone_needs_no_option(tmp_path) -> None:
+    bag = tmp_path / "ns"
+    run = Recorded(
+        x=np.zeros((30, STATE_DIM)),
+        u=np.full((29, 2), 2.45),
+        solve_ms=np.full(29, 2.0),
+        iterations=np.ones(29, dtype=int),
+    )
+    write_bag(bag, run, namespace="robot1")
+    s = report_cli.build_report(bag, animation=False)
+    assert s["out_dir"] == str(bag / "report") and (bag / "report" / "summary.json").is_file()
+    assert s["namespace"] == "robot1" and s["mpc_ticks"] == 29
+    assert s["topics"]["state"] == "/robot1/quad2d/state"
+
+
+def test_main_writes_the_animation_and_prints_the_table(tmp_path, capsys) -> None:
+    run = simulated_run(steps=30)
+    run.resend = ()
+    bag = tmp_path / "short"
+    write_bag(bag, run)
+    out = tmp_path / "short_report"
+    code = report_cli.main(
+        [str(bag), "--out", str(out), "--max-frames", "4", "--thrust-bounds", "0", "12"]
+    )
+    assert code == 0
+    gif = out / "animation.gif"
+    assert gif.is_file() and gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+    with Image.open(gif) as img:
+        assert img.n_frames == 4  # 31 states, stride 8
+    printed = capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    assert s["thrust_bounds_N"] == [0.0, 12.0] and s["thrust_bound_violations"] == 1
+    assert "| RMSE (px, py), overall |" in printed and f"{s['rmse_m']:.4f} m" in printed
+    assert printed.rstrip().endswith(f"report: {out}")
+
+
+def test_invalid_options_exit_2(tmp_path) -> None:
+    with pytest.raises(SystemExit) as exc:
+        report_cli.main([str(tmp_path), "--thrust-bounds", "5", "1"])
+    assert exc.value.code == 2
