@@ -49,7 +49,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--solver", default="osqp-persistent")
+    parser.add_argument("--solver", default=MPCConfig().solver)
     parser.add_argument("--max-iterations", type=int, default=MPCConfig().sqp.max_iterations)
     parser.add_argument("--json")
     args = parser.parse_args()

@@ -2,8 +2,8 @@
 
 Prints median and p90 wall time over repeated runs, the SQP iterations, and
 where the time goes (QP assembly, QP solve, line search, the rest), for the
-qpsolvers + OSQP path (the planner's default) and the persistent OSQP
-workspace.  Not a test: it measures, it does not assert.
+qpsolvers + OSQP path (the planner's default) and the persistent OSQP and
+PIQP workspaces.  Not a test: it measures, it does not assert.
 
     python bench/bench_plan.py --repeats 10 [--json out.json]
 """
@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from quad2d_mpc.planner import PlanConfig, plan_loop
-from quad2d_mpc.qp_backend import OsqpBackend, QpsolversBackend
+from quad2d_mpc.qp_backend import OsqpBackend, PiqpBackend, QpsolversBackend
 
 
 def machine() -> str:
@@ -71,6 +71,7 @@ def main() -> None:
     rows = [
         run("qpsolvers+osqp", lambda: QpsolversBackend("osqp"), args.repeats, args.horizon),
         run("osqp-persistent", OsqpBackend, args.repeats, args.horizon),
+        run("piqp-persistent", PiqpBackend, args.repeats, args.horizon),
     ]
     print(f"machine: {machine()}")
     print(
