@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib import animation
 
+from quad2d_sim.geometry import rotor_geometry, thrust_arrows
 from quad2d_sim.model import (
     PX,
     PY,
@@ -50,8 +51,6 @@ __all__ = [
 #: Factor by which the body (and rotor offsets) are enlarged in the animation
 #: so that the vehicle stays visible on a metre-scale plot.
 BODY_SCALE = 2.0
-#: Default arrow length per newton of thrust in the animation, m/N.
-THRUST_ARROW_SCALE = 0.05
 #: Smallest positive value shown on logarithmic axes.
 LOG_FLOOR = 1e-16
 #: Resolution of the animation frames, dots per inch.
@@ -132,67 +131,6 @@ def reference_corners(x_ref: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- geometry
-
-
-def rotor_geometry(
-    x: np.ndarray, params: QuadrotorParams, scale: float = 1.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rotor positions and thrust direction in world coordinates.
-
-    Args:
-        x: states, shape (T, 6) (or (6,), treated as T = 1).
-        params: model parameters; ``arm_length`` (m) is the centre-to-rotor distance.
-        scale: visual enlargement of the arm (1.0 = true geometry).
-
-    Returns:
-        ``(rotor1_xy, rotor2_xy, thrust_dir)``, each of shape (T, 2):
-        rotor 1 at ``p + scale * arm_length * (cos θ, sin θ)`` (m), rotor 2 at
-        ``p - scale * arm_length * (cos θ, sin θ)`` (m), and the unit body-up
-        thrust direction ``(-sin θ, cos θ)``.
-    """
-    states = _as_states(x)
-    centre = states[:, [PX, PY]]
-    theta = states[:, THETA]
-    body_x = np.stack([np.cos(theta), np.sin(theta)], axis=1)
-    thrust_dir = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
-    offset = scale * params.arm_length * body_x
-    return centre + offset, centre - offset, thrust_dir
-
-
-def thrust_arrows(
-    x: np.ndarray,
-    u: np.ndarray,
-    params: QuadrotorParams,
-    scale: float = THRUST_ARROW_SCALE,
-    body_scale: float = 1.0,
-) -> np.ndarray:
-    """Start and end points of the two thrust arrows.
-
-    Arrow ``i`` starts at rotor ``i`` and points along the body-up direction
-    with length ``scale * u[:, i]`` (so arrow 0 uses ``u1`` and arrow 1 ``u2``).
-
-    Args:
-        x: states, shape (T, 6).
-        u: thrusts, shape (T, 2), N.
-        params: model parameters.
-        scale: arrow length per unit thrust, m/N.
-        body_scale: visual enlargement of the arm, as in :func:`rotor_geometry`.
-
-    Returns:
-        Array of shape (T, 2, 2, 2) indexed ``[step, rotor, start/end, xy]``, m.
-    """
-    states = _as_states(x)
-    thrust = _as_controls(u)
-    if thrust.shape[0] != states.shape[0]:
-        raise ValueError(
-            f"x and u must have the same length, got {states.shape[0]} and {thrust.shape[0]}"
-        )
-    rotor1, rotor2, direction = rotor_geometry(states, params, scale=body_scale)
-    arrows = np.empty((states.shape[0], 2, 2, 2))
-    for i, rotor in enumerate((rotor1, rotor2)):
-        arrows[:, i, 0] = rotor
-        arrows[:, i, 1] = rotor + scale * thrust[:, i : i + 1] * direction
-    return arrows
 
 
 # --------------------------------------------------------------------------- static plots

@@ -14,7 +14,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from quad2d_mpc.mpc import MPCController, MPCOutput
-from quad2d_sim.model import THETA
+from quad2d_sim.model import OMEGA, THETA
+
+# Beyond this many steps without a state, theta is unwrapped against the reference.
+MAX_UNWRAP_GAP = 25
 
 
 @dataclass
@@ -54,6 +57,7 @@ class MPCTicker:
     counters: TickCounters = field(default_factory=TickCounters)
     _last_step: int | None = None
     _last_theta: float | None = None
+    _last_omega: float = 0.0
 
     @property
     def dt_ns(self) -> int:
@@ -64,13 +68,17 @@ class MPCTicker:
         return int(round(stamp_ns / self.dt_ns))
 
     def theta_hint(self, step: int) -> float:
-        """Where to unwrap a received angle: the last one if consecutive, else the reference."""
-        if (
-            self._last_theta is not None
-            and self._last_step is not None
-            and step == self._last_step + 1
-        ):
-            return self._last_theta
+        """Where to unwrap a received angle (the quaternion only carries it modulo 2 pi).
+
+        The last angle, advanced by the last rate over the steps since then, as
+        long as that is recent (missed states included: the quadrotor can lag
+        the reference by more than pi, so the reference would pick the wrong
+        turn); the reference only when there is no recent state.
+        """
+        if self._last_theta is not None and self._last_step is not None:
+            gap = step - self._last_step
+            if 0 < gap <= MAX_UNWRAP_GAP:
+                return self._last_theta + self._last_omega * self.controller.params.dt * gap
         return float(self.controller.reference(step, 1)[0, THETA])
 
     def is_duplicate(self, stamp_ns: int) -> bool:
@@ -90,7 +98,7 @@ class MPCTicker:
         if not self.lockstep and self.tick_budget is not None:
             settings = replace(settings, time_budget=self.tick_budget)
         output = self.controller.step(x, step, settings)
-        self._last_step, self._last_theta = step, float(x[THETA])
+        self._last_step, self._last_theta, self._last_omega = step, float(x[THETA]), float(x[OMEGA])
         self.counters.ticks += 1
         self.counters.fallbacks += int(output.fallback)
         converged = output.result is not None and output.result.converged

@@ -31,6 +31,7 @@ from quad2d_msgs_util.diagnostics import (
     diagnostic_values,
     format_value,
 )
+from quad2d_msgs_util.markers import quadrotor_markers
 from quad2d_msgs_util.stamps import (
     NS_PER_S,
     clock_msg,
@@ -77,6 +78,7 @@ __all__ = [
     "nanoseconds_to_time",
     "odometry_to_state",
     "path_to_states",
+    "quadrotor_markers",
     "quaternion_to_yaw",
     "seconds_to_nanoseconds",
     "seconds_to_time",

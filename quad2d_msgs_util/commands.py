@@ -97,9 +97,7 @@ def msg_to_thrust(msg: Float64MultiArray, require_layout: bool = True) -> np.nda
     return data
 
 
-def disturbance_to_msg(
-    dv: np.ndarray, stamp_s: float, frame_id: str = WORLD_FRAME
-) -> TwistStamped:
+def disturbance_to_msg(dv: np.ndarray, stamp_s: float, frame_id: str = WORLD_FRAME) -> TwistStamped:
     """``quad2d/disturbance`` message of a velocity kick.
 
     Args:
@@ -130,7 +128,5 @@ def msg_to_disturbance(msg: TwistStamped) -> np.ndarray:
     """
     tw = msg.twist
     dv = np.array([tw.linear.x, tw.linear.y, tw.angular.z], dtype=float)
-    check_finite(
-        dv, "disturbance message", ("twist.linear.x", "twist.linear.y", "twist.angular.z")
-    )
+    check_finite(dv, "disturbance message", ("twist.linear.x", "twist.linear.y", "twist.angular.z"))
     return dv

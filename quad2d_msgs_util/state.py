@@ -177,9 +177,7 @@ def odometry_to_state(msg: Odometry, theta_hint: float | None = None) -> np.ndar
     return x
 
 
-def states_to_path(
-    x: np.ndarray, t0_s: float, dt: float, frame_id: str = WORLD_FRAME
-) -> Path:
+def states_to_path(x: np.ndarray, t0_s: float, dt: float, frame_id: str = WORLD_FRAME) -> Path:
     """Path message of a state trajectory (``quad2d/plan``, ``quad2d/reference``).
 
     Row ``k`` becomes a PoseStamped (position ``(px, py, 0)``, orientation of

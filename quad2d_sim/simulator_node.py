@@ -31,6 +31,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
+from visualization_msgs.msg import MarkerArray
 
 from quad2d_msgs_util import (
     LEVEL_ERROR,
@@ -41,6 +42,7 @@ from quad2d_msgs_util import (
     diagnostic_status,
     msg_to_disturbance,
     msg_to_thrust,
+    quadrotor_markers,
     state_to_odometry,
     time_to_nanoseconds,
 )
@@ -50,6 +52,7 @@ from quad2d_sim.base_node import (
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
     DISTURBANCE_TOPIC,
+    MARKER_TOPIC,
     STATE_TOPIC,
     THRUST_TOPIC,
     ParameterSet,
@@ -113,6 +116,7 @@ def simulator_param_specs() -> list[ParamSpec]:
             0,
             1000,
         ),
+        ParamSpec("publish_markers", True, "publish quad2d/markers (body, rotors, thrusts)"),
         ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
     ]
 
@@ -149,6 +153,8 @@ class SimulatorNode(Node):
         self.state_pub = self.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
         self.clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, DEFAULT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
+        self.marker_pub = self.create_publisher(MarkerArray, MARKER_TOPIC, DEFAULT_QOS)
+        self._applied = np.full(2, cfg["params"].hover_thrust)  # the last command stepped with
         self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._on_thrust, CONTROL_QOS)
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
         self._advance_gc = self.create_guard_condition(self._advance)
@@ -213,6 +219,7 @@ class SimulatorNode(Node):
 
     def _step_and_publish(self, u: np.ndarray, pushes: list[np.ndarray]) -> None:
         self.core.step(u)  # validated already; saturation counted in the core
+        self._applied, _ = self.core.saturate(u)
         for push in pushes:
             self.core.apply_disturbance(push, self.cfg["max_push"])
         self._publish_state()
@@ -226,6 +233,10 @@ class SimulatorNode(Node):
         self.clock_pub.publish(clock_msg(t))
         self.state_pub.publish(state_to_odometry(self.core.state, t))
         self._sent_at = time.monotonic()
+        if self.cfg["publish_markers"]:
+            self.marker_pub.publish(
+                quadrotor_markers(self.core.state, self._applied, self.core.params, t)
+            )
         if self.core.step_index % self.cfg["diagnostics_period"] == 0:
             self._publish_diagnostics()
 

@@ -54,6 +54,21 @@ def test_ament_index_and_package_xml(colcon_install):
     assert (colcon_install / "share/quad2d/package.xml").is_file()
 
 
+def test_visualization_configs_are_installed(colcon_install):
+    import json
+
+    import yaml
+
+    layout = json.loads((colcon_install / "share/quad2d/config/quad2d.foxglove.json").read_text())
+    topics = layout["configById"]["3D!quad2d"]["topics"]
+    assert {"/quad2d/markers", "/quad2d/plan", "/quad2d/reference"} <= set(topics)
+    rviz = yaml.safe_load((colcon_install / "share/quad2d/config/quad2d.rviz").read_text())
+    manager = rviz["Visualization Manager"]
+    assert manager["Global Options"]["Fixed Frame"] == "world"
+    shown = {d["Topic"]["Value"] for d in manager["Displays"] if "Topic" in d}
+    assert shown == {"quad2d/markers", "quad2d/plan", "quad2d/reference"}
+
+
 @pytest.mark.parametrize("exe", EXECUTABLES)
 def test_executables_in_lib_quad2d(colcon_install, exe):
     path = colcon_install / "lib" / "quad2d" / exe

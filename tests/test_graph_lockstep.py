@@ -18,6 +18,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from quad2d_mpc.closed_loop import tracking_rmse  # noqa: E402
 from quad2d_mpc.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
@@ -29,7 +30,13 @@ from quad2d_msgs_util import (  # noqa: E402
     state_to_odometry,
     time_to_nanoseconds,
 )
-from quad2d_sim.base_node import CONTROL_QOS, DISTURBANCE_TOPIC, STATE_TOPIC, THRUST_TOPIC  # noqa: E402
+from quad2d_sim.base_node import (  # noqa: E402
+    CONTROL_QOS,
+    DISTURBANCE_TOPIC,
+    MARKER_TOPIC,
+    STATE_TOPIC,
+    THRUST_TOPIC,
+)
 from quad2d_sim.disturbance_node import DisturbanceNode  # noqa: E402
 from quad2d_sim.model import PY, THETA  # noqa: E402
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule  # noqa: E402
@@ -51,6 +58,8 @@ class Recorder(Node):
         self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
         self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._thrust, CONTROL_QOS)
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._push, CONTROL_QOS)
+        self.markers: list = []
+        self.create_subscription(MarkerArray, MARKER_TOPIC, self.markers.append, 400)
 
     def _state(self, msg):
         self.states.append((time_to_nanoseconds(msg.header.stamp), msg))
@@ -97,6 +106,7 @@ def run_graph(seed: int = SEED, steps: int = STEPS):
                 "sim_counters": sim.core.counters,
                 "unexpected": sim.unexpected_commands,
                 "mpc_counters": counters,
+                "markers": list(recorder.markers),
             }
         finally:
             executor.shutdown()
@@ -181,3 +191,17 @@ def test_two_runs_are_identical(graph_run):
     np.testing.assert_array_equal(
         unwrapped_states(again["states"]), unwrapped_states(graph_run["states"])
     )
+
+
+def test_markers_show_the_applied_thrusts(graph_run):
+    from quad2d_msgs_util.markers import THRUST1_ID, THRUST2_ID
+    from quad2d_sim.geometry import THRUST_ARROW_SCALE
+
+    markers, u = graph_run["markers"], graph_run["thrusts"]
+    assert len(markers) == STEPS + 1  # one array per state
+    for k in (1, 57, 200):  # the markers of state k show the command from state k-1
+        arrows = {m.id: m for m in markers[k].markers}
+        for marker_id, thrust in ((THRUST1_ID, u[k - 1, 0]), (THRUST2_ID, u[k - 1, 1])):
+            start, end = arrows[marker_id].points
+            length = math.hypot(end.x - start.x, end.y - start.y)
+            assert length == pytest.approx(THRUST_ARROW_SCALE * thrust, abs=1e-12)
