@@ -1,7 +1,8 @@
 """MPC tick benchmark over the report's scenario (300 steps, lockstep-style).
 
-Full SQP, warm-started from the shifted previous solution, iteration cap as
-in lockstep (no wall-clock budget, so the numbers show the SQP's real cost).
+Full SQP (``sqp``) and the real-time iteration (``rti``, one QP per tick),
+warm-started from the shifted previous solution, iteration cap as in lockstep
+(no wall-clock budget, so the numbers show the real cost).
 Prints tick median / p99 / max, SQP iterations per tick, the converged
 fraction and the closed-loop figures, without and with unit pushes.
 
@@ -23,15 +24,16 @@ from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
 
-def run(solver: str, seed: int | None, steps: int, max_iterations: int) -> dict:
+def run(mode: str, solver: str, seed: int | None, steps: int, max_iterations: int) -> dict:
     params = QuadrotorParams()
-    config = MPCConfig(solver=solver)
+    config = MPCConfig(solver=solver, mode=mode)
     config = replace(config, sqp=replace(config.sqp, max_iterations=max_iterations))
     controller = MPCController(params, config)
     pushes = disturbance_schedule(steps, seed) if seed is not None else None
     run = run_closed_loop(controller, np.zeros(6), steps, pushes)
     ms = run.solve_time * 1e3
     return {
+        "mode": mode,
         "solver": solver,
         "pushes": "none" if seed is None else f"U(-1,1) every 25 steps, seed {seed}",
         "tick_median_ms": float(np.median(ms)),
@@ -51,20 +53,25 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--solver", default=MPCConfig().solver)
     parser.add_argument("--max-iterations", type=int, default=MPCConfig().sqp.max_iterations)
+    parser.add_argument("--modes", nargs="+", default=["sqp", "rti"], choices=["sqp", "rti"])
     parser.add_argument("--json")
     args = parser.parse_args()
-    rows = [run(args.solver, s, args.steps, args.max_iterations) for s in (None, args.seed)]
+    rows = [
+        run(mode, args.solver, s, args.steps, args.max_iterations)
+        for mode in args.modes
+        for s in (None, args.seed)
+    ]
     print(f"machine: {machine()}")
     print(
-        "| pushes | tick median ms | p99 ms | max ms | SQP iters median / p99 | converged "
+        "| mode | pushes | tick median ms | p99 ms | max ms | SQP iters median / p99 | converged "
         "| RMSE m | RMSE per loop m | max abs theta err rad | final theta | min py m "
         "| thrust N |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         loops = " / ".join(f"{v:.3f}" for v in r["rmse_per_loop_m"])
         print(
-            f"| {r['pushes']} | {r['tick_median_ms']:.1f} | {r['tick_p99_ms']:.1f} "
+            f"| {r['mode']} | {r['pushes']} | {r['tick_median_ms']:.1f} | {r['tick_p99_ms']:.1f} "
             f"| {r['tick_max_ms']:.1f} | {r['sqp_iterations_median']:.0f} / "
             f"{r['sqp_iterations_p99']:.0f} | {100 * r['converged_fraction']:.0f} % "
             f"| {r['rmse_m']:.3f} | {loops} | {r['max_abs_theta_error_rad']:.2f} "

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -19,6 +19,8 @@ from quad2d_mpc.reference import loop_reference, parse_reference_mode
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
+
+MPC_MODES = ("sqp", "rti")
 
 # A reference provider maps (first step, count) to desired states (count, 6).
 ReferenceFn = Callable[[int, int], np.ndarray]
@@ -37,6 +39,9 @@ class MPCConfig:
         reference_mode: ``repeat`` or ``hold``.
         sqp: SQP settings per tick; ``max_iterations`` is the iteration
             budget and ``time_budget`` the wall-clock one (None in lockstep).
+        mode: ``sqp`` (the report's method: iterate to the tolerance or the
+            budget) or ``rti`` (the real-time iteration: one QP per tick around
+            the shifted previous solution, full step).
         solver: ``piqp-persistent`` (one PIQP interior-point workspace: steady
             iteration counts, accurate steps), ``osqp-persistent`` (one
             warm-started OSQP workspace) or a qpsolvers solver name.
@@ -53,8 +58,14 @@ class MPCConfig:
     )
     solver: str = "piqp-persistent"
 
+    mode: str = "sqp"
+
     def __post_init__(self) -> None:
         parse_reference_mode(self.reference_mode)
+        if self.mode not in MPC_MODES:
+            raise InvalidParameterError(
+                "mode", f"{self.mode!r} is not one of {', '.join(MPC_MODES)}"
+            )
 
 
 @dataclass
@@ -157,7 +168,10 @@ class MPCController:
         multipliers = None
         if self._last_multipliers is not None and self._last_step == step - 1:
             multipliers = p.shift_multipliers(self._last_multipliers)
-        result = solve_sqp(p, z0, settings or self.config.sqp, self.backend, multipliers)
+        settings = settings or self.config.sqp
+        if self.config.mode == "rti":
+            settings = replace(settings, max_iterations=1)
+        result = solve_sqp(p, z0, settings, self.backend, multipliers)
         # The SQP's iterate is usable unless it failed before accepting any
         # step: a budget that ran out first still leaves the warm start, the
         # best iterate there is (its first control is the shifted plan's).

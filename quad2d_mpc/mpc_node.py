@@ -17,7 +17,7 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
+from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
 from quad2d_mpc.qp_backend import solver_choices
 from quad2d_mpc.sqp import SQPSettings
@@ -113,6 +113,12 @@ def mpc_param_specs() -> list[ParamSpec]:
             "line_search_rho", d.sqp.rho, "step reduction factor of the line search", 1e-3, 0.999
         ),
         ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
+        ParamSpec(
+            "mode",
+            d.mode,
+            "sqp (iterate to tolerance/budget) or rti (one QP per tick)",
+            choices=MPC_MODES,
+        ),
         ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
         ParamSpec(
             "tick_budget_fraction",
@@ -151,7 +157,13 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         alpha_min=values["line_search_alpha_min"],
     )
     config = MPCConfig(
-        values["horizon"], weights, altitude, values["reference_mode"], sqp, values["solver"]
+        values["horizon"],
+        weights,
+        altitude,
+        values["reference_mode"],
+        sqp,
+        values["solver"],
+        values["mode"],
     )
     reference = None
     if values["trajectory_file"]:
@@ -237,7 +249,7 @@ class MpcNode(Node):
             level, message = LEVEL_ERROR, f"fallback command: {out.reason}"
         elif tick.deadline_missed:
             level, message = LEVEL_WARN, "deadline missed"
-        elif not r.converged:
+        elif not r.converged and self.ticker.controller.config.mode == "sqp":
             level, message = LEVEL_WARN, f"SQP {r.status.value}, best iterate used"
         elif tick.time_jump:
             level, message = LEVEL_WARN, "time jumped backwards: warm start reset"

@@ -102,7 +102,8 @@ class MPCTicker:
         self.counters.ticks += 1
         self.counters.fallbacks += int(output.fallback)
         converged = output.result is not None and output.result.converged
-        self.counters.not_converged += int(not converged)
+        rti = self.controller.config.mode == "rti"  # one iteration by design
+        self.counters.not_converged += int(not converged and not rti)
         missed = (not self.lockstep) and output.solve_time > self.controller.params.dt
         self.counters.deadline_misses += int(missed)
         return TickResult(step, stamp_ns, output, missed, jump)

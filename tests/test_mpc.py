@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
+from quad2d_mpc.mpc import MPCConfig, MPCController, clamp_command, trajectory_reference
+from quad2d_mpc.qp_backend import OsqpBackend
+from quad2d_mpc.reference import loop_reference
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.model import QuadrotorParams
+
+
+def test_rti_takes_one_qp_per_tick_and_tracks():
+    params = QuadrotorParams()
+    controller = MPCController(params, MPCConfig(mode="rti"))
+    run = run_closed_loop(controller, np.zeros(6), 100)
+    assert np.all(run.sqp_iterations == 1)
+    assert run.fallbacks == 0
+    assert tracking_rmse(run.x, run.x_ref) < 0.85  # one loop, corners included
+    assert run.u.min() >= 0.0 and run.u.max() <= 10.0
+
+
+def test_failed_solve_falls_back_to_the_shifted_plan_and_recovers():
+    params = QuadrotorParams()
+    controller = MPCController(params, MPCConfig(horizon=20))
+    x = np.zeros(6)
+    first = controller.step(x, 0)
+    assert not first.fallback
+    good_backend = controller.backend
+    controller.backend = OsqpBackend({"max_iter": 1, "polishing": False})  # cannot solve
+    failed = controller.step(x, 1)
+    assert failed.fallback and "qp_failed" in failed.reason
+    # the previous plan's control for step 1, within bounds
+    np.testing.assert_allclose(failed.command, clamp_command(first.result.u[1], params))
+    controller.backend = good_backend
+    recovered = controller.step(x, 2)
+    assert not recovered.fallback and recovered.result.iterations > 0
+
+
+def test_no_plan_yet_falls_back_to_hover():
+    params = QuadrotorParams()
+    controller = MPCController(params, MPCConfig(horizon=20))
+    controller.backend = OsqpBackend({"max_iter": 1, "polishing": False})
+    out = controller.step(np.zeros(6), 0)
+    assert out.fallback
+    np.testing.assert_allclose(out.command, params.hover_thrust)
+
+
+def test_bad_states_and_modes_refused():
+    controller = MPCController(QuadrotorParams(), MPCConfig(horizon=10))
+    with pytest.raises(InvalidInputError):
+        controller.step([0, 0, np.nan, 0, 0, 0], 0)
+    with pytest.raises(InvalidInputError):
+        controller.step(np.zeros(5), 0)
+    with pytest.raises(InvalidParameterError, match="mode"):
+        MPCConfig(mode="fast")
+
+
+def test_clamp_command_never_returns_out_of_bounds_or_nan():
+    params = QuadrotorParams()
+    u = clamp_command([np.nan, 12.0], params)
+    assert u[0] == params.hover_thrust and u[1] == params.thrust_max
+    assert clamp_command([-3.0, np.inf], params).tolist() == [0.0, params.hover_thrust]
+
+
+def test_trajectory_file_reference(tmp_path):
+    x = loop_reference(0, 101)
+    path = tmp_path / "trajectory.npz"
+    np.savez(path, x=x)
+    hold = trajectory_reference(path, "hold")
+    np.testing.assert_array_equal(hold(95, 10)[-1], x[-1])
+    repeat = trajectory_reference(path, "repeat")
+    np.testing.assert_allclose(repeat(100, 101), loop_reference(100, 101))
+    np.savez(tmp_path / "bad.npz", y=x)
+    with pytest.raises(InvalidParameterError, match="trajectory_file"):
+        trajectory_reference(tmp_path / "bad.npz")
