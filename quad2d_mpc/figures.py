@@ -107,7 +107,8 @@ def _draw_events(ax: plt.Axes, events: Sequence[float] | None) -> None:
         )
 
 
-def _save(fig: plt.Figure, out: Path, **kwargs) -> Path:
+def save_figure(fig: plt.Figure, out: Path, **kwargs) -> Path:
+    """Write ``fig`` to ``out`` and close it, even if writing fails."""
     try:
         fig.savefig(out, **kwargs)
     finally:
@@ -184,7 +185,7 @@ def plot_states(
         ax.grid(True, alpha=0.4)
         ax.legend(loc="best", fontsize="small")
         fig.tight_layout()
-        paths.append(_save(fig, directory / f"{prefix}_{name}.png", dpi=100))
+        paths.append(save_figure(fig, directory / f"{prefix}_{name}.png", dpi=100))
     return paths
 
 
@@ -228,7 +229,7 @@ def plot_controls(
     ax.grid(True, alpha=0.4)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
-    return _save(fig, out, dpi=100)
+    return save_figure(fig, out, dpi=100)
 
 
 def plot_convergence(
@@ -265,7 +266,7 @@ def plot_convergence(
         ax.set_axis_off()
         if title:
             ax.set_title(title)
-        return _save(fig, out, dpi=100)
+        return save_figure(fig, out, dpi=100)
 
     fig, axes = plt.subplots(len(panels), 1, figsize=(7, 8), sharex=True)
     for ax, (key, label, log) in zip(axes, panels):
@@ -284,7 +285,7 @@ def plot_convergence(
     axes[-1].set_xlim(0.5, n_iter + 0.5)
     axes[0].set_title(title or "SQP convergence")
     fig.tight_layout()
-    return _save(fig, out, dpi=100)
+    return save_figure(fig, out, dpi=100)
 
 
 def _ground_and_limits(points: np.ndarray, margin: float) -> tuple[tuple, tuple]:
@@ -345,7 +346,7 @@ def plot_path(
     ax.grid(True, alpha=0.4)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
-    return _save(fig, out, dpi=100)
+    return save_figure(fig, out, dpi=100)
 
 
 # --------------------------------------------------------------------------- animation

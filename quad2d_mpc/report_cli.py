@@ -441,11 +441,7 @@ def plot_solve_times(
     ax.grid(True, alpha=0.4)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
-    try:
-        fig.savefig(out_path, dpi=100)
-    finally:
-        plt.close(fig)
-    return out_path
+    return figures.save_figure(fig, out_path, dpi=100)
 
 
 def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path) -> Path:
@@ -464,11 +460,7 @@ def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path)
     ax.grid(True, alpha=0.4)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
-    try:
-        fig.savefig(out_path, dpi=100)
-    finally:
-        plt.close(fig)
-    return out_path
+    return figures.save_figure(fig, out_path, dpi=100)
 
 
 def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -> Path:
@@ -481,11 +473,7 @@ def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -
     ax.set_ylim(bottom=0.0)
     ax.grid(True, alpha=0.4)
     fig.tight_layout()
-    try:
-        fig.savefig(out_path, dpi=100)
-    finally:
-        plt.close(fig)
-    return out_path
+    return figures.save_figure(fig, out_path, dpi=100)
 
 
 # --------------------------------------------------------------------------- report
