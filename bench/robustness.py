@@ -7,7 +7,8 @@ push, the distance to the reference is back within ``--recover-m`` of the
 undisturbed closed-loop run's distance at that step (same controller, no
 pushes: the reference has step corners the undisturbed run is 0.68 m RMSE
 away from, so "near the reference" alone is the wrong yardstick); the
-recovery time is the number of steps after the push from which it stays so.  A run *succeeds* when every push is recovered, py never goes below
+recovery time is the number of steps after the push from which it stays so.
+A run *succeeds* when every push is recovered, py never goes below
 ``-ground_tol`` and every command is within the thrust bounds.
 
     python -m bench.robustness --seeds 100 --amplitudes 0.5 1 2 3 [--mode sqp|rti]
