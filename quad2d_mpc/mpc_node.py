@@ -15,6 +15,7 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
@@ -48,6 +49,17 @@ from quad2d_sim.base_node import (
     run_node,
 )
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+
+# The state topic's QoS (CONTROL_QOS) with a reader queue of one: the MPC answers
+# the newest state.  States queued while the node was busy or still connecting
+# (a burst of the backlog arrives when a running simulator matches late) would
+# otherwise be answered one by one, each command for a state long gone.
+NEWEST_STATE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
 
 def mpc_param_specs() -> list[ParamSpec]:
@@ -192,7 +204,7 @@ class MpcNode(Node):
         self.reference_pub = self.create_publisher(Path, REFERENCE_TOPIC, DEFAULT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
         self._solve_gc = self.create_guard_condition(self._solve_pending)
-        self.create_subscription(Odometry, STATE_TOPIC, self._on_state, CONTROL_QOS)
+        self.create_subscription(Odometry, STATE_TOPIC, self._on_state, NEWEST_STATE_QOS)
         # A command published before the simulator's subscription has matched
         # would be lost and stall a lockstep run: hold the state until then.
         self.create_timer(0.02, self._retry_unmatched)
@@ -225,11 +237,15 @@ class MpcNode(Node):
             ticker.counters.duplicates += 1
             return
         try:
+            if stamp_ns < 0:  # no reference step before sim time 0
+                raise InvalidInputError(f"state stamp is negative ({stamp_ns} ns)")
             x = odometry_to_state(msg, theta_hint=ticker.theta_hint(ticker.step_of(stamp_ns)))
         except InvalidInputError as exc:
             ticker.counters.rejected_states += 1
             self.get_logger().error(f"state rejected, not solving: {exc}")
-            self._publish_diagnostics(stamp_ns, LEVEL_ERROR, f"state rejected: {exc}", {})
+            self._publish_diagnostics(
+                stamp_ns, LEVEL_ERROR, f"state rejected: {exc}", self._counter_values()
+            )
             return
         tick = ticker.on_state(stamp_ns, x)
         if tick is None:
@@ -243,8 +259,20 @@ class MpcNode(Node):
         self.reference_pub.publish(states_to_path(out.reference, t0, dt))
         self._report(tick)
 
+    def _counter_values(self) -> dict:
+        c = self.ticker.counters
+        return {
+            "deadline_misses": c.deadline_misses,
+            "fallbacks": c.fallbacks,
+            "not_converged": c.not_converged,
+            "time_jumps": c.time_jumps,
+            "rejected_states": c.rejected_states,
+            "duplicate_states": c.duplicates,
+            "ticks": c.ticks,
+        }
+
     def _report(self, tick) -> None:
-        out, r, c = tick.output, tick.output.result, self.ticker.counters
+        out, r = tick.output, tick.output.result
         if out.fallback:
             level, message = LEVEL_ERROR, f"fallback command: {out.reason}"
         elif tick.deadline_missed:
@@ -268,13 +296,7 @@ class MpcNode(Node):
             "u1": float(out.command[0]),
             "u2": float(out.command[1]),
             "budget_ms": (self.ticker.tick_budget or 0.0) * 1e3,
-            "deadline_misses": c.deadline_misses,
-            "fallbacks": c.fallbacks,
-            "not_converged": c.not_converged,
-            "time_jumps": c.time_jumps,
-            "rejected_states": c.rejected_states,
-            "duplicate_states": c.duplicates,
-            "ticks": c.ticks,
+            **self._counter_values(),
         }
         self._publish_diagnostics(tick.stamp_ns, level, message, values)
 

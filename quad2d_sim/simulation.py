@@ -89,24 +89,34 @@ class SimulatorCore:
             self.counters.rejected_commands += 1
             raise
         command, clipped = self.saturate(command)
-        self.counters.clamped_commands += int(clipped)
         nxt = euler_step(self.state, command, self.params)
         if not np.all(np.isfinite(nxt)):
             self.counters.rejected_commands += 1
             raise InvalidInputError("the step produced a non-finite state; state kept")
+        self.counters.clamped_commands += int(clipped)  # a refused step is not counted here
         self.state = nxt
         self.step_index += 1
         self.counters.steps += 1
         return self.state.copy()
 
     def apply_disturbance(self, dv, max_push: float = np.inf) -> None:
-        """Add (dvx, dvy, domega) to the velocities; positions and angle untouched."""
+        """Add (dvx, dvy, domega) to the velocities; positions and angle untouched.
+
+        A malformed push, or one that would make the state non-finite, raises
+        InvalidInputError and leaves the state unchanged.
+        """
         try:
             push = validate_disturbance(dv, max_push)
         except InvalidInputError:
             self.counters.rejected_disturbances += 1
             raise
-        self.state[list(DISTURBED_STATES)] += push
+        idx = list(DISTURBED_STATES)
+        with np.errstate(over="ignore", invalid="ignore"):
+            pushed = self.state[idx] + push
+        if not np.all(np.isfinite(pushed)):
+            self.counters.rejected_disturbances += 1
+            raise InvalidInputError("the push produced a non-finite state; state kept")
+        self.state[idx] = pushed
         self.counters.disturbances_applied += 1
 
 

@@ -221,7 +221,13 @@ class SimulatorNode(Node):
         self.core.step(u)  # validated already; saturation counted in the core
         self._applied, _ = self.core.saturate(u)
         for push in pushes:
-            self.core.apply_disturbance(push, self.cfg["max_push"])
+            # Checked against max_push on arrival (the bound may have changed since,
+            # and two pushes for one step add up); the core still refuses a push
+            # that would make the state non-finite (counted there).
+            try:
+                self.core.apply_disturbance(push)
+            except InvalidInputError as exc:
+                self.get_logger().warn(f"disturbance not applied: {exc}")
         self._publish_state()
         if self._done() and not self.finished:
             self.finished = True
@@ -259,6 +265,7 @@ class SimulatorNode(Node):
         pushes = list(self._pushes.values())
         self._pushes.clear()
         self._step_and_publish(self.held_command, pushes)
+        self._check_command_age()  # WARN / ERROR / OK go out when the level changes
 
     def _lockstep_watchdog(self) -> None:
         if self.finished:

@@ -1,0 +1,764 @@
+"""Our SQP against CasADi + Ipopt, both timed in the same run (issue 6).
+
+(a) Offline plan (N = 100, tuned weights, hard py >= 0, start y = 0): our
+    SQP with each QP backend against Ipopt on the identical NLP (the same
+    cost including its constant, the same constraints, the same start).
+    The CasADi solver object is built once, outside the timed region; only
+    the ``solver(...)`` call is timed.  For ours, the problem and the backend
+    object are built outside the timed region as well; the QP workspace set-up
+    (on the first QP) is inside, as Ipopt's symbolic analysis is inside its call.
+(b) MPC tick over the report's 300-step scenario (with unit pushes, seed 3,
+    and without): our full SQP and RTI with the persistent PIQP and OSQP
+    workspaces, and a CasADi + Ipopt NMPC on the same horizon problem (H = 50,
+    tuned weights, terminal weight Q, soft py >= 0 on steps 2..H with the
+    same L1 + L2 penalty, thrust in [0, 10]), warm-started from its previous
+    solution shifted by one step, one nlpsol object for all ticks (only the
+    parameters x_init and the reference window change).  Every controller
+    drives the same plant (``SimulatorCore``, same pushes, applied after the
+    step from k to k+1 as in ``run_closed_loop``).  No wall-clock budget:
+    ours stops at its tolerance or 30 SQP iterations, as in lockstep.
+
+    python -m bench.bench_compare [--repeats 10] [--steps 300] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import casadi as ca
+import numpy as np
+
+from bench.common import (
+    MONITOR,
+    TimedBackend,
+    fmt,
+    header_lines,
+    output_dir,
+    stats,
+    table,
+    write_outputs,
+)
+from quad2d_mpc.closed_loop import loop_metrics
+from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_mpc.ocp import AltitudeMode, TrajectoryProblem
+from quad2d_mpc.planner import PlanConfig, build_plan_problem
+from quad2d_mpc.qp_backend import make_backend
+from quad2d_mpc.reference import loop_reference
+from quad2d_mpc.sqp import solve_sqp
+from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, QuadrotorParams, euler_step
+from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
+
+PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent")
+MPC_CONFIGS = (
+    ("sqp", "piqp-persistent"),
+    ("sqp", "osqp-persistent"),
+    ("rti", "piqp-persistent"),
+    ("rti", "osqp-persistent"),
+)
+IPOPT_BASE_OPTIONS = {
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "print_time": 0,
+    "record_time": True,  # t_wall_total in stats()
+}
+
+
+# --------------------------------------------------------------------- CasADi models
+def _dynamics(x, u, p: QuadrotorParams):
+    """Continuous vector field f(x, u) of SPEC §1, written from the spec."""
+    thrust = u[0] + u[1]
+    return ca.vertcat(
+        x[1],
+        -thrust * ca.sin(x[4]) / p.mass,
+        x[3],
+        thrust * ca.cos(x[4]) / p.mass - p.gravity,
+        x[5],
+        p.arm_length * (u[0] - u[1]) / p.inertia,
+    )
+
+
+def _quad(e, w):
+    return 0.5 * ca.dot(e, ca.vertcat(*w) * e)
+
+
+def build_ipopt_plan(problem: TrajectoryProblem, tol: float):
+    """nlpsol for the offline NLP of ``problem`` (hard or no altitude), with its bounds."""
+    p, N = problem.params, problem.horizon
+    w = problem.weights
+    y = ca.SX.sym("y", problem.n_y)
+    X = [y[8 * k : 8 * k + 6] for k in range(N + 1)]
+    U = [y[8 * k + 6 : 8 * k + 8] for k in range(N)]
+    xr = problem.x_ref
+    cost = 0
+    g = [X[0] - problem.x_init]
+    for k in range(N):
+        cost += _quad(X[k] - xr[k], w.state) + _quad(U[k], w.control)
+        g.append(X[k + 1] - X[k] - p.dt * _dynamics(X[k], U[k], p))
+    cost += _quad(X[N] - xr[N], w.terminal)
+    lbx = np.full(problem.n_y, -np.inf)
+    ubx = np.full(problem.n_y, np.inf)
+    lbx[problem.control_index] = p.thrust_min
+    ubx[problem.control_index] = p.thrust_max
+    if problem.altitude.mode is AltitudeMode.HARD:
+        lbx[problem.state_index[:, PY]] = problem.altitude.py_min
+    opts = {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol}
+    solver = ca.nlpsol("plan", "ipopt", {"x": y, "f": cost, "g": ca.vertcat(*g)}, opts)
+    return solver, lbx, ubx
+
+
+class IpoptNMPC:
+    """CasADi + Ipopt NMPC on the MPC's horizon problem, one nlpsol for every tick.
+
+    Decision vector ``[x0, u0, ..., x(H-1), u(H-1), xH, s_2 .. s_H]``;
+    parameters ``[x_init; x_ref (H+1, 6) row-major]``.  Cost: the tuned
+    stage cost, terminal weight, ``l1 Σ s + ½ l2 Σ s²``; constraints: Euler
+    dynamics, ``py_k + s_k >= py_min`` (k = 2..H), ``s >= 0``, thrust bounds.
+    Warm start: the previous solution shifted by one step (last control
+    repeated, last state its Euler step), its x0 replaced by the measurement;
+    with ``warm_duals`` also the shifted multipliers and Ipopt's
+    ``warm_start_init_point``.
+    """
+
+    def __init__(self, mpc: MPCConfig, params: QuadrotorParams, tol: float, warm_duals: bool):
+        H, p, w, alt = mpc.horizon, params, mpc.weights, mpc.altitude
+        self.H, self.params, self.warm_duals = H, params, warm_duals
+        self.n_y = 8 * H + 6
+        self.n_s = H - 1
+        v = ca.SX.sym("v", self.n_y + self.n_s)
+        par = ca.SX.sym("p", STATE_DIM * (H + 2))
+        x_init = par[:STATE_DIM]
+        X = [v[8 * k : 8 * k + 6] for k in range(H + 1)]
+        U = [v[8 * k + 6 : 8 * k + 8] for k in range(H)]
+        S = v[self.n_y :]
+        xr = [par[STATE_DIM * (k + 1) : STATE_DIM * (k + 2)] for k in range(H + 1)]
+        cost = alt.l1_penalty * ca.sum1(S) + 0.5 * alt.l2_penalty * ca.dot(S, S)
+        g = [X[0] - x_init]
+        for k in range(H):
+            cost += _quad(X[k] - xr[k], w.state) + _quad(U[k], w.control)
+            g.append(X[k + 1] - X[k] - p.dt * _dynamics(X[k], U[k], p))
+        cost += _quad(X[H] - xr[H], w.terminal)
+        g += [X[k][2] + S[k - 2] for k in range(2, H + 1)]
+        self.n_eq = STATE_DIM * (H + 1)
+        self.lbg = np.r_[np.zeros(self.n_eq), np.full(self.n_s, alt.py_min)]
+        self.ubg = np.r_[np.zeros(self.n_eq), np.full(self.n_s, np.inf)]
+        self.lbx = np.full(self.n_y + self.n_s, -np.inf)
+        self.ubx = np.full(self.n_y + self.n_s, np.inf)
+        for k in range(H):
+            self.lbx[8 * k + 6 : 8 * k + 8] = p.thrust_min
+            self.ubx[8 * k + 6 : 8 * k + 8] = p.thrust_max
+        self.lbx[self.n_y :] = 0.0
+        opts = {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol}
+        if warm_duals:
+            opts.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.warm_start_bound_push": 1e-6,
+                    "ipopt.warm_start_mult_bound_push": 1e-6,
+                    "ipopt.mu_init": 1e-4,
+                }
+            )
+        nlp = {"x": v, "p": par, "f": cost, "g": ca.vertcat(*g)}
+        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        self.reference_mode = mpc.reference_mode
+        self.reset()
+
+    def reset(self) -> None:
+        self._v = None
+        self._lam_x = None
+        self._lam_g = None
+
+    def _warm_start(self, x: np.ndarray) -> np.ndarray:
+        H, p = self.H, self.params
+        if self._v is None:
+            xs = np.repeat(x[None, :], H + 1, axis=0)
+            us = np.full((H, CONTROL_DIM), p.hover_thrust)
+            s = np.zeros(self.n_s)
+        else:
+            y = self._v[: self.n_y]
+            xs = np.vstack([y[8 * k : 8 * k + 6] for k in range(H + 1)])
+            us = np.vstack([y[8 * k + 6 : 8 * k + 8] for k in range(H)])
+            last = euler_step(xs[-1], us[-1], p)
+            xs = np.vstack([xs[1:], last[None, :]])
+            us = np.vstack([us[1:], us[-1:]])
+            s_old = self._v[self.n_y :]
+            s = np.r_[s_old[1:], s_old[-1:]]
+        xs[0] = x
+        v = np.empty(self.n_y + self.n_s)
+        for k in range(H):
+            v[8 * k : 8 * k + 6] = xs[k]
+            v[8 * k + 6 : 8 * k + 8] = us[k]
+        v[8 * H : 8 * H + 6] = xs[H]
+        v[self.n_y :] = s
+        return v
+
+    def _shifted_duals(self):
+        lx, lg = self._lam_x, self._lam_g
+        lx_new = np.zeros_like(lx)
+        lx_new[: self.n_y - 8] = lx[8 : self.n_y]
+        lx_new[self.n_y - 8 : self.n_y] = lx[self.n_y - 8 : self.n_y]
+        sx = lx[self.n_y :]
+        lx_new[self.n_y :] = np.r_[sx[1:], sx[-1:]]
+        eq = lg[: self.n_eq].reshape(self.H + 1, STATE_DIM)
+        eq = np.vstack([eq[1:], eq[-1:]]).ravel()
+        ineq = lg[self.n_eq :]
+        return lx_new, np.r_[eq, ineq[1:], ineq[-1:]]
+
+    def step(self, x: np.ndarray, k: int) -> dict:
+        """One tick: warm start, solve (timed on its own), first control."""
+        t0 = time.perf_counter()
+        ref = loop_reference(k, self.H + 1, self.reference_mode)
+        par = np.r_[x, ref.ravel()]
+        v0 = self._warm_start(x)
+        kwargs = {}
+        if self.warm_duals and self._lam_x is not None:
+            kwargs["lam_x0"], kwargs["lam_g0"] = self._shifted_duals()
+        t1 = time.perf_counter()
+        res = self.solver(
+            x0=v0, p=par, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, **kwargs
+        )
+        t2 = time.perf_counter()
+        st = self.solver.stats()
+        v = np.asarray(res["x"]).ravel()
+        if np.all(np.isfinite(v)):
+            self._v = v
+            self._lam_x = np.asarray(res["lam_x"]).ravel()
+            self._lam_g = np.asarray(res["lam_g"]).ravel()
+            u = v[6:8].copy()
+        else:
+            u = np.full(CONTROL_DIM, self.params.hover_thrust)
+        u = np.clip(u, self.params.thrust_min, self.params.thrust_max)
+        t3 = time.perf_counter()
+        return {
+            "command": u,
+            "tick_time": t3 - t0,
+            "solve_call_time": t2 - t1,
+            "ipopt_wall": float(st.get("t_wall_total", np.nan)),
+            "function_eval": float(sum(v for k, v in st.items() if k.startswith("t_wall_nlp_"))),
+            "iterations": int(st["iter_count"]),
+            "success": bool(st["success"]),
+            "status": st["return_status"],
+            "cost": float(res["f"]),
+        }
+
+
+# ------------------------------------------------------------------ (a) offline plan
+def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
+    problem = build_plan_problem(PlanConfig(horizon=horizon))
+    z0 = problem.initial_guess("zero")
+    settings = PlanConfig().sqp
+    rows = []
+    for name in PLAN_BACKENDS:
+        MONITOR.sample()
+        walls, split = [], []
+        for _ in range(repeats):
+            backend = make_backend(name)
+            t0 = time.perf_counter()
+            r = solve_sqp(problem, z0, settings, backend)
+            walls.append(time.perf_counter() - t0)
+            h = r.history_arrays()
+            split.append(
+                [h["assembly_time"].sum(), h["qp_time"].sum(), h["line_search_time"].sum()]
+            )
+        split = np.mean(split, axis=0)
+        qp_iters = r.history_arrays()["qp_iterations"]
+        rows.append(
+            {
+                "solver": f"ours SQP + {name}",
+                "status": r.status.value,
+                "iterations": r.iterations,
+                "cost": r.cost,
+                "violation": r.violation,
+                "wall_s": stats(walls),
+                "assembly_s": float(split[0]),
+                "qp_s": float(split[1]),
+                "line_search_s": float(split[2]),
+                "per_iteration_ms": 1e3 * float(np.median(walls)) / max(r.iterations, 1),
+                "qp_per_iteration_ms": 1e3 * float(split[1]) / max(r.iterations, 1),
+                "qp_inner_iterations_median": float(np.median(qp_iters)) if qp_iters.size else None,
+            }
+        )
+    for tol in ipopt_tols:
+        MONITOR.sample()
+        t_build = time.perf_counter()
+        solver, lbx, ubx = build_ipopt_plan(problem, tol)
+        build = time.perf_counter() - t_build
+        walls, ipopt_walls = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = solver(x0=z0[: problem.n_y], lbx=lbx, ubx=ubx, lbg=0, ubg=0)
+            walls.append(time.perf_counter() - t0)
+            st = solver.stats()
+            ipopt_walls.append(st.get("t_wall_total", np.nan))
+        z = np.asarray(res["x"]).ravel()
+        fn_keys = [k for k in st if k.startswith("t_wall_nlp_")]
+        rows.append(
+            {
+                "solver": f"CasADi + Ipopt (tol {tol:g})",
+                "status": st["return_status"],
+                "iterations": int(st["iter_count"]),
+                "cost": float(res["f"]),
+                "cost_by_our_function": problem.cost(z),
+                "violation": problem.violation(z),
+                "wall_s": stats(walls),
+                "build_s_untimed": build,
+                "ipopt_t_wall_total_median_s": float(np.median(ipopt_walls)),
+                "nlp_function_eval_s": float(sum(st[k] for k in fn_keys)),
+                "per_iteration_ms": 1e3 * float(np.median(walls)) / max(st["iter_count"], 1),
+            }
+        )
+    ours = [r for r in rows if r["solver"].startswith("ours")]
+    ipopt = [r for r in rows if r["solver"].startswith("CasADi")]
+    best = min(ours, key=lambda r: r["wall_s"]["median"])
+    ref = ipopt[0]
+    summary = {
+        "best_ours": best["solver"],
+        "best_ours_median_s": best["wall_s"]["median"],
+        "ipopt_reference": ref["solver"],
+        "ipopt_median_s": ref["wall_s"]["median"],
+        "ratio_ours_over_ipopt": best["wall_s"]["median"] / ref["wall_s"]["median"],
+        "ratios_vs_each_ipopt": {
+            r["solver"]: best["wall_s"]["median"] / r["wall_s"]["median"] for r in ipopt
+        },
+        "cost_rel_diff_vs_ipopt": abs(best["cost"] - ref["cost"]) / abs(ref["cost"]),
+    }
+    return {"horizon": horizon, "repeats": repeats, "rows": rows, "summary": summary}
+
+
+def plan_markdown(p: dict) -> str:
+    rows = []
+    for r in p["rows"]:
+        w = r["wall_s"]
+        rows.append(
+            [
+                r["solver"],
+                r["status"],
+                r["iterations"],
+                fmt(r["cost"], 6),
+                fmt(w["median"], 3),
+                fmt(w["p90"], 3),
+                fmt(w["max"], 3),
+                fmt(r["per_iteration_ms"], 2),
+                fmt(r.get("qp_s"), 3),
+            ]
+        )
+    s = p["summary"]
+    lines = [
+        f"### (a) Offline plan, N = {p['horizon']}, tuned weights, hard py >= 0, "
+        f"start y = 0, {p['repeats']} repeats each",
+        "",
+        table(
+            [
+                "solver",
+                "status",
+                "iterations",
+                "final cost",
+                "median s",
+                "p90 s",
+                "max s",
+                "ms / iteration",
+                "QP solve s",
+            ],
+            rows,
+        ),
+        "",
+        f"Best of ours: {s['best_ours']} at {s['best_ours_median_s']:.3f} s median; "
+        f"{s['ipopt_reference']} at {s['ipopt_median_s']:.3f} s median: "
+        f"ratio ours / Ipopt = **{s['ratio_ours_over_ipopt']:.2f}** "
+        f"(bar: <= 1.5; "
+        + ", ".join(f"vs {k}: {v:.2f}" for k, v in s["ratios_vs_each_ipopt"].items())
+        + f"). Cost difference {100 * s['cost_rel_diff_vs_ipopt']:.2e} % (bar: 0.1 %).",
+        "",
+        "Ipopt: the nlpsol object is built once outside the timed region (build time "
+        + ", ".join(f"{r['build_s_untimed']:.2f} s" for r in p["rows"] if "build_s_untimed" in r)
+        + "); only the solve call is timed.  Ipopt's own t_wall_total (median): "
+        + ", ".join(
+            f"{r['ipopt_t_wall_total_median_s']:.3f} s"
+            for r in p["rows"]
+            if "ipopt_t_wall_total_median_s" in r
+        )
+        + ".  Ours: problem and backend objects built outside, QP workspace set-up inside.",
+    ]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------- (b) MPC tick
+def _closed_loop(tick, params: QuadrotorParams, steps: int, pushes: dict) -> dict:
+    """Drive SimulatorCore from x0 = 0 with ``tick(x, k) -> (command, record)``."""
+    sim = SimulatorCore(params, np.zeros(STATE_DIM))
+    xs = np.zeros((steps + 1, STATE_DIM))
+    us = np.zeros((steps, CONTROL_DIM))
+    records = []
+    xs[0] = sim.state
+    for k in range(steps):
+        u, rec = tick(sim.state.copy(), k)
+        us[k] = u
+        records.append(rec)
+        sim.step(u)
+        if k in pushes:
+            sim.apply_disturbance(pushes[k])
+        xs[k + 1] = sim.state
+    x_ref = loop_reference(0, steps + 1, "repeat")
+    metrics = loop_metrics(xs, us, x_ref, (params.thrust_min, params.thrust_max))
+    arrays = {key: np.array([r[key] for r in records]) for key in records[0] if key != "command"}
+    return {"a": arrays, "records": records, "metrics": metrics, "x": xs}
+
+
+def _repeated(make_tick, params, steps: int, pushes: dict, repeats: int, time_key: str) -> dict:
+    """``repeats`` fresh closed-loop runs; tick statistics pooled and per-tick minimum.
+
+    Every controller here is deterministic, so each run repeats the same
+    ticks; the minimum over the runs of each tick's time filters the VM's
+    stalls out (the same iterations, the cheapest execution seen).
+    """
+    runs = []
+    for _ in range(repeats):
+        MONITOR.sample()
+        runs.append(_closed_loop(make_tick(), params, steps, pushes))
+    t = np.vstack([r["a"][time_key] for r in runs])  # (repeats, steps) s
+    it = np.vstack([r["a"]["iterations"] for r in runs])
+    return {
+        "runs": runs,
+        "times": t,
+        "summary": {
+            "repeats": repeats,
+            "tick_ms": stats(t.ravel(), 1e3),
+            "tick_ms_per_run_p99": [float(np.percentile(row, 99) * 1e3) for row in t],
+            "tick_ms_min_of_repeats": stats(t.min(axis=0), 1e3),
+            "iterations": stats(it[0]),
+            "identical_across_repeats": bool(
+                np.all(it == it[0])
+                and max(np.max(np.abs(r["x"] - runs[0]["x"])) for r in runs) == 0
+            ),
+            "tick_times_ms": (t[0] * 1e3).tolist(),
+            **runs[0]["metrics"],
+        },
+    }
+
+
+def run_ours(mode: str, solver: str, steps: int, pushes: dict, repeats: int) -> dict:
+    params = QuadrotorParams()
+
+    def make_tick():
+        controller = MPCController(params, MPCConfig(mode=mode, solver=solver))
+        timed = TimedBackend(controller.backend)
+        controller.backend = timed
+
+        def tick(x, k):
+            t_qp, n_qp, it_qp = timed.time, timed.calls, timed.qp_iterations
+            out = controller.step(x, k)
+            r = out.result
+            h = r.history_arrays() if r is not None and r.history else None
+            return out.command, {
+                "tick": out.solve_time,
+                "iterations": r.iterations if r else 0,
+                "converged": bool(r and r.converged),
+                "fallback": out.fallback,
+                "qp_time": timed.time - t_qp,
+                "qp_calls": timed.calls - n_qp,
+                "qp_inner_iterations": timed.qp_iterations - it_qp,
+                "assembly_time": float(h["assembly_time"].sum()) if h else 0.0,
+                "line_search_time": float(h["line_search_time"].sum()) if h else 0.0,
+            }
+
+        return tick
+
+    rep = _repeated(make_tick, params, steps, pushes, repeats, "tick")
+    a = {
+        k: np.concatenate([r["a"][k] for r in rep["runs"]]).astype(float)
+        for k in rep["runs"][0]["a"]
+    }
+    qp_calls = a["qp_calls"].sum()
+    return {
+        "controller": f"ours {mode} + {solver}",
+        **rep["summary"],
+        "converged_fraction": float(rep["runs"][0]["a"]["converged"].mean()),
+        "fallbacks": int(rep["runs"][0]["a"]["fallback"].sum()),
+        "qp_ms_per_qp_mean": 1e3 * a["qp_time"].sum() / max(qp_calls, 1),
+        "qp_calls_per_tick_mean": float(a["qp_calls"].mean()),
+        "qp_inner_iterations_per_qp_mean": float(a["qp_inner_iterations"].sum() / max(qp_calls, 1)),
+        "split_mean_ms": {
+            "tick": 1e3 * float(a["tick"].mean()),
+            "qp_solve": 1e3 * float(a["qp_time"].mean()),
+            "qp_assembly": 1e3 * float(a["assembly_time"].mean()),
+            "line_search": 1e3 * float(a["line_search_time"].mean()),
+            "other_python": 1e3
+            * float((a["tick"] - a["qp_time"] - a["assembly_time"] - a["line_search_time"]).mean()),
+        },
+    }
+
+
+def run_ipopt(nmpc: IpoptNMPC, steps: int, pushes: dict, label: str, repeats: int) -> dict:
+    def make_tick():
+        nmpc.reset()
+
+        def tick(x, k):
+            r = nmpc.step(x, k)
+            return r["command"], r
+
+        return tick
+
+    rep = _repeated(make_tick, nmpc.params, steps, pushes, repeats, "tick_time")
+    a = {
+        k: np.concatenate([r["a"][k] for r in rep["runs"]])
+        for k in ("tick_time", "solve_call_time", "ipopt_wall", "function_eval", "iterations")
+    }
+    statuses: dict[str, int] = {}
+    for r in rep["runs"][0]["records"]:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    return {
+        "controller": label,
+        **rep["summary"],
+        "converged_fraction": float(rep["runs"][0]["a"]["success"].mean()),
+        "ms_per_ipopt_iteration": 1e3
+        * float(a["solve_call_time"].sum() / max(a["iterations"].sum(), 1)),
+        "split_mean_ms": {
+            "tick": 1e3 * float(a["tick_time"].mean()),
+            "solve_call": 1e3 * float(a["solve_call_time"].mean()),
+            "ipopt_t_wall_total": 1e3 * float(a["ipopt_wall"].mean()),
+            "nlp_function_evals": 1e3 * float(a["function_eval"].mean()),
+        },
+        "statuses": statuses,
+    }
+
+
+def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats: int) -> dict:
+    params = QuadrotorParams()
+    mpc = MPCConfig()
+    t0 = time.perf_counter()
+    variants = [("CasADi + Ipopt NMPC (primal warm start)", False)]
+    if warm_duals:
+        variants.append(("CasADi + Ipopt NMPC (primal + dual warm start)", True))
+    nmpcs = [(label, IpoptNMPC(mpc, params, ipopt_tol, wd)) for label, wd in variants]
+    build = time.perf_counter() - t0
+    scenarios = []
+    for name, short, pushes in (
+        ("no pushes", "none", {}),
+        (f"U(-1,1) every 25 steps, seed {seed}", f"seed {seed}", disturbance_schedule(steps, seed)),
+    ):
+        print(f"  scenario: {name}", flush=True)
+        rows = []
+        for mode, solver in MPC_CONFIGS:
+            print(f"    ours {mode} + {solver}", flush=True)
+            rows.append(run_ours(mode, solver, steps, pushes, repeats))
+        for label, n in nmpcs:
+            print(f"    {label}", flush=True)
+            rows.append(run_ipopt(n, steps, pushes, label, repeats))
+        ipopt = rows[len(MPC_CONFIGS)]
+        for r in rows[: len(MPC_CONFIGS)]:
+            raw = ipopt["tick_ms"]["p99"] / r["tick_ms"]["p99"]
+            filt = ipopt["tick_ms_min_of_repeats"]["p99"] / r["tick_ms_min_of_repeats"]["p99"]
+            r["ipopt_p99_over_ours_p99"] = raw
+            r["ipopt_p99_over_ours_p99_min_of_repeats"] = filt
+            r["at_least_2x_faster_at_p99"] = bool(raw >= 2.0)
+        scenarios.append({"pushes": name, "short": short, "rows": rows})
+    return {
+        "steps": steps,
+        "horizon": mpc.horizon,
+        "repeats": repeats,
+        "ipopt_tol": ipopt_tol,
+        "ipopt_build_s_untimed": build,
+        "our_settings": {
+            "max_sqp_iterations": mpc.sqp.max_iterations,
+            "tolerance": mpc.sqp.tolerance,
+            "step_tolerance": mpc.sqp.step_tolerance,
+            "time_budget": None,
+        },
+        "scenarios": scenarios,
+    }
+
+
+def mpc_markdown(m: dict) -> str:
+    lines = [
+        f"### (b) MPC tick, H = {m['horizon']}, {m['steps']} steps, x0 = 0, "
+        f"no wall-clock budget (ours: tolerance {m['our_settings']['tolerance']:g} "
+        f"or {m['our_settings']['max_sqp_iterations']} SQP iterations; Ipopt tol "
+        f"{m['ipopt_tol']:g}, exact Hessian, MUMPS), {m['repeats']} runs of each",
+        "",
+        "Tick times pooled over all runs (raw, includes the VM's stalls), and the p99 / max "
+        "of each tick's minimum over the runs (every controller is deterministic: each run "
+        "repeats the same ticks, so the minimum filters the stalls out).  Iterations, "
+        "convergence and the closed-loop figures are the first run's.",
+        "",
+    ]
+    header = [
+        "controller",
+        "tick median ms",
+        "p90 ms",
+        "p99 ms",
+        "max ms",
+        "p99 / max ms, min of runs",
+        "iters median / p99 / max",
+        "converged",
+        "RMSE m",
+        "min py m",
+        "final θ rad",
+        "Ipopt p99 / ours p99 (raw; min of runs)",
+    ]
+    for sc in m["scenarios"]:
+        rows = []
+        for r in sc["rows"]:
+            t, it, tm = r["tick_ms"], r["iterations"], r["tick_ms_min_of_repeats"]
+            ratio = r.get("ipopt_p99_over_ours_p99")
+            ratio_cell = "—"
+            if ratio is not None:
+                filt = r["ipopt_p99_over_ours_p99_min_of_repeats"]
+                ratio_cell = f"{ratio:.2f}; {filt:.2f} ({'≥ 2×' if ratio >= 2 else '< 2×'})"
+            rows.append(
+                [
+                    r["controller"],
+                    fmt(t["median"], 2),
+                    fmt(t["p90"], 2),
+                    fmt(t["p99"], 2),
+                    fmt(t["max"], 2),
+                    f"{fmt(tm['p99'], 2)} / {fmt(tm['max'], 2)}",
+                    f"{it['median']:.0f} / {it['p99']:.0f} / {it['max']:.0f}",
+                    f"{100 * r['converged_fraction']:.0f} %",
+                    fmt(r["rmse_m"], 3),
+                    fmt(r["min_py_m"], 3),
+                    fmt(r["final_theta_rad"], 2),
+                    ratio_cell,
+                ]
+            )
+        lines += [f"**Pushes: {sc['pushes']}**", "", table(header, rows), ""]
+    rows = []
+    for sc in m["scenarios"]:
+        for r in sc["rows"]:
+            s = r["split_mean_ms"]
+            if "qp_solve" in s:
+                rows.append(
+                    [
+                        sc["short"],
+                        r["controller"],
+                        fmt(s["tick"], 2),
+                        fmt(r["qp_calls_per_tick_mean"], 1),
+                        fmt(r["qp_ms_per_qp_mean"], 3),
+                        fmt(r["qp_inner_iterations_per_qp_mean"], 1),
+                        fmt(s["qp_solve"], 2),
+                        fmt(s["qp_assembly"], 2),
+                        fmt(s["line_search"], 2),
+                        fmt(s["other_python"], 2),
+                    ]
+                )
+            else:
+                rows.append(
+                    [
+                        sc["short"],
+                        r["controller"],
+                        fmt(s["tick"], 2),
+                        f"{r['iterations']['mean']:.1f} Ipopt it.",
+                        f"{r['ms_per_ipopt_iteration']:.3f} / Ipopt it.",
+                        "—",
+                        f"solve call {s['solve_call']:.2f} (Ipopt t_wall_total "
+                        f"{s['ipopt_t_wall_total']:.2f})",
+                        f"NLP function evals {s['nlp_function_evals']:.2f}",
+                        "—",
+                        f"{s['tick'] - s['solve_call']:.2f} (shift, extraction)",
+                    ]
+                )
+    lines += [
+        "**Where the tick time goes (means per tick over all runs, ms)**",
+        "",
+        table(
+            [
+                "pushes",
+                "controller",
+                "tick mean",
+                "QPs / tick",
+                "ms / QP",
+                "QP solver iters / QP",
+                "QP solve",
+                "QP assembly",
+                "line search",
+                "rest (Python: warm start, filter, KKT check, bookkeeping)",
+            ],
+            rows,
+        ),
+        "",
+        f"Ipopt: nlpsol objects built once before the runs ({m['ipopt_build_s_untimed']:.2f} s, "
+        "untimed); per tick only the parameters (x_init, reference window), the shifted "
+        "warm start and the bounds are passed.  Its tick time includes the warm-start shift "
+        "and result extraction (as ours includes everything inside MPCController.step).",
+    ]
+    same = all(r["identical_across_repeats"] for sc in m["scenarios"] for r in sc["rows"])
+    lines.append(
+        "Runs identical across repeats (iterations and trajectory): "
+        + ("yes, all." if same else "NO for some rows (see JSON).")
+    )
+    return "\n".join(lines)
+
+
+def plot_ticks(m: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(m["scenarios"]), figsize=(12, 4.5), sharey=True)
+    for ax, sc in zip(np.atleast_1d(axes), m["scenarios"]):
+        for r in sc["rows"]:
+            t = np.sort(r["tick_times_ms"])
+            ax.plot(t, np.arange(1, t.size + 1) / t.size, label=r["controller"])
+        ax.set_xscale("log")
+        ax.set_xlabel("tick time, ms")
+        ax.set_title(sc["pushes"])
+        ax.grid(True, which="both", alpha=0.3)
+    np.atleast_1d(axes)[0].set_ylabel("fraction of ticks ≤ t")
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=10, help="offline plan repeats (>= 10)")
+    parser.add_argument("-N", "--horizon", type=int, default=100, help="offline plan N")
+    parser.add_argument("--steps", type=int, default=300, help="closed-loop steps")
+    parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument(
+        "--plan-ipopt-tol",
+        type=float,
+        nargs="+",
+        default=[1e-8, 1e-4],
+        help="Ipopt tol for the plan rows (the first is the reference of the ratio)",
+    )
+    parser.add_argument("--mpc-ipopt-tol", type=float, default=1e-4)
+    parser.add_argument("--mpc-repeats", type=int, default=3, help="closed-loop runs of each")
+    parser.add_argument(
+        "--no-dual-warm-start",
+        action="store_true",
+        help="skip the Ipopt NMPC variant warm-started with shifted multipliers",
+    )
+    parser.add_argument("--skip-plan", action="store_true")
+    parser.add_argument("--skip-mpc", action="store_true")
+    parser.add_argument("--out", help="output folder (default runs/bench/bench_compare)")
+    args = parser.parse_args()
+    out = output_dir(args.out, "bench_compare")
+    data: dict = {"args": vars(args)}
+    parts = header_lines(
+        "bench_compare", "python -m bench." + " ".join(["bench_compare"] + sys.argv[1:])
+    )
+    monitor = MONITOR.start()
+    n_head = len(parts)
+    parts.append("")
+    if not args.skip_plan:
+        print("(a) offline plan ...", flush=True)
+        data["plan"] = bench_plan(args.repeats, args.horizon, args.plan_ipopt_tol)
+        parts += [plan_markdown(data["plan"]), ""]
+    if not args.skip_mpc:
+        print("(b) MPC tick ...", flush=True)
+        data["mpc"] = bench_mpc(
+            args.steps, args.seed, args.mpc_ipopt_tol, not args.no_dual_warm_start, args.mpc_repeats
+        )
+        parts += [mpc_markdown(data["mpc"]), ""]
+        plot_ticks(data["mpc"], out / "tick_time_cdf.png")
+        parts.append("Plot: `tick_time_cdf.png` (CDF of tick times, log x).")
+    parts.insert(n_head, monitor.line())
+    data["concurrent_processes"] = monitor.stop()
+    write_outputs(out, "bench_compare", data, "\n".join(parts))
+
+
+if __name__ == "__main__":
+    main()
