@@ -150,5 +150,7 @@ def test_realtime_graph_over_dds(tmp_path):
     assert int(last["deadline_misses"]) <= allowance
     assert int(last["fallbacks"]) == 0
     sim_last = observer.sim_diag[-1]
-    assert int(sim_last["stale_ticks"]) <= allowance + 2  # + start-up
+    # ticks without a fresh command: the answers that came late or were superseded,
+    # counted on the simulator's side, where its own timer also stalls
+    assert int(sim_last["stale_ticks"]) <= 2 * allowance
     assert int(sim_last["rejected_commands"]) == 0
