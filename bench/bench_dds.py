@@ -35,11 +35,14 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
 from bench.common import (
+    DOMAIN_COUNT,
+    DOMAIN_FIRST,
     MONITOR,
     fmt,
     header_lines,
@@ -156,8 +159,22 @@ def make_ros(domain: int):
             )
             self.ping_pub = self.create_publisher(Float64MultiArray, PING_TOPIC, CONTROL_QOS)
             self.create_subscription(Float64MultiArray, PONG_TOPIC, self._pong, CONTROL_QOS)
+            self.expect()
+            # Another run that lands on this domain would mix its messages in.
+            self.create_timer(1.0, self._check_graph)
+
+        def expect(self, *names: str) -> None:
+            """The nodes that belong in the domain now (besides this one)."""
+            self.expected = Counter(("bench_observer",) + names)
+
+        def _check_graph(self) -> None:
+            seen = Counter(n for n, _ in self.get_node_names_and_namespaces())
+            extra = seen - self.expected
+            for name, count in extra.items():
+                self.foreign[name] = max(self.foreign.get(name, 0), count)
 
         def clear(self) -> None:
+            self.foreign: dict[str, int] = {}
             self.states: list[tuple[int, int, int, int]] = []  # step, src, rcv, cb (ns)
             self.thrusts: list[tuple[int, int, int]] = []  # src, rcv, cb
             self.mpc_diag: list[tuple[int, dict]] = []  # src, values
@@ -214,10 +231,10 @@ def make_ros(domain: int):
     return node, executor, spin_until, shutdown, Float64MultiArray, STATE_TOPIC, THRUST_TOPIC
 
 
-def pick_domain(first: int, tries: int = 10):
+def pick_domain(first: int, tries: int = DOMAIN_COUNT):
     """The first domain from ``first`` on where no other node shows up within 1.5 s."""
     for i in range(tries):
-        domain = 150 + (first - 150 + 7 * i) % 50
+        domain = DOMAIN_FIRST + (first - DOMAIN_FIRST + i) % DOMAIN_COUNT
         os.environ["ROS_DOMAIN_ID"] = str(domain)
         ros = make_ros(domain)
         node, _, spin_until, shutdown = ros[0], ros[1], ros[2], ros[3]
@@ -235,6 +252,11 @@ def pick_domain(first: int, tries: int = 10):
 def ping_pong(ros, env, out: Path, n: int, payload: int, period: float, base_ns: int) -> dict:
     node, _, spin_until, _, Float64MultiArray, _, _ = ros
     MONITOR.sample()
+    spin_until(
+        lambda: {n for n, _ in node.get_node_names_and_namespaces()} <= {"bench_observer"}, 10.0
+    )
+    node.clear()
+    node.expect("bench_echo")
     proc = start_child(
         ["-m", "bench.bench_dds", "--echo-child", "--base-ns", str(base_ns)],
         env,
@@ -285,6 +307,7 @@ def ping_pong(ros, env, out: Path, n: int, payload: int, period: float, base_ns:
         "pings": n,
         "period_s": period,
         "lost": lost,
+        "foreign_nodes": dict(node.foreign),
         "rtt_app_ms": stats(app, 1e-6),
         "rtt_rmw_ms": stats(rmw, 1e-6),
         "one_way_out_ms": stats(out_way, 1e-6),
@@ -296,7 +319,12 @@ def ping_pong(ros, env, out: Path, n: int, payload: int, period: float, base_ns:
 
 def closed_loop(ros, env, out: Path, mode: str, steps: int, extra: list[str]) -> dict:
     node, _, spin_until, _, _, STATE_TOPIC, THRUST_TOPIC = ros
+    # Let the previous phase's nodes leave the graph first.
+    spin_until(
+        lambda: {n for n, _ in node.get_node_names_and_namespaces()} <= {"bench_observer"}, 10.0
+    )
     node.clear()
+    node.expect("mpc", "simulator")
     MONITOR.sample()
     procs = {}
     exits = {}
@@ -408,11 +436,19 @@ def analyse(node, mode: str, steps: int, finished: bool, wall: float, exits: dic
         "thrust_transport_ms": stats(thrust_tr),
         "sqp_iterations": stats(iters),
         "exits": exits,
+        "foreign_nodes": dict(node.foreign),
         "rtt_raw": rtt,
         "answered_steps": [step for step in first_state if step in answers],
         "solve_raw": solve,
         "dds_raw": dds,
     }
+
+
+def _foreign(r: dict) -> str:
+    f = r.get("foreign_nodes") or {}
+    if not f:
+        return "none"
+    return "**" + ", ".join(f"{k} ×{v}" for k, v in f.items()) + " (run contaminated)**"
 
 
 def markdown(loops: list[dict], pings: list[dict], domain: int, args, head: list[str]) -> str:
@@ -448,6 +484,7 @@ def markdown(loops: list[dict], pings: list[dict], domain: int, args, head: list
                 for k, v in r["exits"].items()
             ),
             "yes" if (r["rtt_ms"]["p99"] or 1e9) <= 5.0 else "no",
+            _foreign(r),
         ]
         for r in loops
     ]
@@ -462,6 +499,7 @@ def markdown(loops: list[dict], pings: list[dict], domain: int, args, head: list
             cell(p["echo_turnaround_ms"]),
             cell(p["one_way_back_ms"]),
             f"{p['echo_exit']['returncode']}{' (killed)' if p['echo_exit']['killed'] else ''}",
+            _foreign(p),
         ]
         for p in pings
     ]
@@ -484,6 +522,7 @@ def markdown(loops: list[dict], pings: list[dict], domain: int, args, head: list
                 "SQP iters median / max",
                 "exit status (SIGINT)",
                 "round trip p99 ≤ 5 ms",
+                "foreign nodes in the domain",
             ],
             summary,
         ),
@@ -506,6 +545,7 @@ def markdown(loops: list[dict], pings: list[dict], domain: int, args, head: list
                 "echo turnaround (rmw receive → pong publish)",
                 "one way back",
                 "echo exit",
+                "foreign nodes",
             ],
             prow,
         ),

@@ -210,6 +210,13 @@ def loglog_slope(sizes, times) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
+# The tests take domains 20..219 (tests/ros_helpers.py), the demo 30..99, make/CI
+# 100..199; Fast DDS accepts up to 232.  The benchmarks use 220..232, and check
+# that the domain is empty before and while they measure.
+DOMAIN_FIRST = 220
+DOMAIN_COUNT = 13
+
+
 def private_ros_env(domain_id: int | None = None) -> dict[str, str]:
     """Keep DDS on this machine, in a domain of our own, logs in a temp dir.
 
@@ -217,7 +224,7 @@ def private_ros_env(domain_id: int | None = None) -> dict[str, str]:
     returns the environment to give child processes (repository on the path).
     """
     home = tempfile.mkdtemp(prefix="quad2d-bench-ros-")
-    domain = domain_id if domain_id is not None else 150 + os.getpid() % 50
+    domain = domain_id if domain_id is not None else DOMAIN_FIRST + os.getpid() % DOMAIN_COUNT
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ["ROS_DOMAIN_ID"] = str(domain)
     os.environ["ROS_HOME"] = home
