@@ -689,6 +689,94 @@ def mpc_markdown(m: dict) -> str:
     return "\n".join(lines)
 
 
+# Issue 6's bars: (name, target, unit, "max" when the measured value must not exceed the
+# target, "min" when it must reach it).
+BAR_TARGETS = {
+    "full-SQP tick p99": (5.0, "ms", "max"),
+    "RTI tick p99": (2.0, "ms", "max"),
+    "full SQP converged ticks": (99.0, "%", "min"),
+    "Ipopt p99 / full-SQP p99": (2.0, "x", "min"),
+    "RTI RMSE over full-SQP RMSE": (105.0, "%", "max"),
+    "plan wall time / Ipopt": (1.5, "x", "max"),
+    "plan cost difference vs Ipopt": (0.1, "%", "max"),
+}
+
+
+def _bar(name: str, measured: float, where: str) -> dict:
+    target, unit, sense = BAR_TARGETS[name]
+    met = measured <= target if sense == "max" else measured >= target
+    # how far off, as a factor of the target (> 1 means missed)
+    off = measured / target if sense == "max" else target / max(measured, 1e-12)
+    return {
+        "bar": name,
+        "where": where,
+        "target": target,
+        "unit": unit,
+        "sense": sense,
+        "measured": measured,
+        "met": bool(met),
+        "factor": off,
+    }
+
+
+def bars(data: dict) -> list[dict]:
+    """Every bar the data of this run can decide, measured against its target.
+
+    Tick p99s are the per-tick minimum over the repeats (the same iterations
+    executed with the VM's stalls filtered out); both the full SQP and the
+    RTI rows are the MPC's default backend (``MPCConfig().solver``).
+    """
+    out = []
+    default = MPCConfig().solver
+    for sc in data.get("mpc", {}).get("scenarios", []):
+        rows = {r["controller"]: r for r in sc["rows"]}
+        sqp, rti = rows[f"ours sqp + {default}"], rows[f"ours rti + {default}"]
+        ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi"))
+        where = f"MPC, pushes {sc['short']}"
+        out += [
+            _bar("full-SQP tick p99", sqp["tick_ms_min_of_repeats"]["p99"], where),
+            _bar("RTI tick p99", rti["tick_ms_min_of_repeats"]["p99"], where),
+            _bar("full SQP converged ticks", 100 * sqp["converged_fraction"], where),
+            _bar(
+                "Ipopt p99 / full-SQP p99",
+                ipopt["tick_ms_min_of_repeats"]["p99"] / sqp["tick_ms_min_of_repeats"]["p99"],
+                where,
+            ),
+            _bar("RTI RMSE over full-SQP RMSE", 100 * rti["rmse_m"] / sqp["rmse_m"], where),
+        ]
+    if "plan" in data:
+        s = data["plan"]["summary"]
+        where = f"plan N = {data['plan']['horizon']} ({s['best_ours']})"
+        out += [
+            _bar("plan wall time / Ipopt", s["ratio_ours_over_ipopt"], where),
+            _bar("plan cost difference vs Ipopt", 100 * s["cost_rel_diff_vs_ipopt"], where),
+        ]
+    return out
+
+
+def bars_markdown(rows: list[dict]) -> str:
+    cells = [
+        [
+            r["bar"],
+            r["where"],
+            f"{'<=' if r['sense'] == 'max' else '>='} {r['target']:g} {r['unit']}",
+            f"{r['measured']:.3g} {r['unit']}",
+            "met" if r["met"] else f"**missed** ({r['factor']:.2f}x off)",
+        ]
+        for r in rows
+    ]
+    return "\n".join(
+        [
+            "### Bars (issue 6)",
+            "",
+            table(["bar", "where", "target", "measured", "verdict"], cells),
+            "",
+            "`x off` = measured / target for an upper bar, target / measured for a lower one. "
+            "The DDS round-trip bar is measured by `python -m bench.bench_dds`.",
+        ]
+    )
+
+
 def plot_ticks(m: dict, path) -> None:
     import matplotlib
 
@@ -755,6 +843,9 @@ def main() -> None:
         parts += [mpc_markdown(data["mpc"]), ""]
         plot_ticks(data["mpc"], out / "tick_time_cdf.png")
         parts.append("Plot: `tick_time_cdf.png` (CDF of tick times, log x).")
+    data["bars"] = bars(data)
+    if data["bars"]:
+        parts += [bars_markdown(data["bars"]), ""]
     parts.insert(n_head, monitor.line())
     data["concurrent_processes"] = monitor.stop()
     write_outputs(out, "bench_compare", data, "\n".join(parts))
