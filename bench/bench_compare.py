@@ -18,6 +18,9 @@
     step from k to k+1 as in ``run_closed_loop``).  No wall-clock budget:
     ours stops at its tolerance or 30 SQP iterations, as in lockstep.
 
+(c) Optionally (``--seed-sweep 0 1 ... 9``), the closed loop of our MPC and
+    of the Ipopt NMPC for several push seeds: RMSE, min py, final theta.
+
     python -m bench.bench_compare [--repeats 10] [--steps 300] [--out DIR]
 """
 
@@ -40,7 +43,7 @@ from bench.common import (
     table,
     write_outputs,
 )
-from quad2d_mpc.closed_loop import loop_metrics
+from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import AltitudeMode, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
@@ -569,6 +572,82 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
     }
 
 
+def seed_sweep(seeds: list[int], steps: int, ipopt_tol: float) -> dict:
+    """Closed-loop figures of our MPC and the Ipopt NMPC on the same pushes, per seed.
+
+    Both solve the same horizon problem at every tick; when both converge,
+    the closed loops can only differ by the solvers' tolerances, so equal
+    figures say the spread over seeds is the formulation's, not our solver's.
+    """
+    params = QuadrotorParams()
+    nmpc = IpoptNMPC(MPCConfig(), params, ipopt_tol, False)
+    rows = []
+    for seed in seeds:
+        print(f"  seed {seed}", flush=True)
+        pushes = disturbance_schedule(steps, seed)
+        controller = MPCController(params, MPCConfig())
+        ours = run_closed_loop(controller, np.zeros(STATE_DIM), steps, pushes)
+        nmpc.reset()
+
+        def tick(x, k):
+            r = nmpc.step(x, k)
+            return r["command"], r
+
+        ipopt = _closed_loop(tick, params, steps, pushes)
+        m_ours = loop_metrics(ours.x, ours.u, ours.x_ref, (params.thrust_min, params.thrust_max))
+        keys = ("rmse_m", "min_py_m", "final_theta_rad")
+        rows.append(
+            {
+                "seed": seed,
+                "ours": {k: m_ours[k] for k in keys},
+                "ipopt": {k: ipopt["metrics"][k] for k in keys},
+                "ours_converged_fraction": float(ours.converged.mean()),
+                "ipopt_success_fraction": float(ipopt["a"]["success"].mean()),
+                "max_state_difference": float(np.max(np.abs(ours.x - ipopt["x"]))),
+            }
+        )
+    return {"steps": steps, "ipopt_tol": ipopt_tol, "rows": rows}
+
+
+def seed_sweep_markdown(s: dict) -> str:
+    cells = [
+        [
+            r["seed"],
+            fmt(r["ours"]["rmse_m"], 3),
+            fmt(r["ipopt"]["rmse_m"], 3),
+            fmt(r["ours"]["min_py_m"], 3),
+            fmt(r["ipopt"]["min_py_m"], 3),
+            fmt(r["ours"]["final_theta_rad"], 2),
+            fmt(r["ipopt"]["final_theta_rad"], 2),
+            f"{100 * r['ours_converged_fraction']:.0f} % / "
+            f"{100 * r['ipopt_success_fraction']:.0f} %",
+            f"{r['max_state_difference']:.2g}",
+        ]
+        for r in s["rows"]
+    ]
+    return "\n".join(
+        [
+            f"### (c) Closed loop per push seed, ours (MPC defaults) vs CasADi + Ipopt NMPC "
+            f"(tol {s['ipopt_tol']:g}), {s['steps']} steps, U(-1, 1) pushes every 25 steps",
+            "",
+            table(
+                [
+                    "seed",
+                    "RMSE ours m",
+                    "RMSE Ipopt m",
+                    "min py ours m",
+                    "min py Ipopt m",
+                    "final θ ours",
+                    "final θ Ipopt",
+                    "converged ours / Ipopt",
+                    "max |x_ours - x_ipopt|",
+                ],
+                cells,
+            ),
+        ]
+    )
+
+
 def mpc_markdown(m: dict) -> str:
     lines = [
         f"### (b) MPC tick, H = {m['horizon']}, {m['steps']} steps, x0 = 0, "
@@ -819,6 +898,13 @@ def main() -> None:
         action="store_true",
         help="skip the Ipopt NMPC variant warm-started with shifted multipliers",
     )
+    parser.add_argument(
+        "--seed-sweep",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also run ours and the Ipopt NMPC closed loop for these push seeds",
+    )
     parser.add_argument("--skip-plan", action="store_true")
     parser.add_argument("--skip-mpc", action="store_true")
     parser.add_argument("--out", help="output folder (default runs/bench/bench_compare)")
@@ -843,6 +929,10 @@ def main() -> None:
         parts += [mpc_markdown(data["mpc"]), ""]
         plot_ticks(data["mpc"], out / "tick_time_cdf.png")
         parts.append("Plot: `tick_time_cdf.png` (CDF of tick times, log x).")
+    if args.seed_sweep:
+        print("(c) seed sweep ...", flush=True)
+        data["seed_sweep"] = seed_sweep(args.seed_sweep, args.steps, args.mpc_ipopt_tol)
+        parts += [seed_sweep_markdown(data["seed_sweep"]), ""]
     data["bars"] = bars(data)
     if data["bars"]:
         parts += [bars_markdown(data["bars"]), ""]

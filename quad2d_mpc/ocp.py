@@ -127,6 +127,11 @@ class QPData:
 
     minimize ½ dᵀ P d + gᵀ d  s.t.  A d = b,  G d <= h,  lb <= d <= ub.
     ``G``/``h`` are ``None`` when there is no general inequality.
+
+    Structure for solvers that exploit it (``None`` for a generic QP):
+    ``hessian_diag`` is P's diagonal (P is diagonal), ``stage_jacobians`` the
+    discrete Jacobians (A_k (N, 6, 6), B_k (N, 6, 2)) behind the rows of A,
+    ``layout`` the problem that says where each stage's variables are.
     """
 
     P: sp.csc_matrix
@@ -137,6 +142,9 @@ class QPData:
     h: np.ndarray | None
     lb: np.ndarray
     ub: np.ndarray
+    hessian_diag: np.ndarray | None = None
+    stage_jacobians: tuple[np.ndarray, np.ndarray] | None = None
+    layout: TrajectoryProblem | None = None
 
 
 @dataclass
@@ -219,6 +227,7 @@ class TrajectoryProblem:
         self._build_eq_pattern()
         self._build_ineq()
         self.x_init = np.zeros(STATE_DIM)
+        self._constraints_at = None
         self.set_reference(np.zeros((N + 1, STATE_DIM)))
 
     # ------------------------------------------------------------------ set-up
@@ -297,6 +306,7 @@ class TrajectoryProblem:
             return
         j = np.arange(self.n_slack)
         py_cols = self.state_index[self.altitude_steps, PY]
+        self._ineq_py_cols = py_cols
         # -(py + dpy) - (s + ds) <= -py_min  <=>  py + s >= py_min
         self.G = sp.csc_matrix(
             (np.full(2 * self.n_slack, -1.0), (np.r_[j, j], np.r_[py_cols, self.slack_index])),
@@ -364,12 +374,22 @@ class TrajectoryProblem:
         return self.hessian_diag * z + self._q
 
     def constraints(self, z: np.ndarray) -> np.ndarray:
-        """Equality residuals c(z), shape (6 (N+1),)."""
+        """Equality residuals c(z), shape (6 (N+1),).
+
+        The SQP evaluates each accepted trial point twice (its violation in
+        the line search, then the next QP), so the last point's values are
+        kept; the returned array must not be modified.
+        """
+        cached = self._constraints_at
+        if cached is not None and cached[1] is self.x_init and np.array_equal(cached[0], z):
+            return cached[2]
         x, u = self.split(z)
         c = np.empty((self.horizon + 1, STATE_DIM))
         c[0] = x[0] - self.x_init
         c[1:] = x[1:] - euler_step(x[:-1], u, self.params)
-        return c.ravel()
+        c = c.ravel()
+        self._constraints_at = (np.array(z, copy=True), self.x_init, c)
+        return c
 
     def inequalities(self, z: np.ndarray) -> np.ndarray:
         """General inequality values ``G z`` (their bound is ``-py_min``)."""
@@ -397,6 +417,7 @@ class TrajectoryProblem:
         self._jacobian_at = np.array(z, copy=True)
         x, u = self.split(z)
         ad, bd = discrete_jacobians(x[:-1], u, self.params)
+        self._stage_jacobians = (ad, bd)
         values = self._eq_values
         values[self._eq_slices[0]] = -ad[:, self._a_rows, self._a_cols].ravel()
         values[self._eq_slices[1]] = -bd[:, self._b_rows, self._b_cols].ravel()
@@ -419,6 +440,9 @@ class TrajectoryProblem:
             h=h,
             lb=self.lb_qp - z,
             ub=self.ub_qp - z,
+            hessian_diag=self.hessian_diag,
+            stage_jacobians=self._stage_jacobians,
+            layout=self,
         )
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:
@@ -430,7 +454,9 @@ class TrajectoryProblem:
         )
         r += self.gradient(z) + multipliers.box
         if self.n_ineq:
-            r += self.G.T @ multipliers.ineq
+            # Gᵀμ: every row of G is -1 on one py and -1 on its slack
+            r[self._ineq_py_cols] -= multipliers.ineq
+            r[self.slack_index] -= multipliers.ineq
         return float(np.max(np.abs(r)))
 
     def zero_multipliers(self) -> Multipliers:

@@ -317,7 +317,17 @@ class PiqpBackend:
         return QPResult(True, np.array(r.x), multipliers, "solved", elapsed, iterations)
 
 
-PERSISTENT_BACKENDS = {"osqp-persistent": OsqpBackend, "piqp-persistent": PiqpBackend}
+def _active_set_backend():
+    from quad2d_mpc.active_set import ActiveSetBackend
+
+    return ActiveSetBackend()
+
+
+PERSISTENT_BACKENDS = {
+    "active-set": _active_set_backend,
+    "osqp-persistent": OsqpBackend,
+    "piqp-persistent": PiqpBackend,
+}
 
 
 def solver_choices() -> tuple[str, ...]:

@@ -1,0 +1,349 @@
+"""A primal-dual active-set QP solver for the horizon problem's stage structure.
+
+The SQP subproblems of :class:`~quad2d_mpc.ocp.TrajectoryProblem` have a
+diagonal, positive Hessian (Gauss-Newton: the cost's ``P``), equality rows
+that couple only neighbouring stages (``x(k+1) = A_k x(k) + B_k u(k) + ...``),
+bounds on single variables (the thrusts, a hard ``py`` bound) and, with the
+soft altitude constraint, one row ``py_k + s_k >= py_min`` per step with its own
+slack.  For a guess of which bounds are active, the QP is an equality-
+constrained one whose multipliers solve ``S λ = r`` with ``S = A D Aᵀ``
+(``D`` = the inverse Hessian on the free variables): block tridiagonal, so a
+banded Cholesky factorization costs O(N).  The guess is then corrected from
+the signs of the multipliers and the bounds violated (Hintermüller, Ito and
+Kunisch's primal-dual active-set method) until it is consistent.
+
+Within an SQP and from one MPC tick to the next the active set barely moves,
+so a solve is usually one or two banded factorizations, against PIQP's dozen.
+When the structure does not apply (a zero Hessian entry, a QP without stage
+data) or the active-set iteration does not settle, the QP goes to the PIQP
+workspace instead, so every call still returns the QP's solution.
+
+Per constrained step the soft altitude pair ``(py, s)`` is in one of three
+states, because at the optimum ``s = max(0, py_min - py)``:
+
+``ABOVE``
+    ``py >= py_min``, the slack is at 0 (its bound active), the row inactive;
+``BELOW``
+    ``py < py_min``, the row active, ``s = py_min - py`` (the penalty acts on py);
+``AT``
+    ``py = py_min`` exactly, ``s = 0``: the kink of the exact penalty.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.linalg.lapack import dpbtrf, dpbtrs
+
+from quad2d_mpc.ocp import Multipliers, QPData
+from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
+
+STAGE_DIM = STATE_DIM + CONTROL_DIM
+
+FREE, AT_LOWER, AT_UPPER = 0, -1, 1
+ABOVE, BELOW, AT = 0, 1, 2
+
+# Band of S = A D Aᵀ: 6 x 6 blocks on three block diagonals.
+BANDWIDTH = 2 * STATE_DIM - 1
+
+
+class ActiveSetBackend:
+    """Primal-dual active-set solves on the banded KKT system, PIQP as fallback.
+
+    Args:
+        max_iterations: active-set corrections per QP before the fallback.
+        fallback: the backend for QPs this one cannot take (default: a
+            persistent PIQP workspace).
+    """
+
+    solver = "active-set"
+
+    def __init__(self, max_iterations: int = 25, fallback=None):
+        from quad2d_mpc.qp_backend import PiqpBackend
+
+        self.max_iterations = max_iterations
+        self.fallback = fallback or PiqpBackend()
+        self.fallbacks = 0  # QPs handed to the fallback, for diagnostics and tests
+        self.fallback_reason = ""
+        self._layout_key = None
+        self._bound_state: np.ndarray | None = None
+        self._altitude_state: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the active set (cold start on the next QP)."""
+        self._bound_state = None
+        self._altitude_state = None
+        self.fallback.reset()
+
+    # ------------------------------------------------------------------ set-up
+    def _setup(self, qp: QPData) -> None:
+        layout = qp.layout
+        n_blocks = layout.horizon + 1
+        n = STATE_DIM * n_blocks
+        self._n = n
+        self._state_index = layout.state_index
+        self._control_index = layout.control_index
+        # Positions in LAPACK's upper banded storage ab[BANDWIDTH + i - j, j] = S[i, j],
+        # kept in Fortran order (column j's entries are contiguous) for dpbtrf.
+        width = BANDWIDTH + 1
+        a, b = np.triu_indices(STATE_DIM)
+        rows = (STATE_DIM * np.arange(n_blocks)[:, None] + a[None, :]).ravel()
+        cols = (STATE_DIM * np.arange(n_blocks)[:, None] + b[None, :]).ravel()
+        self._diag_pos = cols * width + (BANDWIDTH + rows - cols)
+        self._diag_ab = (a, b)
+        self._eye_rows = np.arange(STATE_DIM)
+        a2, b2 = np.meshgrid(np.arange(STATE_DIM), np.arange(STATE_DIM), indexing="ij")
+        j = np.arange(layout.horizon)[:, None, None]
+        rows = STATE_DIM * j + a2[None]
+        cols = STATE_DIM * (j + 1) + b2[None]
+        self._off_pos = (cols * width + (BANDWIDTH + rows - cols)).ravel()
+        self._ab = np.zeros((width, n), order="F")
+        self._ab_flat = self._ab.T.reshape(-1)  # a view: writes land in _ab
+        assert np.shares_memory(self._ab_flat, self._ab)
+        self._bounded = np.flatnonzero(np.isfinite(qp.lb) | np.isfinite(qp.ub))
+        self._slack = np.asarray(layout.slack_index)
+        self._bounded = np.setdiff1d(self._bounded, self._slack)
+        self._alt_py = layout.state_index[layout.altitude_steps, PY]
+        if self._slack.size == 0:
+            self._alt_py = self._alt_py[:0]
+        self._layout_key = (qp.g.size, qp.b.size, self._bounded.size, self._slack.size)
+        self._bound_state = None
+        self._altitude_state = None
+
+    def _applicable(self, qp: QPData) -> bool:
+        return (
+            qp.layout is not None
+            and qp.stage_jacobians is not None
+            and qp.hessian_diag is not None
+            and bool(np.all(qp.hessian_diag > 0.0))
+        )
+
+    # ------------------------------------------------------------- warm start
+    def _states_from_multipliers(self, m: Multipliers) -> None:
+        """Active set from multipliers of an exact active-set solution (zero when inactive)."""
+        box = m.box[self._bounded]
+        self._bound_state = np.where(box < 0.0, AT_LOWER, np.where(box > 0.0, AT_UPPER, FREE))
+        if self._slack.size:
+            mu, nu_s = m.ineq, m.box[self._slack]
+            self._altitude_state = np.where(
+                mu > 0.0, np.where(nu_s < 0.0, AT, BELOW), ABOVE
+            ).astype(np.int64)
+
+    def _states_from_step(self, qp: QPData, step: np.ndarray) -> None:
+        """Active set read off a primal solution (e.g. an interior point one)."""
+        d_b = step[self._bounded]
+        lb, ub = qp.lb[self._bounded], qp.ub[self._bounded]
+        tol = 1e-6
+        self._bound_state = np.where(
+            d_b <= lb + tol, AT_LOWER, np.where(d_b >= ub - tol, AT_UPPER, FREE)
+        ).astype(np.int64)
+        if self._slack.size:
+            # py + s - py_min after the step, and the slack after it
+            row = step[self._alt_py] + step[self._slack] + qp.h
+            s_new = step[self._slack] - qp.lb[self._slack]
+            above = row - s_new > tol  # py above the floor
+            self._altitude_state = np.where(
+                above, ABOVE, np.where(s_new > tol, BELOW, AT)
+            ).astype(np.int64)
+
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self,
+        qp: QPData,
+        warm_step: np.ndarray | None = None,
+        warm_multipliers: Multipliers | None = None,
+        time_limit: float | None = None,
+    ):
+        """Solve one QP; ``warm_multipliers`` (if given) seed the active set."""
+        from quad2d_mpc.qp_backend import QPResult
+
+        start = time.perf_counter()
+        if not self._applicable(qp):
+            self.fallback_reason = "no stage structure or a zero Hessian entry"
+            return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
+        key = (qp.g.size, qp.b.size)
+        if self._layout_key is None or self._layout_key[:2] != key:
+            self._setup(qp)
+        if warm_multipliers is not None:
+            self._states_from_multipliers(warm_multipliers)
+        if self._bound_state is None:
+            self._bound_state = np.zeros(self._bounded.size, dtype=np.int64)
+        if self._altitude_state is None:
+            self._altitude_state = np.zeros(self._slack.size, dtype=np.int64)
+
+        prepared = self._prepare(qp)
+        for iteration in range(1, self.max_iterations + 1):
+            solved = self._solve_active_set(qp, prepared)
+            if solved is None:  # S not positive definite: let the IPM decide
+                self.fallback_reason = "banded factorization failed"
+                break
+            step, multipliers, changed = solved
+            if not changed:
+                return QPResult(
+                    True,
+                    step,
+                    multipliers,
+                    "solved",
+                    time.perf_counter() - start,
+                    iteration,
+                    {"fallback": False},
+                )
+        else:
+            self.fallback_reason = f"active set not settled in {self.max_iterations} corrections"
+        self._bound_state = None
+        self._altitude_state = None
+        return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
+
+    def _to_fallback(self, qp, warm_step, warm_multipliers, time_limit):
+        self.fallbacks += 1
+        res = self.fallback.solve(qp, warm_step, warm_multipliers, time_limit)
+        res.extras = {**res.extras, "fallback": True}
+        if res.found and self._layout_key is not None and self._applicable(qp):
+            self._states_from_step(qp, res.step)
+        return res
+
+    def _apply_a(self, v: np.ndarray, ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
+        """``A v`` from the stage blocks: rows c0 = x0, c(k+1) = x(k+1) - A_k x(k) - B_k u(k)."""
+        vx, vu = v[self._state_index], v[self._control_index]
+        out = vx.copy()
+        out[1:] -= np.matmul(ad, vx[:-1, :, None])[:, :, 0]
+        out[1:] -= np.matmul(bd, vu[:, :, None])[:, :, 0]
+        return out.ravel()
+
+    def _apply_a_transpose(self, lam, ad, bd, n_z: int) -> np.ndarray:
+        """``Aᵀ λ`` from the stage blocks (zero on the slacks)."""
+        lam = lam.reshape(-1, STATE_DIM)
+        out = np.zeros(n_z)
+        on_x = lam.copy()
+        on_x[:-1] -= np.matmul(lam[1:, None, :], ad)[:, 0, :]
+        out[self._state_index] = on_x
+        out[self._control_index] = -np.matmul(lam[1:, None, :], bd)[:, 0, :]
+        return out
+
+    def _prepare(self, qp: QPData) -> dict:
+        """What every active-set correction of this QP shares."""
+        ad, bd = qp.stage_jacobians
+        n_stages = ad.shape[0]
+        a, b = self._diag_ab
+        # S_jj's upper entries are linear in the stage's inverse curvatures:
+        # S_jj[a, b] = Σ_i D_i M_i[a] M_i[b] over the columns i of M = [A_j, B_j].
+        m = np.concatenate([ad, bd], axis=2)  # (N, 6, 8)
+        outer = m[:, a, :] * m[:, b, :]  # (N, 21, 8)
+        prep = {
+            "ad": ad,
+            "bd": bd,
+            "outer_t": outer.transpose(0, 2, 1).copy(),  # (N, 8, 21)
+            "minus_ad_t": -ad.transpose(0, 2, 1),
+            "diag_mask": (a == b),
+            "lb_b": qp.lb[self._bounded],
+            "ub_b": qp.ub[self._bounded],
+            "tol": 1e-10 * (1.0 + float(np.abs(qp.g).max())),
+            "n_stages": n_stages,
+        }
+        if self._slack.size:
+            prep["floor"] = -qp.h  # d_py + d_s >= floor
+            prep["s_lb"] = qp.lb[self._slack]  # d_s >= s_lb
+            prep["p_s"] = qp.hessian_diag[self._slack]
+            prep["g_s"] = qp.g[self._slack]
+        return prep
+
+    def _solve_active_set(self, qp: QPData, prep: dict):
+        """One equality-constrained solve for the current states, then their update.
+
+        Returns (step, multipliers, changed) or None when the factorization fails.
+        """
+        h = qp.hessian_diag
+        g = qp.g.copy()
+        curvature = h.copy()
+        step = np.zeros(qp.g.size)
+        free = np.ones(qp.g.size, dtype=bool)
+
+        bounded, bstate = self._bounded, self._bound_state
+        lower, upper = bstate == AT_LOWER, bstate == AT_UPPER
+        fixed_b = bounded[lower | upper]
+        step[bounded] = np.where(lower, prep["lb_b"], np.where(upper, prep["ub_b"], 0.0))
+        free[fixed_b] = False
+
+        slack, py, astate = self._slack, self._alt_py, self._altitude_state
+        if slack.size:
+            floor, s_lb, p_s, g_s = prep["floor"], prep["s_lb"], prep["p_s"], prep["g_s"]
+            free[slack] = False
+            step[slack] = s_lb  # ABOVE and AT: s = 0
+            below, at = astate == BELOW, astate == AT
+            # BELOW: d_s = floor - d_py, so the slack's cost acts on py.
+            curvature[py] += np.where(below, p_s, 0.0)
+            g[py] += np.where(below, -p_s * floor - g_s, 0.0)
+            py_at = py[at]
+            step[py_at] = (floor - s_lb)[at]
+            free[py_at] = False
+
+        inv = np.where(free, 1.0 / curvature, 0.0)
+        n = prep["n_stages"]
+        stage_inv = inv[: STAGE_DIM * n].reshape(n, STAGE_DIM)  # (N, 8): D of (x_k, u_k)
+        d_x = inv[self._state_index]  # (N+1, 6)
+        # S = A D Aᵀ in 6 x 6 blocks: S_00 = D_x0, S_jj = [A B] D [A B]ᵀ + D_xj,
+        # S_j,j+1 = -D_xj A_jᵀ
+        upper_entries = np.empty((n + 1, prep["outer_t"].shape[2]))
+        upper_entries[0] = 0.0
+        np.matmul(stage_inv[:, None, :], prep["outer_t"], out=upper_entries[1:, None, :])
+        upper_entries[:, prep["diag_mask"]] += d_x
+        ab_flat = self._ab_flat
+        ab_flat[self._diag_pos] = upper_entries.ravel()
+        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, :, None]).ravel()
+        factor, info = dpbtrf(self._ab, lower=0)
+        if info != 0:
+            return None
+        ad, bd = prep["ad"], prep["bd"]
+        rhs = self._apply_a(step - inv * g, ad, bd)
+        rhs -= qp.b
+        lam, info = dpbtrs(factor, rhs, lower=0)
+        if info != 0:
+            return None
+        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
+        step = np.where(free, -inv * (g + at_lam), step)
+
+        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
+        residual = h * step + qp.g + at_lam
+        box = np.zeros(qp.g.size)
+        changed = False
+        tol = prep["tol"]
+        if bounded.size:
+            d_b = step[bounded]
+            nu = -residual[bounded]
+            box[fixed_b] = nu[lower | upper]
+            lb_b, ub_b = prep["lb_b"], prep["ub_b"]
+            free_b = ~(lower | upper)
+            new = np.where(
+                (lower & (nu > tol)) | (upper & (nu < -tol)),
+                FREE,
+                np.where(
+                    free_b & (d_b < lb_b - 1e-12 * (1.0 + np.abs(lb_b))),
+                    AT_LOWER,
+                    np.where(free_b & (d_b > ub_b + 1e-12 * (1.0 + np.abs(ub_b))), AT_UPPER, bstate),
+                ),
+            )
+            if np.any(new != bstate):
+                changed = True
+                self._bound_state = new
+        mu = np.zeros(slack.size)
+        if slack.size:
+            above = astate == ABOVE
+            d_py = step[py]
+            d_s = np.where(below, floor - d_py, s_lb)
+            step[slack] = d_s
+            mu = np.where(above, 0.0, residual[py])
+            nu_s = np.where(below, 0.0, mu - (h[slack] * d_s + qp.g[slack]))
+            box[slack] = nu_s
+            # ABOVE: py must stay above the floor; BELOW: the slack must stay >= 0;
+            # AT: 0 <= μ (else the row is inactive), ν_s <= 0 (else the slack leaves 0).
+            to_at = (above & (d_py < floor - s_lb - 1e-12)) | (below & (d_s < s_lb - 1e-12))
+            new = np.where(
+                to_at,
+                AT,
+                np.where(at & (mu < -tol), ABOVE, np.where(at & (nu_s > tol), BELOW, astate)),
+            )
+            if np.any(new != astate):
+                changed = True
+                self._altitude_state = new
+        return step, Multipliers(lam, mu, box), changed
