@@ -53,10 +53,12 @@ from quad2d_mpc.sqp import solve_sqp
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, QuadrotorParams, euler_step
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 
-PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent")
+PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent", "active-set")
 MPC_CONFIGS = (
+    ("sqp", "active-set"),
     ("sqp", "piqp-persistent"),
     ("sqp", "osqp-persistent"),
+    ("rti", "active-set"),
     ("rti", "piqp-persistent"),
     ("rti", "osqp-persistent"),
 )

@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from quad2d_mpc.active_set import ActiveSetBackend
 from quad2d_mpc.planner import PlanConfig, plan_loop
 from quad2d_mpc.qp_backend import OsqpBackend, PiqpBackend, QpsolversBackend
 
@@ -72,6 +73,7 @@ def main() -> None:
         run("qpsolvers+osqp", lambda: QpsolversBackend("osqp"), args.repeats, args.horizon),
         run("osqp-persistent", OsqpBackend, args.repeats, args.horizon),
         run("piqp-persistent", PiqpBackend, args.repeats, args.horizon),
+        run("active-set", ActiveSetBackend, args.repeats, args.horizon),
     ]
     print(f"machine: {machine()}")
     print(

@@ -159,7 +159,7 @@ def plot(mpc_rows, plan_rows, path) -> None:
     a1.set_yscale("log")
     a1.set_xlabel("MPC horizon H, steps")
     a1.set_ylabel("time per tick, ms")
-    a1.set_title("MPC tick (piqp-persistent)")
+    a1.set_title(f"MPC tick ({mpc_rows[0]['solver']})")
     a1.grid(True, which="both", alpha=0.3)
     a1.legend(fontsize=7)
     n = np.array([r["horizon"] for r in plan_rows], dtype=float)
@@ -198,7 +198,7 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=100)
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--runs", type=int, default=2, help="identical MPC runs per point")
-    parser.add_argument("--solver", default="piqp-persistent")
+    parser.add_argument("--solver", default=MPCConfig().solver)
     parser.add_argument("--repeats", type=int, default=5, help="plan repeats per N")
     parser.add_argument(
         "--plan-max-iterations", type=int, default=0, help="0: the planner's default cap"

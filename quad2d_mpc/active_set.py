@@ -175,6 +175,11 @@ class ActiveSetBackend:
         prepared = self._prepare(qp)
         for iteration in range(1, self.max_iterations + 1):
             solved = self._solve_active_set(qp, prepared)
+            if solved is None and np.any(self._altitude_state == AT):
+                # Pinning py at many steps at once can over-determine the dynamics
+                # (S singular); BELOW pins nothing, and the next correction sorts it out.
+                self._altitude_state[self._altitude_state == AT] = BELOW
+                continue
             if solved is None:  # S not positive definite: let the IPM decide
                 self.fallback_reason = "banded factorization failed"
                 break
@@ -314,14 +319,13 @@ class ActiveSetBackend:
             box[fixed_b] = nu[lower | upper]
             lb_b, ub_b = prep["lb_b"], prep["ub_b"]
             free_b = ~(lower | upper)
+            below_lb = free_b & (d_b < lb_b - 1e-12 * (1.0 + np.abs(lb_b)))
+            above_ub = free_b & (d_b > ub_b + 1e-12 * (1.0 + np.abs(ub_b)))
+            released = (lower & (nu > tol)) | (upper & (nu < -tol))
             new = np.where(
-                (lower & (nu > tol)) | (upper & (nu < -tol)),
+                released,
                 FREE,
-                np.where(
-                    free_b & (d_b < lb_b - 1e-12 * (1.0 + np.abs(lb_b))),
-                    AT_LOWER,
-                    np.where(free_b & (d_b > ub_b + 1e-12 * (1.0 + np.abs(ub_b))), AT_UPPER, bstate),
-                ),
+                np.where(below_lb, AT_LOWER, np.where(above_ub, AT_UPPER, bstate)),
             )
             if np.any(new != bstate):
                 changed = True

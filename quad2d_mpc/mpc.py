@@ -42,7 +42,10 @@ class MPCConfig:
         mode: ``sqp`` (the report's method: iterate to the tolerance or the
             budget) or ``rti`` (the real-time iteration: one QP per tick around
             the shifted previous solution, full step).
-        solver: ``piqp-persistent`` (one PIQP interior-point workspace: steady
+        solver: ``active-set`` (a primal-dual active-set solver on the banded
+            KKT system of this problem, warm-started with the previous active
+            set; PIQP takes the QPs it cannot), ``piqp-persistent`` (one PIQP
+            interior-point workspace: steady
             iteration counts, accurate steps), ``osqp-persistent`` (one
             warm-started OSQP workspace) or a qpsolvers solver name.
     """
@@ -56,7 +59,7 @@ class MPCConfig:
     sqp: SQPSettings = field(
         default_factory=lambda: SQPSettings(max_iterations=30, step_tolerance=1e-4)
     )
-    solver: str = "piqp-persistent"
+    solver: str = "active-set"
 
     mode: str = "sqp"
 

@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--solver",
         default="osqp",
-        help="QP solver: osqp (qpsolvers, default), osqp-persistent, piqp-persistent, "
+        help="QP solver: osqp (qpsolvers, default), active-set, osqp-persistent, piqp-persistent, "
         "or another qpsolvers solver",
     )
     parser.add_argument("--max-iterations", type=int, default=500, help="SQP iteration cap")

@@ -23,7 +23,8 @@ class PlanConfig:
         initial_guess: ``zero`` (the report's y = 0) or ``hover``.
         altitude: enforce ``py >= 0`` as a hard constraint (the default) or not.
         solver: ``osqp`` (through qpsolvers, the default), any other qpsolvers
-            solver, or a persistent workspace: ``osqp-persistent``, ``piqp-persistent``.
+            solver, or a persistent workspace: ``active-set``, ``osqp-persistent``,
+            ``piqp-persistent``.
         x_init: initial state, 6 numbers.
         reference_mode: ``repeat`` or ``hold`` beyond the first loop.
     """

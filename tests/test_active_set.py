@@ -1,0 +1,163 @@
+"""The active-set backend returns the QP's KKT point, the one PIQP finds."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from quad2d_mpc.active_set import ABOVE, AT, BELOW, ActiveSetBackend
+from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_mpc.ocp import CostWeights, TrajectoryProblem
+from quad2d_mpc.planner import PlanConfig, build_plan_problem
+from quad2d_mpc.qp_backend import PiqpBackend, make_backend
+from quad2d_mpc.reference import loop_reference
+from quad2d_sim.model import QuadrotorParams
+from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
+
+
+def kkt_residuals(qp, d, m):
+    """Largest violation of each KKT condition of ``qp`` at (d, m), computed from QPData alone."""
+    r = qp.P @ d + qp.g + qp.A.T @ m.eq + m.box
+    g_viol = 0.0
+    comp = 0.0
+    if qp.G is not None:
+        r += qp.G.T @ m.ineq
+        gd = qp.G @ d - qp.h
+        g_viol = max(0.0, float(gd.max()))
+        comp = float(np.max(np.abs(m.ineq * gd)))
+        assert np.all(m.ineq >= 0.0)
+    lower, upper = m.box < 0.0, m.box > 0.0
+    # a negative box multiplier only at the lower bound, a positive one at the upper
+    comp = max(comp, float(np.max(np.abs(m.box[lower] * (d - qp.lb)[lower]), initial=0.0)))
+    comp = max(comp, float(np.max(np.abs(m.box[upper] * (qp.ub - d)[upper]), initial=0.0)))
+    return {
+        "stationarity": float(np.abs(r).max()),
+        "equality": float(np.abs(qp.A @ d - qp.b).max()),
+        "bounds": max(0.0, float(np.max(qp.lb - d)), float(np.max(d - qp.ub))),
+        "inequality": g_viol,
+        "complementarity": comp,
+    }
+
+
+def assert_kkt(qp, res, tol=1e-8):
+    for name, value in kkt_residuals(qp, res.step, res.multipliers).items():
+        assert value < tol * (1.0 + np.abs(qp.g).max()), (name, value)
+
+
+def closed_loop_qps(steps=60, amplitude=2.0, seed=3):
+    """QPs met by the MPC along a pushed closed loop: at each converged point and its shift."""
+    params = QuadrotorParams()
+    controller = MPCController(params, MPCConfig(solver="piqp-persistent"))
+    pushes = disturbance_schedule(steps, seed, amplitude)
+    sim = SimulatorCore(params, np.zeros(6))
+    qps = []
+    for k in range(steps):
+        out = controller.step(sim.state, k)
+        for z in (out.result.z, controller.problem.shift(out.result.z)):
+            qp = controller.problem.qp(z)
+            # the problem overwrites its Jacobian matrix in place on the next call
+            qps.append(replace(qp, A=qp.A.copy()))
+        sim.step(out.command)
+        if k in pushes:
+            sim.apply_disturbance(pushes[k])
+    return qps
+
+
+def ground_qp():
+    """A soft-altitude QP whose py must go below 0: falling fast just above the ground."""
+    cfg = MPCConfig()
+    problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, cfg.altitude)
+    problem.set_reference(loop_reference(0, cfg.horizon + 1))
+    x0 = np.array([0.0, 0.5, 0.01, -2.0, 0.3, 1.0])
+    problem.set_initial_state(x0)
+    return problem.qp(problem.initial_guess("hover"))
+
+
+@pytest.fixture(scope="module")
+def qps():
+    return closed_loop_qps() + [ground_qp()]
+
+
+def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
+    active_set, piqp = ActiveSetBackend(), PiqpBackend()
+    seen_states = set()
+    own = 0
+    for qp in qps:
+        a = active_set.solve(qp)
+        b = piqp.solve(qp)
+        assert a.found and b.found
+        assert_kkt(qp, a)
+        # PIQP stops at its own tolerance; the QPs are strictly convex, so one solution
+        np.testing.assert_allclose(a.step, b.step, atol=2e-3)
+        obj_a = 0.5 * a.step @ (qp.P @ a.step) + qp.g @ a.step
+        obj_b = 0.5 * b.step @ (qp.P @ b.step) + qp.g @ b.step
+        assert obj_a <= obj_b + 1e-9 * (1.0 + abs(obj_b))
+        if not a.extras["fallback"]:
+            own += 1
+            seen_states.update(np.unique(active_set._altitude_state).tolist())
+    # the banded active-set path (not its fallback) solved most of them, in every altitude state
+    assert own >= 0.8 * len(qps)
+    assert {ABOVE, AT, BELOW} <= seen_states
+
+
+def test_ground_qp_needs_the_penalized_state():
+    backend = ActiveSetBackend()
+    qp = ground_qp()
+    res = backend.solve(qp)
+    assert res.found and not res.extras["fallback"]
+    assert_kkt(qp, res)
+    assert np.any(backend._altitude_state == BELOW)
+    # py below the floor is paid for by a positive slack: s = py_min - py exactly
+    problem = qp.layout
+    py = problem.state_index[problem.altitude_steps, 2]
+    s = problem.slack_index
+    below = backend._altitude_state == BELOW
+    np.testing.assert_allclose((res.step[py] + res.step[s] + qp.h)[below], 0.0, atol=1e-10)
+
+
+def test_hard_altitude_plan_qp_matches_piqp():
+    problem = build_plan_problem(PlanConfig(horizon=30))
+    qp = problem.qp(problem.initial_guess("hover"))
+    a = ActiveSetBackend().solve(qp)
+    b = PiqpBackend().solve(qp)
+    assert_kkt(qp, a)
+    assert not a.extras["fallback"]
+    # PIQP's answer is only complementary to ~1e-6, which moves its step by ~1e-3 here
+    np.testing.assert_allclose(a.step, b.step, atol=2e-3)
+    obj_a = 0.5 * a.step @ (qp.P @ a.step) + qp.g @ a.step
+    obj_b = 0.5 * b.step @ (qp.P @ b.step) + qp.g @ b.step
+    assert obj_a <= obj_b + 1e-9 * abs(obj_b)
+
+
+def test_warm_start_from_own_multipliers_takes_one_solve(qps):
+    backend = ActiveSetBackend()
+    qp = qps[10]
+    first = backend.solve(qp)
+    again = ActiveSetBackend().solve(qp, warm_multipliers=first.multipliers)
+    assert again.iterations == 1
+    np.testing.assert_allclose(again.step, first.step, atol=1e-10)
+
+
+def test_zero_hessian_entry_goes_to_the_fallback_with_the_right_answer():
+    weights = CostWeights(state=(31.25, 0.0, 31.25, 0.03125, 3.125, 0.03125))
+    problem = TrajectoryProblem(QuadrotorParams(), 10, weights)
+    problem.set_reference(loop_reference(0, 11))
+    qp = problem.qp(problem.initial_guess("hover"))
+    backend = ActiveSetBackend()
+    res = backend.solve(qp)
+    assert res.found and res.extras["fallback"] and backend.fallbacks == 1
+    assert "zero Hessian" in backend.fallback_reason
+    np.testing.assert_allclose(res.step, PiqpBackend().solve(qp).step, atol=1e-9)
+
+
+def test_unsettled_active_set_goes_to_the_fallback(qps):
+    backend = ActiveSetBackend(max_iterations=1)
+    qp = ground_qp()  # from a cold start the ground QP needs several corrections
+    res = backend.solve(qp)
+    assert res.found and res.extras["fallback"]
+    assert "not settled" in backend.fallback_reason
+    assert_kkt(qp, res, tol=1e-5)  # PIQP's accuracy
+
+
+def test_make_backend_knows_the_active_set_solver():
+    assert make_backend("active-set").solver == "active-set"
