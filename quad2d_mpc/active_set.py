@@ -99,6 +99,7 @@ class ActiveSetBackend:
         cols = STATE_DIM * (j + 1) + b2[None]
         self._off_pos = (cols * width + (BANDWIDTH + rows - cols)).ravel()
         self._ab = np.zeros((width, n), order="F")
+        self._factor = np.zeros((width, n), order="F")
         self._ab_flat = self._ab.T.reshape(-1)  # a view: writes land in _ab
         assert np.shares_memory(self._ab_flat, self._ab)
         self._bounded = np.flatnonzero(np.isfinite(qp.lb) | np.isfinite(qp.ub))
@@ -296,7 +297,9 @@ class ActiveSetBackend:
         ab_flat = self._ab_flat
         ab_flat[self._diag_pos] = upper_entries.ravel()
         ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, :, None]).ravel()
-        factor, info = dpbtrf(self._ab, lower=0)
+        # dpbtrf fills the band in place; the template keeps the structural zeros
+        np.copyto(self._factor, self._ab)
+        factor, info = dpbtrf(self._factor, lower=0, overwrite_ab=1)
         if info != 0:
             return None
         ad, bd = prep["ad"], prep["bd"]
