@@ -30,9 +30,9 @@ import argparse
 import sys
 import time
 
-import casadi as ca
 import numpy as np
 
+from bench.casadi_models import IpoptNMPC, build_ipopt_plan
 from bench.common import (
     MONITOR,
     TimedBackend,
@@ -45,12 +45,11 @@ from bench.common import (
 )
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.ocp import AltitudeMode, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.sqp import solve_sqp
-from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, QuadrotorParams, euler_step
+from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 
 PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent", "active-set")
@@ -62,192 +61,6 @@ MPC_CONFIGS = (
     ("rti", "piqp-persistent"),
     ("rti", "osqp-persistent"),
 )
-IPOPT_BASE_OPTIONS = {
-    "ipopt.print_level": 0,
-    "ipopt.sb": "yes",
-    "print_time": 0,
-    "record_time": True,  # t_wall_total in stats()
-}
-
-
-# --------------------------------------------------------------------- CasADi models
-def _dynamics(x, u, p: QuadrotorParams):
-    """Continuous vector field f(x, u) of SPEC §1, written from the spec."""
-    thrust = u[0] + u[1]
-    return ca.vertcat(
-        x[1],
-        -thrust * ca.sin(x[4]) / p.mass,
-        x[3],
-        thrust * ca.cos(x[4]) / p.mass - p.gravity,
-        x[5],
-        p.arm_length * (u[0] - u[1]) / p.inertia,
-    )
-
-
-def _quad(e, w):
-    return 0.5 * ca.dot(e, ca.vertcat(*w) * e)
-
-
-def build_ipopt_plan(problem: TrajectoryProblem, tol: float):
-    """nlpsol for the offline NLP of ``problem`` (hard or no altitude), with its bounds."""
-    p, N = problem.params, problem.horizon
-    w = problem.weights
-    y = ca.SX.sym("y", problem.n_y)
-    X = [y[8 * k : 8 * k + 6] for k in range(N + 1)]
-    U = [y[8 * k + 6 : 8 * k + 8] for k in range(N)]
-    xr = problem.x_ref
-    cost = 0
-    g = [X[0] - problem.x_init]
-    for k in range(N):
-        cost += _quad(X[k] - xr[k], w.state) + _quad(U[k], w.control)
-        g.append(X[k + 1] - X[k] - p.dt * _dynamics(X[k], U[k], p))
-    cost += _quad(X[N] - xr[N], w.terminal)
-    lbx = np.full(problem.n_y, -np.inf)
-    ubx = np.full(problem.n_y, np.inf)
-    lbx[problem.control_index] = p.thrust_min
-    ubx[problem.control_index] = p.thrust_max
-    if problem.altitude.mode is AltitudeMode.HARD:
-        lbx[problem.state_index[:, PY]] = problem.altitude.py_min
-    opts = {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol}
-    solver = ca.nlpsol("plan", "ipopt", {"x": y, "f": cost, "g": ca.vertcat(*g)}, opts)
-    return solver, lbx, ubx
-
-
-class IpoptNMPC:
-    """CasADi + Ipopt NMPC on the MPC's horizon problem, one nlpsol for every tick.
-
-    Decision vector ``[x0, u0, ..., x(H-1), u(H-1), xH, s_2 .. s_H]``;
-    parameters ``[x_init; x_ref (H+1, 6) row-major]``.  Cost: the tuned
-    stage cost, terminal weight, ``l1 Σ s + ½ l2 Σ s²``; constraints: Euler
-    dynamics, ``py_k + s_k >= py_min`` (k = 2..H), ``s >= 0``, thrust bounds.
-    Warm start: the previous solution shifted by one step (last control
-    repeated, last state its Euler step), its x0 replaced by the measurement;
-    with ``warm_duals`` also the shifted multipliers and Ipopt's
-    ``warm_start_init_point``.
-    """
-
-    def __init__(self, mpc: MPCConfig, params: QuadrotorParams, tol: float, warm_duals: bool):
-        H, p, w, alt = mpc.horizon, params, mpc.weights, mpc.altitude
-        self.H, self.params, self.warm_duals = H, params, warm_duals
-        self.n_y = 8 * H + 6
-        self.n_s = H - 1
-        v = ca.SX.sym("v", self.n_y + self.n_s)
-        par = ca.SX.sym("p", STATE_DIM * (H + 2))
-        x_init = par[:STATE_DIM]
-        X = [v[8 * k : 8 * k + 6] for k in range(H + 1)]
-        U = [v[8 * k + 6 : 8 * k + 8] for k in range(H)]
-        S = v[self.n_y :]
-        xr = [par[STATE_DIM * (k + 1) : STATE_DIM * (k + 2)] for k in range(H + 1)]
-        cost = alt.l1_penalty * ca.sum1(S) + 0.5 * alt.l2_penalty * ca.dot(S, S)
-        g = [X[0] - x_init]
-        for k in range(H):
-            cost += _quad(X[k] - xr[k], w.state) + _quad(U[k], w.control)
-            g.append(X[k + 1] - X[k] - p.dt * _dynamics(X[k], U[k], p))
-        cost += _quad(X[H] - xr[H], w.terminal)
-        g += [X[k][2] + S[k - 2] for k in range(2, H + 1)]
-        self.n_eq = STATE_DIM * (H + 1)
-        self.lbg = np.r_[np.zeros(self.n_eq), np.full(self.n_s, alt.py_min)]
-        self.ubg = np.r_[np.zeros(self.n_eq), np.full(self.n_s, np.inf)]
-        self.lbx = np.full(self.n_y + self.n_s, -np.inf)
-        self.ubx = np.full(self.n_y + self.n_s, np.inf)
-        for k in range(H):
-            self.lbx[8 * k + 6 : 8 * k + 8] = p.thrust_min
-            self.ubx[8 * k + 6 : 8 * k + 8] = p.thrust_max
-        self.lbx[self.n_y :] = 0.0
-        opts = {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol}
-        if warm_duals:
-            opts.update(
-                {
-                    "ipopt.warm_start_init_point": "yes",
-                    "ipopt.warm_start_bound_push": 1e-6,
-                    "ipopt.warm_start_mult_bound_push": 1e-6,
-                    "ipopt.mu_init": 1e-4,
-                }
-            )
-        nlp = {"x": v, "p": par, "f": cost, "g": ca.vertcat(*g)}
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        self.reference_mode = mpc.reference_mode
-        self.reset()
-
-    def reset(self) -> None:
-        self._v = None
-        self._lam_x = None
-        self._lam_g = None
-
-    def _warm_start(self, x: np.ndarray) -> np.ndarray:
-        H, p = self.H, self.params
-        if self._v is None:
-            xs = np.repeat(x[None, :], H + 1, axis=0)
-            us = np.full((H, CONTROL_DIM), p.hover_thrust)
-            s = np.zeros(self.n_s)
-        else:
-            y = self._v[: self.n_y]
-            xs = np.vstack([y[8 * k : 8 * k + 6] for k in range(H + 1)])
-            us = np.vstack([y[8 * k + 6 : 8 * k + 8] for k in range(H)])
-            last = euler_step(xs[-1], us[-1], p)
-            xs = np.vstack([xs[1:], last[None, :]])
-            us = np.vstack([us[1:], us[-1:]])
-            s_old = self._v[self.n_y :]
-            s = np.r_[s_old[1:], s_old[-1:]]
-        xs[0] = x
-        v = np.empty(self.n_y + self.n_s)
-        for k in range(H):
-            v[8 * k : 8 * k + 6] = xs[k]
-            v[8 * k + 6 : 8 * k + 8] = us[k]
-        v[8 * H : 8 * H + 6] = xs[H]
-        v[self.n_y :] = s
-        return v
-
-    def _shifted_duals(self):
-        lx, lg = self._lam_x, self._lam_g
-        lx_new = np.zeros_like(lx)
-        lx_new[: self.n_y - 8] = lx[8 : self.n_y]
-        lx_new[self.n_y - 8 : self.n_y] = lx[self.n_y - 8 : self.n_y]
-        sx = lx[self.n_y :]
-        lx_new[self.n_y :] = np.r_[sx[1:], sx[-1:]]
-        eq = lg[: self.n_eq].reshape(self.H + 1, STATE_DIM)
-        eq = np.vstack([eq[1:], eq[-1:]]).ravel()
-        ineq = lg[self.n_eq :]
-        return lx_new, np.r_[eq, ineq[1:], ineq[-1:]]
-
-    def step(self, x: np.ndarray, k: int) -> dict:
-        """One tick: warm start, solve (timed on its own), first control."""
-        t0 = time.perf_counter()
-        ref = loop_reference(k, self.H + 1, self.reference_mode)
-        par = np.r_[x, ref.ravel()]
-        v0 = self._warm_start(x)
-        kwargs = {}
-        if self.warm_duals and self._lam_x is not None:
-            kwargs["lam_x0"], kwargs["lam_g0"] = self._shifted_duals()
-        t1 = time.perf_counter()
-        res = self.solver(
-            x0=v0, p=par, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, **kwargs
-        )
-        t2 = time.perf_counter()
-        st = self.solver.stats()
-        v = np.asarray(res["x"]).ravel()
-        if np.all(np.isfinite(v)):
-            self._v = v
-            self._lam_x = np.asarray(res["lam_x"]).ravel()
-            self._lam_g = np.asarray(res["lam_g"]).ravel()
-            u = v[6:8].copy()
-        else:
-            u = np.full(CONTROL_DIM, self.params.hover_thrust)
-        u = np.clip(u, self.params.thrust_min, self.params.thrust_max)
-        t3 = time.perf_counter()
-        return {
-            "command": u,
-            "tick_time": t3 - t0,
-            "solve_call_time": t2 - t1,
-            "ipopt_wall": float(st.get("t_wall_total", np.nan)),
-            "function_eval": float(sum(v for k, v in st.items() if k.startswith("t_wall_nlp_"))),
-            "iterations": int(st["iter_count"]),
-            "success": bool(st["success"]),
-            "status": st["return_status"],
-            "cost": float(res["f"]),
-        }
-
-
 # ------------------------------------------------------------------ (a) offline plan
 def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
     problem = build_plan_problem(PlanConfig(horizon=horizon))

@@ -94,13 +94,13 @@ def test_loop_plan_is_a_kkt_point(loop_plan):
 
 
 def test_loop_plan_matches_ipopt(loop_plan):
-    casadi = pytest.importorskip("casadi")
-    from tests.ipopt_reference import solve_with_ipopt
+    pytest.importorskip("casadi")
+    # the CasADi model is written from SPEC §2, not from our QP assembly
+    from bench.casadi_models import solve_plan_with_ipopt
 
-    cost, z = solve_with_ipopt(loop_plan.problem, np.zeros(loop_plan.problem.n_z))
+    cost, z = solve_plan_with_ipopt(loop_plan.problem, np.zeros(loop_plan.problem.n_z))
     assert loop_plan.sqp.cost == pytest.approx(cost, rel=1e-3)
     assert z[loop_plan.problem.state_index[-1, THETA]] > 2 * math.pi
-    del casadi
 
 
 def test_identity_weights_and_hover_guess_also_converge():
