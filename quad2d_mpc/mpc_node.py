@@ -20,7 +20,13 @@ from std_msgs.msg import Float64MultiArray
 
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
-from quad2d_mpc.qp_backend import solver_choices
+from quad2d_mpc.qp_backend import (
+    OsqpBackend,
+    PiqpBackend,
+    QpsolversBackend,
+    make_backend,
+    solver_choices,
+)
 from quad2d_mpc.sqp import SQPSettings
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_msgs_util import (
@@ -126,6 +132,14 @@ def mpc_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
         ParamSpec(
+            "qp_max_iterations",
+            0,
+            "iteration limit of each QP solve (0: the solver's own); a QP that hits it "
+            "fails and the fallback command answers; changed at run time, the warm start stays",
+            0,
+            10**6,
+        ),
+        ParamSpec(
             "mode",
             d.mode,
             "sqp (iterate to tolerance/budget) or rti (one QP per tick)",
@@ -146,6 +160,27 @@ def mpc_param_specs() -> list[ParamSpec]:
             choices=solver_choices(),
         ),
     ]
+
+
+# Parameters applied to the running controller instead of rebuilding it: the
+# warm start, the plan a fallback shifts and the angle unwrapping carry on.
+LIVE_PARAMETERS = frozenset({"qp_max_iterations"})
+
+
+def qp_backend(solver: str, max_iterations: int = 0):
+    """The QP backend ``solver`` with an iteration limit per QP (0: the solver's default)."""
+    if max_iterations == 0:
+        return make_backend(solver)
+    limit = {"max_iter": max_iterations}  # the name OSQP and PIQP both use
+    if solver == "piqp-persistent":
+        return PiqpBackend(limit)
+    if solver == "osqp-persistent":
+        return OsqpBackend(limit)
+    if solver in ("osqp", "piqp"):
+        return QpsolversBackend(solver, limit)
+    raise InvalidParameterError(
+        "qp_max_iterations", f"no iteration limit for solver {solver!r}: must be 0"
+    )
 
 
 def build_ticker(values: dict[str, Any]) -> MPCTicker:
@@ -188,6 +223,8 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
     except ValueError as exc:
         raise InvalidParameterError("tick_budget_fraction", str(exc)) from None
     controller = MPCController(params, config, reference)
+    if values["qp_max_iterations"]:
+        controller.backend = qp_backend(values["solver"], values["qp_max_iterations"])
     return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
 
 
@@ -198,6 +235,7 @@ class MpcNode(Node):
         super().__init__("mpc", **kwargs)
         self._params = ParameterSet(self, mpc_param_specs(), build_ticker, self._reconfigure)
         self.ticker: MPCTicker = self._params.config
+        self._applied_values = dict(self._params.values)
         self._pending: Odometry | None = None
         self.thrust_pub = self.create_publisher(Float64MultiArray, THRUST_TOPIC, CONTROL_QOS)
         self.plan_pub = self.create_publisher(Path, PLAN_TOPIC, DEFAULT_QOS)
@@ -215,7 +253,24 @@ class MpcNode(Node):
         )
 
     def _reconfigure(self, ticker: MPCTicker) -> None:
-        ticker.counters = self.ticker.counters
+        values = self._params.values
+        changed = {k for k, v in values.items() if v != self._applied_values.get(k)}
+        self._applied_values = dict(values)
+        if changed <= LIVE_PARAMETERS:  # (nothing changed: nothing to rebuild)
+            self.ticker.controller.backend = ticker.controller.backend
+            self.get_logger().info(
+                f"qp_max_iterations {values['qp_max_iterations']}: QP solver replaced, "
+                "warm start kept"
+            )
+            return
+        old = self.ticker
+        ticker.counters = old.counters
+        # What the ticker knows of the states so far carries on: the step (for
+        # duplicates and time jumps) and the last angle and rate, which unwrap
+        # the next angle.  A fresh ticker would unwrap it against the reference,
+        # and the quadrotor can lag that by more than pi: the wrong turn.
+        ticker._last_step, ticker._last_theta = old._last_step, old._last_theta
+        ticker._last_omega = old._last_omega
         self.ticker = ticker
         self.get_logger().info("parameters changed: controller rebuilt, warm start reset")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
@@ -41,6 +42,7 @@ BAD_AT_START = [
     (MpcNode, "solver", "not-a-solver"),
     (MpcNode, "trajectory_file", "/nonexistent/trajectory.npz"),
     (MpcNode, "tick_budget_fraction", 0.0),
+    (MpcNode, "qp_max_iterations", -1),
     (DisturbanceNode, "period_steps", 0),
     (DisturbanceNode, "amplitude", -1.0),
     (DisturbanceNode, "enabled", "yes"),
@@ -64,6 +66,7 @@ def test_bad_value_at_start_is_refused_by_name(node_cls, name, value):
         (SimulatorNode, "max_push", -1.0, 5.0),
         (MpcNode, "state_weights", [1.0] * 5, [2.0] * 6),
         (MpcNode, "max_sqp_iterations", 0, 12),
+        (MpcNode, "qp_max_iterations", -1, 5),
         (MpcNode, "sqp_tolerance", math.inf, 1e-3),
         (DisturbanceNode, "amplitude", math.nan, 2.0),
     ],
@@ -104,5 +107,49 @@ def test_run_time_change_rebuilds_the_controller():
             ].successful
             assert node.ticker is not before
             assert node.ticker.controller.config.weights.control == (2.0, 2.0)
+        finally:
+            node.destroy_node()
+
+
+def test_qp_iteration_limit_replaces_the_solver_and_keeps_the_warm_start():
+    from quad2d_mpc.mpc_node import qp_backend
+
+    with ros_context() as ctx:
+        node = MpcNode(context=ctx)
+        try:
+            ticker, backend = node.ticker, node.ticker.controller.backend
+            ticker.on_state(0, np.zeros(6))
+            plan = ticker.controller._last_z.copy()
+            assert node.set_parameters([Parameter("qp_max_iterations", value=1)])[0].successful
+            assert node.ticker is ticker  # not rebuilt: warm start and fallback plan kept
+            assert node.ticker.controller.backend is not backend
+            assert node.ticker.controller.backend.settings["max_iter"] == 1
+            failed = ticker.on_state(40_000_000, np.zeros(6)).output
+            assert failed.fallback and "qp_failed" in failed.reason
+            _, us = ticker.controller.problem.split(plan)
+            np.testing.assert_array_equal(failed.command, us[1])  # the plan, one step on
+            assert node.set_parameters([Parameter("qp_max_iterations", value=0)])[0].successful
+            assert not ticker.on_state(80_000_000, np.zeros(6)).output.fallback
+        finally:
+            node.destroy_node()
+    with pytest.raises(InvalidParameterError, match="qp_max_iterations"):
+        qp_backend("not-a-solver", 3)
+
+
+def test_rebuilt_controller_unwraps_the_angle_against_the_last_state():
+    """The quadrotor lags the reference by more than pi at step 61 (theta 0.2 rad against
+    3.83): after a rebuild the angle must still be unwrapped against its own last value."""
+    with ros_context() as ctx:
+        node = MpcNode(context=ctx)
+        try:
+            x = np.zeros(6)
+            x[4] = 0.2
+            node.ticker.on_state(60 * 40_000_000, x)
+            hint = node.ticker.theta_hint(61)
+            assert node.set_parameters([Parameter("control_weights", value=[2.0, 2.0])])[
+                0
+            ].successful
+            assert node.ticker.theta_hint(61) == hint == pytest.approx(0.2)
+            assert node.ticker.is_duplicate(60 * 40_000_000)
         finally:
             node.destroy_node()
