@@ -294,26 +294,42 @@ class SimulatorNode(Node):
         self._step_and_publish(u, [] if push is None else [push])
 
     # --------------------------------------------------------- diagnostics
-    def _check_command_age(self) -> None:
-        age = time.monotonic() - self._last_command_wall
-        level = LEVEL_OK
+    def _awaited_push(self) -> int | None:
+        """Lockstep: the step whose push the simulator waits for (its command is in), or None."""
+        if self.lockstep and self._awaiting and self._answer is not None and not self.finished:
+            return self.core.step_index
+        return None
+
+    def _status(self, age: float) -> tuple[int, str]:
+        """Level and message: by the seconds since the last valid command, or the push awaited."""
+        if self.finished:
+            return LEVEL_OK, f"finished after {self.core.step_index} steps"
+        push_step = self._awaited_push()
+        if push_step is not None:
+            # The hand-shake waits for the disturbance node by design: WARN, naming it.
+            if age > self.cfg["command_warn_timeout"]:
+                stamp = push_step * self.core.params.dt
+                return LEVEL_WARN, (
+                    f"command in; waiting {age:.2f} s for the push stamped {stamp:.3f} s "
+                    f"(lockstep_disturbance_period {self.cfg['lockstep_disturbance_period']})"
+                )
+            return LEVEL_OK, "stepping"
         if age > self.cfg["command_error_timeout"]:
-            level = LEVEL_ERROR
-        elif age > self.cfg["command_warn_timeout"]:
-            level = LEVEL_WARN
+            return LEVEL_ERROR, f"no valid command for {age:.2f} s"
+        if age > self.cfg["command_warn_timeout"]:
+            return LEVEL_WARN, f"no valid command for {age:.2f} s"
+        return LEVEL_OK, "stepping"
+
+    def _check_command_age(self) -> None:
+        level, _ = self._status(time.monotonic() - self._last_command_wall)
         if level != self._last_level:
             self._publish_diagnostics(force=True)
 
     def _publish_diagnostics(self, force: bool = False) -> None:
         age = time.monotonic() - self._last_command_wall if self.started else 0.0
-        level, message = LEVEL_OK, "stepping"
-        if self.finished:
-            message = f"finished after {self.core.step_index} steps"
-        elif age > self.cfg["command_error_timeout"]:
-            level, message = LEVEL_ERROR, f"no valid command for {age:.2f} s"
-        elif age > self.cfg["command_warn_timeout"]:
-            level, message = LEVEL_WARN, f"no valid command for {age:.2f} s"
+        level, message = self._status(age)
         self._last_level = level
+        push_step = self._awaited_push()
         c = self.core.counters
         values = {
             "mode": self.cfg["mode"],
@@ -327,6 +343,7 @@ class SimulatorNode(Node):
             "disturbances_applied": c.disturbances_applied,
             "rejected_disturbances": c.rejected_disturbances,
             "seconds_since_command": age,
+            "awaited_push_step": -1 if push_step is None else push_step,
             "finished": self.finished,
         }
         name = f"{self.get_namespace().rstrip('/')}/{self.get_name()}".lstrip("/")

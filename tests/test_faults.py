@@ -16,14 +16,19 @@ import sys
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from nav_msgs.msg import Odometry  # noqa: E402
+from geometry_msgs.msg import TwistStamped  # noqa: E402
+from nav_msgs.msg import Odometry, Path  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from quad2d_msgs_util import (  # noqa: E402
     LEVEL_ERROR,
@@ -31,16 +36,35 @@ from quad2d_msgs_util import (  # noqa: E402
     LEVEL_WARN,
     diagnostic_level,
     diagnostic_values,
+    msg_to_disturbance,
+    odometry_to_state,
+    path_to_states,
     time_to_nanoseconds,
 )
+from quad2d_msgs_util.markers import THRUST1_ID, THRUST2_ID  # noqa: E402
 from quad2d_sim.base_node import (  # noqa: E402
     CONTROL_QOS,
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
     DISTURBANCE_TOPIC,
+    MARKER_TOPIC,
+    PLAN_TOPIC,
     STATE_TOPIC,
 )
+from quad2d_sim.geometry import THRUST_ARROW_SCALE  # noqa: E402
+from quad2d_sim.model import (  # noqa: E402
+    OMEGA,
+    PX,
+    PY,
+    THETA,
+    VX,
+    VY,
+    QuadrotorParams,
+    euler_step,
+)
+from quad2d_sim.simulation import PushSequence  # noqa: E402
 from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
+from tests.test_graph_lockstep import offline_run  # noqa: E402
 
 DT = 0.04
 # This VM stalls for 20-90 ms a few times in 10 s, and other work may share its two
@@ -60,6 +84,7 @@ class Diag:
     wall: float
     level: int
     values: dict[str, str]
+    message: str = ""
 
 
 class Observer(Node):
@@ -72,15 +97,37 @@ class Observer(Node):
         # No thrust subscription here: the MPC holds a state until its thrust
         # publisher has matched a subscriber, meant to be the simulator.
         self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, DEFAULT_QOS)
+        # What the solver-failure and late-disturbance tests look at.
+        self.state_msgs: dict[int, Odometry] = {}  # step -> its (last) state message
+        self.plans: dict[int, Path] = {}  # step of the state answered -> the plan
+        self.pushes: list[tuple[int, np.ndarray]] = []  # (step of the stamp, push)
+        self.markers: dict[int, MarkerArray] = {}  # step -> markers published with that state
+        self.create_subscription(Path, PLAN_TOPIC, self._plan, DEFAULT_QOS)
+        self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._push, CONTROL_QOS)
+        self.create_subscription(MarkerArray, MARKER_TOPIC, self._markers, CONTROL_QOS)
 
     def _state(self, msg: Odometry) -> None:
-        self.states.append((time.monotonic(), round(time_to_nanoseconds(msg.header.stamp) / 4e7)))
+        step = round(time_to_nanoseconds(msg.header.stamp) / 4e7)
+        self.states.append((time.monotonic(), step))
+        self.state_msgs[step] = msg
+
+    def _plan(self, msg: Path) -> None:
+        self.plans[round(time_to_nanoseconds(msg.header.stamp) / 4e7)] = msg
+
+    def _push(self, msg: TwistStamped) -> None:
+        step = round(time_to_nanoseconds(msg.header.stamp) / 4e7)
+        self.pushes.append((step, msg_to_disturbance(msg)))
+
+    def _markers(self, msg: MarkerArray) -> None:
+        self.markers[round(time_to_nanoseconds(msg.markers[0].header.stamp) / 4e7)] = msg
 
     def _diag(self, msg: DiagnosticArray) -> None:
         now = time.monotonic()
         for status in msg.status:
             target = self.mpc_diag if status.name == "mpc" else self.sim_diag
-            target.append(Diag(now, diagnostic_level(status), diagnostic_values(status)))
+            target.append(
+                Diag(now, diagnostic_level(status), diagnostic_values(status), status.message)
+            )
 
     def last_step(self) -> int:
         return self.states[-1][1] if self.states else -1
@@ -108,6 +155,7 @@ class Graph:
         self.executor.add_node(self.obs)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, str] = {}
+        self._clients: dict[str, AsyncParameterClient] = {}
 
     def start(self, name: str, module: str, *params: str) -> subprocess.Popen:
         ros_args = [arg for p in params for arg in ("-p", p)]
@@ -164,6 +212,20 @@ class Graph:
 
     def state_subscribers(self) -> int:
         return self.obs.count_subscribers(STATE_TOPIC)
+
+    def set_parameters(self, node: str, *params: Parameter, atomically: bool = False) -> None:
+        """Set parameters of a node over its parameter services; asserts they were accepted."""
+        client = self._clients.get(node)
+        if client is None:
+            client = self._clients[node] = AsyncParameterClient(self.obs, node)
+        self.until(client.services_are_ready, f"{node}'s parameter services", START_TIMEOUT)
+        call = client.set_parameters_atomically if atomically else client.set_parameters
+        future = call(list(params))
+        self.until(future.done, f"{node} to take {[p.name for p in params]}", 15.0)
+        response = future.result()
+        results = [response.result] if atomically else response.results
+        for p, result in zip(params, results):
+            assert result.successful, f"{node} refused {p.name}: {result.reason}"
 
 
 @pytest.fixture
@@ -396,3 +458,289 @@ def test_disturbance_node_absent_nothing_waits(graph):
     assert final.values["rejected_disturbances"] == "0"
     assert int(final.values["stale_ticks"]) <= 0.1 * steps + 2  # the MPC kept up
     assert int(obs.mpc_diag[-1].values["fallbacks"]) <= 2
+
+
+# ------------------------------------------------------- solver failure, late pushes
+PARAMS = QuadrotorParams()  # the nodes' defaults
+HORIZON = 50  # the MPC's default
+PERIOD = 25  # the disturbance node's default period_steps
+
+
+def states_by_step(obs: Observer) -> dict[int, np.ndarray]:
+    """Every state received (the last copy of a re-sent one), theta unwrapped along the steps."""
+    out, hint = {}, 0.0
+    for k in sorted(obs.state_msgs):
+        out[k] = odometry_to_state(obs.state_msgs[k], theta_hint=hint)
+        hint = out[k][THETA]
+    return out
+
+
+def command_of(d: Diag) -> np.ndarray:
+    """The command of an MPC tick, from its diagnostics (floats are written exactly)."""
+    return np.array([float(d.values["u1"]), float(d.values["u2"])])
+
+
+def applied_thrust(markers: MarkerArray) -> np.ndarray:
+    """The thrusts the simulator stepped with, from the arrows it publishes with the new state."""
+    arrows = {m.id: m for m in markers.markers}
+    u = []
+    for marker_id in (THRUST1_ID, THRUST2_ID):
+        start, end = arrows[marker_id].points
+        u.append(np.hypot(end.x - start.x, end.y - start.y) / THRUST_ARROW_SCALE)
+    return np.array(u)
+
+
+def finished(obs: Observer) -> Diag | None:
+    return next((d for d in reversed(obs.sim_diag) if d.values.get("finished") == "True"), None)
+
+
+def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers(graph):
+    """Every QP fails (an iteration limit no QP can meet, set at run time), then works again.
+
+    Lockstep, so the fallback's commands are the only ones the simulator steps
+    with: the states it publishes meanwhile are the last plan's, shifted.
+    """
+    g, obs = graph, graph.obs
+    steps = 200
+    g.start("mpc", "quad2d_mpc.mpc_node", "lockstep:=true")
+    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start(
+        "sim",
+        "quad2d_sim.simulator_node",
+        "mode:=lockstep",
+        f"steps:={steps}",
+        "wait_for_subscribers:=2",
+    )
+    g.until(lambda: obs.last_step() >= 30, "30 steps of closed loop", START_TIMEOUT)
+    g.set_parameters("mpc", Parameter("qp_max_iterations", value=1))
+    g.until(
+        lambda: sum(d.level == LEVEL_ERROR for d in obs.mpc_diag) >= 8,
+        "fallback commands",
+        30.0,
+    )
+    g.set_parameters("mpc", Parameter("qp_max_iterations", value=0))
+    g.until(lambda: finished(obs) is not None, "the run to finish", 120.0)
+    g.until(lambda: steps in obs.answered(), "the answer to the last state", 10.0)
+    g.assert_alive("mpc", "sim")
+    assert_clean_exit(g, "mpc")
+    assert_clean_exit(g, "sim")
+
+    diag = [d for d in obs.mpc_diag if "step" in d.values]
+    errors = [d for d in diag if d.level == LEVEL_ERROR]
+    first, last = int(errors[0].values["step"]), int(errors[-1].values["step"])
+    assert 30 <= first and last - first + 1 >= 8
+    # One window of fallbacks, every tick in it counted; ERROR exactly there.
+    final = diag[-1].values
+    assert int(final["ticks"]) == steps + 1
+    assert errors[0].values["fallbacks"] == "1"
+    assert int(final["fallbacks"]) == last - first + 1
+    for d in diag:
+        inside = first <= int(d.values["step"]) <= last
+        assert (d.level == LEVEL_ERROR) == inside, (d.values["step"], d.message)
+    # ... with the reason: the QP solver stopped at its iteration limit.
+    for d in errors:
+        assert d.message.startswith("fallback command: SQP qp_failed"), d.message
+        assert "MAX_ITER" in d.message and "MAX_ITER" in d.values["qp_status"]
+        assert d.values["sqp_status"] == "qp_failed" and d.values["sqp_iterations"] == "0"
+    # Commands finite and in the bounds throughout (the simulator clamped none).
+    u = np.array([command_of(d) for d in diag])
+    assert np.all(np.isfinite(u))
+    assert u.min() >= PARAMS.thrust_min and u.max() <= PARAMS.thrust_max
+    sim_final = finished(obs).values
+    assert sim_final["step"] == str(steps)
+    assert sim_final["clamped_commands"] == "0" and sim_final["rejected_commands"] == "0"
+    assert sim_final["unexpected_commands"] == "0"
+    assert sorted({k for _, k in obs.states}) == list(range(steps + 1))
+
+    # The fallback flew the plan of the last good tick, shifted by the steps since.
+    assert first - 1 in obs.plans, "the last plan before the failure did not arrive"
+    assert not [k for k in obs.plans if first <= k <= last]  # no plan from a fallback
+    x = states_by_step(obs)
+    _, px, py, theta = path_to_states(obs.plans[first - 1], theta_hint=x[first - 1][THETA])
+    for k in range(first, min(last + 1, first - 1 + HORIZON) + 1):
+        j = k - (first - 1)
+        np.testing.assert_allclose(
+            x[k][[PX, PY, THETA]], [px[j], py[j], theta[j]], rtol=0, atol=1e-6, err_msg=f"{k}"
+        )
+    assert np.abs(u[[int(d.values["step"]) for d in errors]] - PARAMS.hover_thrust).max() > 0.1
+
+    # Recovered once the limit was lifted: the next tick solved, converged solves followed.
+    after = [d for d in diag if int(d.values["step"]) > last]
+    assert int(after[0].values["sqp_iterations"]) > 0
+    converged = [d for d in after if d.values["sqp_status"] == "converged"]
+    assert converged and all(d.level == LEVEL_OK and d.message == "converged" for d in converged)
+    assert len(converged) >= 0.5 * len(after)
+    assert final["time_jumps"] == "0" and final["rejected_states"] == "0"
+
+
+def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
+    """py >= 1 m as a hard bound, from the ground: no control meets it two steps on, so
+    every QP is infeasible from the start (no plan yet: hover); realtime."""
+    g, obs = graph, graph.obs
+    g.start("mpc", "quad2d_mpc.mpc_node", "altitude_constraint:=hard", "py_min:=1.0")
+    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
+    g.until(
+        lambda: sum(d.level == LEVEL_ERROR for d in obs.mpc_diag) >= 25,
+        "a second of fallback commands",
+        START_TIMEOUT,
+    )
+    failing = list(obs.mpc_diag)  # all before the bound is lifted
+    k_fail = int(failing[-1].values["step"])
+    g.set_parameters(
+        "mpc",
+        Parameter("altitude_constraint", value="soft"),
+        Parameter("py_min", value=0.0),
+        atomically=True,
+    )
+    n_set = len(obs.mpc_diag)
+    g.until(
+        lambda: any(d.level == LEVEL_OK for d in obs.mpc_diag[n_set:]),
+        "a converged solve",
+        30.0,
+    )
+    k_ok = next(int(d.values["step"]) for d in obs.mpc_diag[n_set:] if d.level == LEVEL_OK)
+    g.until(lambda: max(obs.answered()) >= k_ok + 25, "a second of flight after it", 15.0)
+    g.assert_alive("mpc", "sim")
+    assert_clean_exit(g, "mpc")
+    assert_clean_exit(g, "sim")
+
+    # Every tick fell back, said why at ERROR, and was counted.
+    for d in failing:
+        assert d.level == LEVEL_ERROR, d.message
+        assert d.message.startswith("fallback command: SQP qp_failed"), d.message
+        assert "INFEASIBLE" in d.values["qp_status"], d.values["qp_status"]
+        assert d.values["fallbacks"] == d.values["ticks"]
+        # no plan to shift: hover, finite and within the bounds
+        np.testing.assert_array_equal(command_of(d), [PARAMS.hover_thrust] * 2)
+    # Hover held the quadrotor at rest, exactly.
+    x = states_by_step(obs)
+    resting = np.array([x[k] for k in sorted(x) if k <= k_fail])
+    assert len(resting) >= 25 and np.abs(resting).max() < 1e-9
+    assert not [d for d in obs.sim_diag if d.level == LEVEL_ERROR]  # commands kept coming
+
+    # Recovered: after the first tick that solved, no fallback again; converged solves.
+    later = [d for d in obs.mpc_diag if int(d.values["step"]) > k_fail]
+    solved = next(i for i, d in enumerate(later) if d.level != LEVEL_ERROR)
+    assert solved <= 2, "more than a stall's worth of fallbacks after the bound was lifted"
+    assert all(d.level != LEVEL_ERROR for d in later[solved:])
+    assert later[-1].values["fallbacks"] == later[solved].values["fallbacks"]
+    assert any(d.values["sqp_status"] == "converged" for d in later[solved:])
+    assert later[-1].values["rejected_states"] == "0" and later[-1].values["time_jumps"] == "0"
+    assert max(x[k][PY] for k in x) > 0.5  # it took off
+
+
+def test_disturbance_node_started_late_realtime(graph):
+    """Realtime: nothing waits; pushes begin with the first period step the node sees, each
+    the draw of its period (as if it had run from the start), applied once, after its stamp."""
+    g, obs = graph, graph.obs
+    seed = 5
+    g.start("mpc", "quad2d_mpc.mpc_node")
+    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
+    g.until(lambda: obs.last_step() >= 40, "40 steps without a disturbance node", START_TIMEOUT)
+    k_launch = obs.last_step()
+    assert len(obs.answered()) >= 30  # the closed loop did not wait for it
+    g.start("dist", "quad2d_sim.disturbance_node", f"seed:={seed}")
+    g.until(lambda: len(obs.pushes) >= 3, "three pushes", START_TIMEOUT + 4 * PERIOD * DT)
+    # Stop stepping 12 steps after a period step, so every push sent has time to land.
+    end = (obs.last_step() // PERIOD + 2) * PERIOD + 12
+    g.set_parameters("simulator", Parameter("steps", value=end))
+    g.until(lambda: finished(obs) is not None, "the run to finish", 30.0)
+    g.until(lambda: all(k in obs.markers for k in range(end + 1)), "every marker", 5.0)
+    g.assert_alive("mpc", "sim", "dist")
+    for name in ("dist", "mpc", "sim"):
+        assert_clean_exit(g, name)
+
+    assert [k for _, k in obs.states] == list(range(end + 1))
+    answered = obs.answered()
+    assert len(answered) >= end + 1 - max(2, MISS_FRACTION * (end + 1))
+    # What the node sent: every period step from its first one, the draws of those periods.
+    sequence = PushSequence(seed, 1.0)
+    stamps = [j for j, _ in obs.pushes]
+    assert stamps[0] > k_launch and stamps[0] % PERIOD == 0
+    assert stamps == list(range(stamps[0], end + 1, PERIOD))
+    for j, push in obs.pushes:
+        np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
+
+    # What the simulator applied: each state minus the Euler step from the one before
+    # under the thrusts it stepped with (shown by its markers) leaves only the pushes.
+    x = states_by_step(obs)
+    residual = np.array(
+        [
+            x[k + 1] - euler_step(x[k], applied_thrust(obs.markers[k + 1]), PARAMS)
+            for k in range(end)
+        ]
+    )
+    assert np.abs(residual[:, [PX, PY, THETA]]).max() < 1e-9  # pushes change velocities only
+    velocity = residual[:, [VX, VY, OMEGA]]
+    pushed = [k for k in range(end) if np.abs(velocity[k]).max() > 1e-6]
+    sent = [(j, push) for j, push in obs.pushes if j < end]
+    assert len(pushed) == len(sent), (pushed, [j for j, _ in sent])
+    for k, (j, push) in zip(pushed, sent):
+        # on the first tick after it arrived: never before its stamp, before the next push
+        assert j <= k < j + PERIOD, (k, j)
+        np.testing.assert_allclose(velocity[k], push, rtol=0, atol=1e-8)
+    sim_final = finished(obs).values
+    assert sim_final["disturbances_applied"] == str(len(sent))
+    assert sim_final["rejected_disturbances"] == "0"
+
+
+def test_disturbance_node_started_late_lockstep_hand_shake(graph):
+    """Lockstep with lockstep_disturbance_period: the simulator waits at state 0 for push 0
+    (WARN, naming it; state 0 re-sent), and the late run equals the offline one."""
+    g, obs = graph, graph.obs
+    steps, seed = 60, 4
+    g.start("mpc", "quad2d_mpc.mpc_node", "lockstep:=true")
+    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start(
+        "sim",
+        "quad2d_sim.simulator_node",
+        "mode:=lockstep",
+        f"steps:={steps}",
+        "wait_for_subscribers:=2",
+        f"lockstep_disturbance_period:={PERIOD}",
+        "lockstep_resend_period:=0.4",
+        f"command_warn_timeout:={WARN_TIMEOUT}",
+        f"command_error_timeout:={ERROR_TIMEOUT}",
+    )
+    g.until(lambda: 0 in obs.answered(), "the answer to state 0", START_TIMEOUT)
+    # Waiting past the error timeout, and the state re-sent (for the node that is not up).
+    g.until(lambda: sum(k == 0 for _, k in obs.states) >= 3, "state 0 re-sent twice", 10.0)
+    g.until(
+        lambda: (
+            any(d.values.get("awaited_push_step") == "0" for d in obs.sim_diag[-1:])
+            and float(obs.sim_diag[-1].values["seconds_since_command"]) > ERROR_TIMEOUT
+        ),
+        "the simulator's diagnostics while it waits",
+        10.0,
+    )
+    assert obs.last_step() == 0  # it waited
+    waiting = [d for d in obs.sim_diag if d.values.get("awaited_push_step") == "0"]
+    assert waiting[-1].level == LEVEL_WARN and "waiting" in waiting[-1].message
+    assert "push stamped 0.000 s" in waiting[-1].message
+    assert not [d for d in obs.sim_diag if d.level == LEVEL_ERROR]  # the command is in
+
+    g.start("dist", "quad2d_sim.disturbance_node", f"seed:={seed}")
+    g.until(lambda: finished(obs) is not None, "the run to finish", START_TIMEOUT + 60.0)
+    g.until(lambda: steps in obs.answered(), "the answer to the last state", 10.0)
+    g.assert_alive("mpc", "sim", "dist")
+    for name in ("dist", "mpc", "sim"):
+        assert_clean_exit(g, name)
+
+    # The late start changed nothing: the run is the offline one with the same draws.
+    x_off, u_off = offline_run(seed, steps)
+    x = states_by_step(obs)
+    assert sorted(x) == list(range(steps + 1))
+    np.testing.assert_allclose(np.array([x[k] for k in range(steps + 1)]), x_off, atol=1e-9, rtol=0)
+    for d in obs.mpc_diag:
+        np.testing.assert_allclose(command_of(d), u_off[int(d.values["step"])], atol=1e-9, rtol=0)
+    sequence = PushSequence(seed, 1.0)
+    assert [j for j, _ in obs.pushes] == list(range(0, steps + 1, PERIOD))
+    for j, push in obs.pushes:
+        np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
+    sim_final = finished(obs).values
+    assert sim_final["disturbances_applied"] == str(len(range(0, steps, PERIOD)))
+    assert sim_final["unexpected_commands"] == "0"
+    mpc_final = obs.mpc_diag[-1].values
+    assert mpc_final["ticks"] == str(steps + 1) and int(mpc_final["duplicate_states"]) >= 2
