@@ -600,7 +600,9 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
         30.0,
     )
     k_ok = next(int(d.values["step"]) for d in obs.mpc_diag[n_set:] if d.level == LEVEL_OK)
-    g.until(lambda: max(obs.answered()) >= k_ok + 25, "a second of flight after it", 15.0)
+    # Fly on until the reference has been up at 3 m for a while (loop steps 45-79).
+    target = next(k for k in range(k_ok + 25, k_ok + 200) if 45 <= k % 100 < 80)
+    g.until(lambda: max(obs.answered()) >= target, "the climb to the loop's top", 20.0)
     g.assert_alive("mpc", "sim")
     assert_clean_exit(g, "mpc")
     assert_clean_exit(g, "sim")
@@ -608,8 +610,11 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     # Every tick fell back, said why at ERROR, and was counted.
     for d in failing:
         assert d.level == LEVEL_ERROR, d.message
-        assert d.message.startswith("fallback command: SQP qp_failed"), d.message
-        assert "INFEASIBLE" in d.values["qp_status"], d.values["qp_status"]
+        # (a QP that failed after a stall past the tick budget is reported as the
+        # budget's: sqp.py names the status by the clock first; the QP's own is kept)
+        assert d.values["sqp_status"] in ("qp_failed", "budget_exhausted"), d.message
+        assert d.message.startswith("fallback command: SQP"), d.message
+        assert "INFEASIBLE" in d.message and "INFEASIBLE" in d.values["qp_status"], d.message
         assert d.values["fallbacks"] == d.values["ticks"]
         # no plan to shift: hover, finite and within the bounds
         np.testing.assert_array_equal(command_of(d), [PARAMS.hover_thrust] * 2)
@@ -627,7 +632,7 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     assert later[-1].values["fallbacks"] == later[solved].values["fallbacks"]
     assert any(d.values["sqp_status"] == "converged" for d in later[solved:])
     assert later[-1].values["rejected_states"] == "0" and later[-1].values["time_jumps"] == "0"
-    assert max(x[k][PY] for k in x) > 0.5  # it took off
+    assert max(x[k][PY] for k in range(k_ok, target + 1)) > 1.0  # it took off
 
 
 def test_disturbance_node_started_late_realtime(graph):
