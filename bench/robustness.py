@@ -11,7 +11,15 @@ recovery time is the number of steps after the push from which it stays so.
 A run *succeeds* when every push is recovered, py never goes below
 ``-ground_tol`` and every command is within the thrust bounds.
 
-    python -m bench.robustness --seeds 100 --amplitudes 0.5 1 2 3 [--mode sqp|rti]
+Each mode's runs go to ``robustness_<mode>.json`` in ``--out``; the table
+(``robustness.md``) and the figure (``robustness.png``) are rebuilt from every
+mode's file there, so a long ``sqp`` run and a short ``rti`` run made one
+after the other (or in parallel) end up side by side.  ``--run-time-cap``
+stops a run that takes longer (wall clock) and reports it as timed out
+(left out of the rates, counted in the table).
+
+    python -m bench.robustness --seeds 100 --amplitudes 0.5 1 2 3 --mode rti --workers 1
+    python -m bench.robustness --seeds 100 --modes sqp rti [--run-time-cap 60]
 """
 
 from __future__ import annotations
@@ -19,6 +27,8 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -31,17 +41,45 @@ from quad2d_sim.model import PX, PY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
 STEPS, PERIOD = 300, 25
+DT = 0.04
+MODES = ("sqp", "rti")
 
 
-def closed_loop(mode: str, seed: int | None, amplitude: float):
+class RunTimeCap(Exception):
+    """A run took longer than its wall-clock cap."""
+
+
+class CappedController:
+    """The controller, but its ``step`` raises RunTimeCap once ``deadline`` has passed."""
+
+    def __init__(self, controller: MPCController, deadline: float | None):
+        self._controller = controller
+        self._deadline = deadline
+
+    def __getattr__(self, name):
+        return getattr(self._controller, name)
+
+    def step(self, *args, **kwargs):
+        if self._deadline is not None and time.perf_counter() > self._deadline:
+            raise RunTimeCap
+        return self._controller.step(*args, **kwargs)
+
+
+def closed_loop(mode: str, seed: int | None, amplitude: float, cap_s: float | None = None):
     controller = MPCController(QuadrotorParams(), MPCConfig(mode=mode))
+    deadline = None if cap_s is None else time.perf_counter() + cap_s
     pushes = None if seed is None else disturbance_schedule(STEPS, seed, amplitude, PERIOD)
-    return run_closed_loop(controller, np.zeros(6), STEPS, pushes)
+    return run_closed_loop(CappedController(controller, deadline), np.zeros(6), STEPS, pushes)
 
 
 def evaluate(args) -> dict:
-    mode, seed, amplitude, nominal_x, recover_m, ground_tol = args
-    run = closed_loop(mode, seed, amplitude)
+    mode, seed, amplitude, nominal_x, recover_m, ground_tol, cap_s = args
+    start = time.perf_counter()
+    try:
+        run = closed_loop(mode, seed, amplitude, cap_s)
+    except RunTimeCap:
+        return {"seed": seed, "amplitude": amplitude, "timed_out": True, "wall_s": cap_s}
+    wall = time.perf_counter() - start
     # how much farther from the reference than the undisturbed run, m
     ref = run.x_ref[:, [PX, PY]]
     err = np.linalg.norm(run.x[:, [PX, PY]] - ref, axis=1)
@@ -59,47 +97,41 @@ def evaluate(args) -> dict:
     in_bounds = bool(np.all((run.u >= 0.0) & (run.u <= 10.0)))
     min_py = float(run.x[:, PY].min())
     recovered = all(r is not None for r in recovery)
+    cap = MPCConfig().sqp.max_iterations
     return {
         "seed": seed,
         "amplitude": amplitude,
+        "timed_out": False,
         "success": recovered and in_bounds and min_py >= -ground_tol,
         "recovered_all": recovered,
         "recovery_steps": recovery,
         "min_py_m": min_py,
         "rmse_m": tracking_rmse(run.x, run.x_ref),
         "in_bounds": in_bounds,
+        "fallbacks": run.fallbacks,
+        "sqp_iterations_mean": float(run.sqp_iterations.mean()),
+        "ticks_at_iteration_cap": int(np.sum(run.sqp_iterations >= cap)) if mode == "sqp" else 0,
+        "tick_ms_median": float(np.median(run.solve_time) * 1e3),
+        "wall_s": wall,
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=100)
-    parser.add_argument("--amplitudes", type=float, nargs="+", default=[0.5, 1.0, 2.0, 3.0])
-    parser.add_argument("--mode", choices=["sqp", "rti"], default="sqp")
-    parser.add_argument("--recover-m", type=float, default=0.25)
-    parser.add_argument("--ground-tol", type=float, default=0.05)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=Path("runs/bench/robustness"))
-    args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    nominal = closed_loop(args.mode, None, 0.0).x
-    jobs = [
-        (args.mode, seed, amp, nominal, args.recover_m, args.ground_tol)
-        for amp in args.amplitudes
-        for seed in range(args.seeds)
-    ]
-    with multiprocessing.Pool(args.workers) as pool:
-        rows = pool.map(evaluate, jobs, chunksize=4)
+def summarize(rows: list[dict], amplitudes: list[float], ground_tol: float) -> list[dict]:
     table = []
-    for amp in args.amplitudes:
-        runs = [r for r in rows if r["amplitude"] == amp]
+    for amp in amplitudes:
+        all_runs = [r for r in rows if r["amplitude"] == amp]
+        runs = [r for r in all_runs if not r["timed_out"]]
+        if not runs:
+            table.append({"amplitude": amp, "runs": 0, "timed_out": len(all_runs)})
+            continue
         times = [t for r in runs for t in r["recovery_steps"] if t is not None]
         pushes = sum(len(r["recovery_steps"]) for r in runs)
+        ticks = len(runs) * STEPS
         table.append(
             {
                 "amplitude": amp,
                 "runs": len(runs),
+                "timed_out": len(all_runs) - len(runs),
                 "success_rate": float(np.mean([r["success"] for r in runs])),
                 "pushes_recovered": len(times) / pushes,
                 "recovery_steps_median": float(np.median(times)) if times else None,
@@ -107,69 +139,200 @@ def main() -> None:
                 "rmse_median_m": float(np.median([r["rmse_m"] for r in runs])),
                 "rmse_p90_m": float(np.percentile([r["rmse_m"] for r in runs], 90)),
                 "min_py_worst_m": float(min(r["min_py_m"] for r in runs)),
+                "below_ground_runs": int(sum(r["min_py_m"] < -ground_tol for r in runs)),
+                "fallbacks": int(sum(r["fallbacks"] for r in runs)),
+                "ticks_at_iteration_cap": sum(r["ticks_at_iteration_cap"] for r in runs) / ticks,
+                "wall_s_median": float(np.median([r["wall_s"] for r in runs])),
             }
         )
-    header = (
-        f"machine: {machine()}; mode {args.mode}; {args.seeds} seeds per amplitude; "
-        f"recovered = back within {args.recover_m} m of the undisturbed run before the "
-        f"next push; success = all pushes recovered, py >= -{args.ground_tol} m, "
-        f"commands in bounds; {time.perf_counter() - start:.0f} s"
-    )
-    lines = [
-        header,
-        "",
-        "| push amplitude | success | pushes recovered | recovery steps median / p90 "
-        "| RMSE median / p90 m | worst min py m |",
-        "|---|---|---|---|---|---|",
-    ]
-    for t in table:
-        rec = (
-            f"{t['recovery_steps_median']:.0f} / {t['recovery_steps_p90']:.0f}"
-            if t["recovery_steps_median"] is not None
-            else "-"
-        )
+    return table
+
+
+def markdown(results: dict[str, dict]) -> str:
+    lines = []
+    for mode, res in results.items():
+        a = res["args"]
         lines.append(
-            f"| {t['amplitude']:g} | {100 * t['success_rate']:.0f} % "
-            f"| {100 * t['pushes_recovered']:.0f} % | {rec} "
-            f"| {t['rmse_median_m']:.3f} / {t['rmse_p90_m']:.3f} "
-            f"| {t['min_py_worst_m']:.3f} |"
+            f"- `{mode}`: {a['seeds']} seeds per amplitude, {res['wall_s']:.0f} s "
+            f"with {a['workers']} worker(s); `{res['command']}`"
         )
-    text = "\n".join(lines)
+    first = next(iter(results.values()))["args"]
+    lines += [
+        "",
+        f"recovered = back within {first['recover_m']} m of the undisturbed run before the "
+        f"next push; success = all pushes recovered, py >= -{first['ground_tol']} m, "
+        "commands in bounds; recovery in steps of 40 ms",
+        "",
+        "| mode | push amplitude | runs | success | pushes recovered "
+        "| recovery steps median / p90 | RMSE median / p90 m | worst min py m "
+        "| fallbacks | ticks at the SQP cap |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for mode, res in results.items():
+        for t in res["table"]:
+            if not t["runs"]:
+                lines.append(
+                    f"| {mode} | {t['amplitude']:g} | 0 (+{t['timed_out']} timed out) "
+                    "| - | - | - | - | - | - | - |"
+                )
+                continue
+            rec = (
+                f"{t['recovery_steps_median']:.0f} / {t['recovery_steps_p90']:.0f}"
+                if t["recovery_steps_median"] is not None
+                else "-"
+            )
+            runs = f"{t['runs']}" + (f" (+{t['timed_out']} timed out)" if t["timed_out"] else "")
+            cap = f"{100 * t['ticks_at_iteration_cap']:.1f} %" if mode == "sqp" else "-"
+            lines.append(
+                f"| {mode} | {t['amplitude']:g} | {runs} | {100 * t['success_rate']:.0f} % "
+                f"| {100 * t['pushes_recovered']:.1f} % | {rec} "
+                f"| {t['rmse_median_m']:.3f} / {t['rmse_p90_m']:.3f} "
+                f"| {t['min_py_worst_m']:.3f} | {t['fallbacks']} | {cap} |"
+            )
+    return "\n".join(lines)
+
+
+def load_results(out: Path) -> dict[str, dict]:
+    results = {}
+    for mode in MODES:
+        path = out / f"robustness_{mode}.json"
+        if path.exists():
+            results[mode] = json.loads(path.read_text())
+    return results
+
+
+def run_mode(mode: str, args, command: str) -> dict:
+    start = time.perf_counter()
+    nominal = closed_loop(mode, None, 0.0).x
+    jobs = [
+        (mode, seed, amp, nominal, args.recover_m, args.ground_tol, args.run_time_cap)
+        for amp in args.amplitudes
+        for seed in range(args.seeds)
+    ]
+    rows = []
+    every = max(1, len(jobs) // 40)
+    with multiprocessing.Pool(args.workers) as pool:
+        for i, row in enumerate(pool.imap(evaluate, jobs, chunksize=1), 1):
+            rows.append(row)
+            if i % every == 0 or i == len(jobs):
+                elapsed = time.perf_counter() - start
+                eta = elapsed / i * (len(jobs) - i)
+                done = [r for r in rows if r["amplitude"] == row["amplitude"]]
+                ok = sum(bool(r.get("success")) for r in done)
+                print(
+                    f"[{mode}] {i}/{len(jobs)} runs, {elapsed / 60:.1f} min, "
+                    f"ETA {eta / 60:.1f} min; amplitude {row['amplitude']:g}: "
+                    f"{ok}/{len(done)} succeeded",
+                    flush=True,
+                )
+    return {
+        "mode": mode,
+        "machine": machine(),
+        "command": command,
+        "args": {
+            "seeds": args.seeds,
+            "amplitudes": args.amplitudes,
+            "recover_m": args.recover_m,
+            "ground_tol": args.ground_tol,
+            "workers": args.workers,
+            "run_time_cap_s": args.run_time_cap,
+        },
+        "wall_s": time.perf_counter() - start,
+        "table": summarize(rows, args.amplitudes, args.ground_tol),
+        "runs": rows,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--amplitudes", type=float, nargs="+", default=[0.5, 1.0, 2.0, 3.0])
+    parser.add_argument("--mode", choices=MODES, help="one mode (same as --modes MODE)")
+    parser.add_argument("--modes", choices=MODES, nargs="+", default=None)
+    parser.add_argument("--recover-m", type=float, default=0.25)
+    parser.add_argument("--ground-tol", type=float, default=0.05)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--run-time-cap", type=float, default=None, help="wall seconds per run (default: none)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("runs/bench/robustness"))
+    args = parser.parse_args(argv)
+    modes = args.modes or [args.mode or "sqp"]
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = "python -m bench.robustness " + " ".join(argv if argv is not None else sys.argv[1:])
+    for mode in modes:
+        result = run_mode(mode, args, command)
+        path = args.out / f"robustness_{mode}.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        os.replace(tmp, path)
+    results = load_results(args.out)
+    text = f"machine: {machine()}\n\n" + markdown(results)
     print(text)
     (args.out / "robustness.md").write_text(text + "\n")
-    (args.out / "robustness.json").write_text(json.dumps({"table": table, "runs": rows}, indent=1))
-    figure(table, rows, args.out / "robustness.png")
+    figure(results, args.out / "robustness.png")
+    print(f"\nwritten: {args.out / 'robustness.md'}, {args.out / 'robustness.png'}")
 
 
-def figure(table, rows, path: Path) -> None:
+def figure(results: dict[str, dict], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    amps = [t["amplitude"] for t in table]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
-    a.plot(amps, [100 * t["success_rate"] for t in table], "o-", label="runs succeeding")
-    a.plot(amps, [100 * t["pushes_recovered"] for t in table], "s--", label="pushes recovered")
-    a.set_xlabel("push amplitude [m/s, rad/s]")
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    styles = {"sqp": ("tab:blue", "o"), "rti": ("tab:orange", "s")}
+    all_amps = sorted({t["amplitude"] for res in results.values() for t in res["table"]})
+    width = 0.8 / max(len(results), 1)
+    for i, (mode, res) in enumerate(results.items()):
+        color, marker = styles[mode]
+        table = [t for t in res["table"] if t["runs"]]
+        amps = [t["amplitude"] for t in table]
+        a.plot(
+            amps,
+            [100 * t["success_rate"] for t in table],
+            marker=marker,
+            color=color,
+            label=f"{mode}: runs succeeding",
+        )
+        a.plot(
+            amps,
+            [100 * t["pushes_recovered"] for t in table],
+            marker=marker,
+            color=color,
+            linestyle="--",
+            alpha=0.7,
+            label=f"{mode}: pushes recovered",
+        )
+        data = [
+            [
+                s * DT
+                for r in res["runs"]
+                if r["amplitude"] == amp and not r["timed_out"]
+                for s in r["recovery_steps"]
+                if s is not None
+            ]
+            for amp in all_amps
+        ]
+        positions = [j + (i - (len(results) - 1) / 2) * width for j in range(len(all_amps))]
+        box = b.boxplot(data, positions=positions, widths=width * 0.9, patch_artist=True)
+        for patch in box["boxes"]:
+            patch.set_facecolor(color)
+            patch.set_alpha(0.5)
+        b.plot([], [], color=color, linewidth=6, alpha=0.5, label=mode)
+    a.set_xlabel("push amplitude [m/s, m/s, rad/s]")
     a.set_ylabel("%")
     a.set_ylim(0, 105)
     a.grid(True, alpha=0.4)
-    a.legend()
-    data = [
-        [
-            s * 0.04
-            for r in rows
-            if r["amplitude"] == amp
-            for s in r["recovery_steps"]
-            if s is not None
-        ]
-        for amp in amps
-    ]
-    b.boxplot(data, tick_labels=[f"{amp:g}" for amp in amps])
+    a.legend(fontsize=8)
+    a.set_title("success per run, recovery per push")
+    b.set_xticks(range(len(all_amps)), [f"{amp:g}" for amp in all_amps])
     b.set_xlabel("push amplitude")
-    b.set_ylabel("recovery time [s]")
+    b.set_ylabel("recovery time [s] (recovered pushes)")
     b.grid(True, alpha=0.4)
+    b.legend(fontsize=8)
+    recover_m = next(iter(results.values()))["args"]["recover_m"] if results else 0.0
+    b.set_title(f"time back to within {recover_m:g} m of the undisturbed run")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
