@@ -1,0 +1,550 @@
+"""Many robots at once: K simulator + MPC pairs on this machine, realtime (issue 5).
+
+For each MPC mode and K = 1, 2, 3, ... the benchmark starts K MPC nodes and K
+simulators as 2K separate OS processes in one DDS domain, pair i in its own
+namespace (``--ros-args -r __ns:=/quad<i>``): first the MPCs, then — once every
+MPC's state subscription is in the graph — the simulators (realtime, default
+parameters, unbounded).  When every simulator has stepped ``--warmup-steps``
+and every MPC has answered, a window of ``--seconds`` of wall time (= sim
+time at 25 Hz) is measured, then all processes are stopped with SIGINT.
+
+Per K, from ``/diagnostics`` (absolute: every robot's nodes publish there;
+they are told apart by the status name, ``quad<i>/mpc`` and
+``quad<i>/simulator``), differences of the counters over the window:
+
+* MPC ``deadline_misses`` (a tick that took longer than dt) and the
+  simulator's ``stale_ticks`` (a step taken without a fresh command): the
+  closed loop kept its deadline when both are zero for every robot;
+* states not answered (simulator steps − MPC ticks; the MPC answers the
+  newest state, so a late MPC skips states), fallbacks, ticks not converged;
+* the state rate of each simulator (steps between its first and last
+  diagnostics in the window over their source timestamps);
+* the MPC tick (``solve_time_ms`` of every tick in the window): p50, p99, max;
+* CPU: each child's user + system time over the window (``/proc/<pid>/stat``;
+  100 % = one core), this observer process, and the whole machine
+  (``/proc/stat``, 200 % = both cores), which includes anything else running.
+
+Modes: ``sqp`` (the default full SQP, 14 ms budget) and ``rti`` (one QP per
+tick).  K grows until a K misses a deadline (``--keep-going`` to go on up to
+``--max-k``).  Writes ``many_robots.json``, ``many_robots.md`` and
+``many_robots.png`` to ``runs/bench/many_robots/`` (or ``--out``).
+
+    python -m bench.many_robots [--modes sqp rti] [--max-k 12] [--seconds 11]
+        [--domain-id N] [--keep-going] [--ks 1 2 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import (
+    MONITOR,
+    fmt,
+    header_lines,
+    output_dir,
+    private_ros_env,
+    stats,
+    table,
+    write_outputs,
+)
+
+DT = 0.04
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+# ------------------------------------------------------------------ processes / CPU
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process, s (None once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14, 15)
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            return int(f.read().split()[1]) * PAGE / 2**20
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def machine_cpu() -> tuple[float, float]:
+    """(busy, total) jiffies of all CPUs together, from /proc/stat."""
+    with open("/proc/stat") as f:
+        values = [int(v) for v in f.readline().split()[1:]]
+    idle = values[3] + (values[4] if len(values) > 4 else 0)  # idle + iowait
+    return float(sum(values) - idle), float(sum(values))
+
+
+def start_child(args: list[str], env: dict, log: Path) -> subprocess.Popen:
+    f = open(log, "w")  # noqa: SIM115 - closed in stop_child
+    proc = subprocess.Popen(
+        [sys.executable, *args], env=env, stdout=f, stderr=subprocess.STDOUT, text=True
+    )
+    proc._bench_log = f  # type: ignore[attr-defined]
+    return proc
+
+
+def stop_children(procs: dict[str, subprocess.Popen], timeout: float = 20.0) -> dict:
+    """SIGINT to all at once, then wait; SIGKILL (reported) only for one that hangs."""
+    for proc in procs.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    exits = {}
+    for name, proc in procs.items():
+        killed = False
+        try:
+            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            killed = True
+        proc._bench_log.close()  # type: ignore[attr-defined]
+        exits[name] = {"returncode": proc.returncode, "killed": killed}
+    return exits
+
+
+# ------------------------------------------------------------------ the observer
+def make_observer(domain: int):
+    """rclpy pieces, imported only after the environment is set."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile
+
+    from quad2d_msgs_util import diagnostic_values
+
+    class Observer(Node):
+        """Keeps every robot's diagnostics: (source time ns, values) per status name."""
+
+        def __init__(self, **kwargs):
+            super().__init__("many_robots_observer", **kwargs)
+            self.diag: dict[str, list[tuple[int, dict]]] = {}
+            self.create_subscription(
+                DiagnosticArray, "/diagnostics", self._diag, QoSProfile(depth=1000)
+            )
+
+        def _diag(self, msg, info) -> None:
+            for status in msg.status:
+                self.diag.setdefault(status.name, []).append(
+                    (info["source_timestamp"], diagnostic_values(status))
+                )
+
+        def latest(self, name: str) -> tuple[int, dict] | None:
+            entries = self.diag.get(name)
+            return entries[-1] if entries else None
+
+        def latest_step_diag(self, name: str, period: int = 25) -> tuple[int, dict] | None:
+            """The simulator's newest diagnostics sent with a state (step % period == 0):
+            the first of that step (the 1 Hz ones come between steps)."""
+            entries = self.diag.get(name, [])
+            for i in range(len(entries) - 1, -1, -1):
+                step = int(entries[i][1]["step"])
+                if step % period == 0:
+                    while i > 0 and int(entries[i - 1][1]["step"]) == step:
+                        i -= 1
+                    return entries[i]
+            return None
+
+        def foreign_nodes(self, expected: set[tuple[str, str]]) -> list[str]:
+            return sorted(
+                f"{ns.rstrip('/')}/{n}"
+                for n, ns in self.get_node_names_and_namespaces()
+                if (n, ns) not in expected and n != "many_robots_observer"
+            )
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = Observer(context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+
+    def spin_until(cond, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            executor.spin_once(timeout_sec=0.02)
+        return cond()
+
+    def shutdown() -> None:
+        executor.remove_node(node)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+    return node, spin_until, shutdown
+
+
+# ------------------------------------------------------------------ one K
+def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
+    names = [f"quad{i}" for i in range(1, k + 1)]
+    logs = out / "logs" / f"{mode}_K{k}"
+    logs.mkdir(parents=True, exist_ok=True)
+    expected = {(n, f"/{ns}") for ns in names for n in ("mpc", "simulator")}
+    # The previous K's nodes must have left the graph.
+    spin_until(lambda: not obs.foreign_nodes(set()), 20.0)
+    foreign_before = obs.foreign_nodes(set())
+    obs.diag.clear()
+    MONITOR.sample()
+    procs: dict[str, subprocess.Popen] = {}
+    result: dict = {"mode": mode, "K": k, "foreign_nodes_before": foreign_before}
+    try:
+        for ns in names:
+            procs[f"{ns}/mpc"] = start_child(
+                ["-m", "quad2d_mpc.mpc_node", "--ros-args", "-r", f"__ns:=/{ns}"]
+                + ["-p", f"mode:={mode}"],
+                env,
+                logs / f"{ns}_mpc.log",
+            )
+        up = spin_until(
+            lambda: all(obs.count_subscribers(f"/{ns}/quad2d/state") >= 1 for ns in names),
+            60.0 + 15.0 * k,
+        )
+        if not up:
+            raise RuntimeError(f"K={k}: not every MPC came up; logs in {logs}")
+        for ns in names:
+            procs[f"{ns}/simulator"] = start_child(
+                ["-m", "quad2d_sim.simulator_node", "--ros-args", "-r", f"__ns:=/{ns}"]
+                + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"],
+                env,
+                logs / f"{ns}_simulator.log",
+            )
+
+        def steady() -> bool:
+            for ns in names:
+                sim, mpc = obs.latest_step_diag(f"{ns}/simulator"), obs.latest(f"{ns}/mpc")
+                if sim is None or mpc is None or int(sim[1]["step"]) < args.warmup_steps:
+                    return False
+            return True
+
+        if not spin_until(steady, 60.0 + 15.0 * k):
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            raise RuntimeError(f"K={k}: the robots did not all start (exited: {dead})")
+        a = snapshot(obs, procs, names)
+        spin_until(lambda: False, args.seconds)
+        b = snapshot(obs, procs, names)
+        result["foreign_nodes_during"] = obs.foreign_nodes(expected)
+        MONITOR.sample()
+    finally:
+        result["exits"] = stop_children(procs)
+    spin_until(lambda: False, 0.5)
+    result.update(analyse(obs, a, b, names, args))
+    return result
+
+
+def snapshot(obs, procs: dict[str, subprocess.Popen], names: list[str]) -> dict:
+    return {
+        "wall_ns": time.time_ns(),
+        "cpu": {n: cpu_seconds(p.pid) for n, p in procs.items()},
+        "rss_mb": {n: rss_mb(p.pid) for n, p in procs.items()},
+        "self_cpu": sum(os.times()[:2]),
+        "machine": machine_cpu(),
+        "sim": {ns: obs.latest_step_diag(f"{ns}/simulator") for ns in names},
+        "mpc": {ns: obs.latest(f"{ns}/mpc") for ns in names},
+        "diag_counts": {ns: len(obs.diag.get(f"{ns}/mpc", [])) for ns in names},
+    }
+
+
+def _diff(b: dict, a: dict, key: str) -> int:
+    return int(b[key]) - int(a[key])
+
+
+def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
+    wall = (b["wall_ns"] - a["wall_ns"]) * 1e-9
+    robots = []
+    ticks_ms = []
+    for ns in names:
+        (sa_t, sa), (sb_t, sb) = a["sim"][ns], b["sim"][ns]
+        (ma_t, ma), (mb_t, mb) = a["mpc"][ns], b["mpc"][ns]
+        sim_steps = _diff(sb, sa, "step")
+        span = (sb_t - sa_t) * 1e-9
+        window = [
+            float(v["solve_time_ms"])
+            for t, v in obs.diag.get(f"{ns}/mpc", [])
+            if ma_t < t <= mb_t and "solve_time_ms" in v
+        ]
+        ticks_ms += window
+        mpc_ticks = _diff(mb, ma, "ticks")
+        robots.append(
+            {
+                "robot": ns,
+                "sim_steps": sim_steps,
+                "sim_time_s": sim_steps * DT,
+                "state_rate_hz": sim_steps / span if span > 0 else None,
+                "stale_ticks": _diff(sb, sa, "stale_ticks"),
+                "mpc_ticks": mpc_ticks,
+                "mpc_tick_samples": len(window),
+                "unanswered_states": max(0, sim_steps - mpc_ticks),
+                "deadline_misses": _diff(mb, ma, "deadline_misses"),
+                "fallbacks": _diff(mb, ma, "fallbacks"),
+                "not_converged": _diff(mb, ma, "not_converged"),
+                "tick_ms": stats(window),
+            }
+        )
+    cpu = {}
+    for name, before in a["cpu"].items():
+        after = b["cpu"].get(name)
+        cpu[name] = None if before is None or after is None else 100.0 * (after - before) / wall
+    busy = b["machine"][0] - a["machine"][0]
+    total = b["machine"][1] - a["machine"][1]
+    n_cpu = os.cpu_count() or 1
+    mpc_cpu = [v for n, v in cpu.items() if n.endswith("/mpc") and v is not None]
+    sim_cpu = [v for n, v in cpu.items() if n.endswith("/simulator") and v is not None]
+    ours = sum(mpc_cpu) + sum(sim_cpu) + 100.0 * (b["self_cpu"] - a["self_cpu"]) / wall
+    rates = [r["state_rate_hz"] for r in robots if r["state_rate_hz"]]
+    misses = sum(r["deadline_misses"] for r in robots)
+    stale = sum(r["stale_ticks"] for r in robots)
+    return {
+        "window_s": wall,
+        "robots": robots,
+        "deadline_misses": misses,
+        "stale_ticks": stale,
+        "kept_deadline": misses == 0 and stale == 0,
+        # a looser reading, for a machine that stalls now and then (bench/jitter.py)
+        "within_1_percent": misses + stale <= 0.01 * sum(r["sim_steps"] for r in robots),
+        "unanswered_states": sum(r["unanswered_states"] for r in robots),
+        "fallbacks": sum(r["fallbacks"] for r in robots),
+        "not_converged": sum(r["not_converged"] for r in robots),
+        "mpc_ticks": sum(r["mpc_ticks"] for r in robots),
+        "sim_steps": sum(r["sim_steps"] for r in robots),
+        "min_sim_time_s": min(r["sim_time_s"] for r in robots),
+        "state_rate_hz": {
+            "min": min(rates) if rates else None,
+            "mean": float(np.mean(rates)) if rates else None,
+        },
+        "tick_ms": stats(ticks_ms),
+        "cpu_percent": {
+            "per_process": cpu,
+            "mpc_sum": sum(mpc_cpu),
+            "mpc_mean": float(np.mean(mpc_cpu)) if mpc_cpu else None,
+            "sim_sum": sum(sim_cpu),
+            "sim_mean": float(np.mean(sim_cpu)) if sim_cpu else None,
+            "observer": 100.0 * (b["self_cpu"] - a["self_cpu"]) / wall,
+            "ours": ours,
+            "machine": 100.0 * n_cpu * busy / total if total > 0 else None,
+            "machine_capacity": 100.0 * n_cpu,
+        },
+        "rss_mb_mpc_mean": float(
+            np.mean([v for n, v in b["rss_mb"].items() if n.endswith("/mpc") and v])
+        ),
+    }
+
+
+# ------------------------------------------------------------------ output
+def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
+    rows = []
+    for r in results:
+        if "error" in r:
+            rows.append([r["mode"], r["K"], f"**{r['error']}**"] + [""] * 11)
+            continue
+        t, c = r["tick_ms"], r["cpu_percent"]
+        rows.append(
+            [
+                r["mode"],
+                r["K"],
+                fmt(r["min_sim_time_s"], 1),
+                f"{fmt(r['state_rate_hz']['min'], 2)} / {fmt(r['state_rate_hz']['mean'], 2)}",
+                r["deadline_misses"],
+                r["stale_ticks"],
+                f"{r['unanswered_states']} / {r['sim_steps']}",
+                f"{fmt(t['median'], 1)} / {fmt(t['p99'], 1)} / {fmt(t['max'], 1)}",
+                f"{100 * r['not_converged'] / max(r['mpc_ticks'], 1):.0f} %"
+                if r["mode"] == "sqp"
+                else "-",
+                r["fallbacks"],
+                f"{fmt(c['mpc_mean'], 0)} / {fmt(c['sim_mean'], 0)}",
+                f"{fmt(c['ours'], 0)} / {fmt(c['machine'], 0)} of {c['machine_capacity']:.0f}",
+                "yes" if r["kept_deadline"] else "**no**",
+                ", ".join(r.get("foreign_nodes_during") or []) or "none",
+            ]
+        )
+    modes = dict.fromkeys(r["mode"] for r in results)
+
+    def largest(key: str) -> str:
+        best = {}
+        for r in results:
+            if r.get(key):
+                best[r["mode"]] = max(best.get(r["mode"], 0), r["K"])
+        return "; ".join(f"`{mode}`: K = {best.get(mode, 0)}" for mode in modes)
+
+    lines = head + [
+        f"- DDS: Fast DDS, domain {domain}, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; one "
+        "simulator and one MPC process per robot (namespace /quad<i>), observer in this process",
+        f"- per K: {args.seconds:g} s window of wall time after every robot had stepped "
+        f"{args.warmup_steps} steps; MPC node defaults (H = 50, piqp-persistent, realtime "
+        "budget 14 ms)",
+        "",
+        f"Largest K with no deadline miss and no stale tick: {largest('kept_deadline')}",
+        "",
+        "Largest K with MPC deadline misses + stale ticks at most 1 % of the steps: "
+        f"{largest('within_1_percent')}",
+        "",
+        table(
+            [
+                "mode",
+                "K",
+                "sim time per robot s",
+                "state rate Hz min / mean",
+                "MPC deadline misses",
+                "stale ticks",
+                "states unanswered / steps",
+                "MPC tick ms p50 / p99 / max",
+                "not converged",
+                "fallbacks",
+                "CPU % per MPC / per sim",
+                "CPU % ours / machine",
+                "deadline kept",
+                "foreign nodes",
+            ],
+            rows,
+        ),
+        "",
+        "CPU: 100 % = one core (the machine has "
+        f"{os.cpu_count()}); 'ours' = all simulators + MPCs + this observer; 'machine' = "
+        "every process on the machine (/proc/stat) over the same window.  Deadline kept = no "
+        "MPC tick longer than dt and no simulator step without a fresh command.",
+    ]
+    return "\n".join(lines)
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, (ax_miss, ax_tick, ax_cpu) = plt.subplots(1, 3, figsize=(15, 4.2))
+    colors = {"sqp": "tab:blue", "rti": "tab:orange"}
+    for mode in dict.fromkeys(r["mode"] for r in results):
+        rs = [r for r in results if r["mode"] == mode and "error" not in r]
+        if not rs:
+            continue
+        ks = [r["K"] for r in rs]
+        color = colors.get(mode, "k")
+        ax_miss.plot(
+            ks,
+            [r["stale_ticks"] for r in rs],
+            "o-",
+            color=color,
+            label=f"{mode}: stale ticks (sim)",
+        )
+        ax_miss.plot(
+            ks,
+            [r["deadline_misses"] for r in rs],
+            "x--",
+            color=color,
+            label=f"{mode}: MPC ticks > dt",
+        )
+        ax_tick.plot(
+            ks, [r["tick_ms"]["median"] for r in rs], "o-", color=color, label=f"{mode} p50"
+        )
+        ax_tick.plot(ks, [r["tick_ms"]["p99"] for r in rs], "s--", color=color, label=f"{mode} p99")
+        ax_cpu.plot(
+            ks, [r["cpu_percent"]["ours"] for r in rs], "o-", color=color, label=f"{mode}: ours"
+        )
+        ax_cpu.plot(
+            ks,
+            [r["cpu_percent"]["machine"] for r in rs],
+            "s:",
+            color=color,
+            label=f"{mode}: whole machine",
+        )
+    ax_miss.set_yscale("symlog", linthresh=1)
+    ax_miss.set_title("missed deadlines per K (window)")
+    ax_miss.set_xlabel("K robots")
+    ax_tick.axhline(DT * 1e3, color="r", linewidth=0.8, label="dt = 40 ms")
+    ax_tick.axhline(0.35 * DT * 1e3, color="gray", linewidth=0.8, label="budget 14 ms")
+    ax_tick.set_yscale("log")
+    ax_tick.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax_tick.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax_tick.set_title("MPC tick (solve_time_ms)")
+    ax_tick.set_xlabel("K robots")
+    ax_tick.set_ylabel("ms")
+    capacity = 100.0 * (os.cpu_count() or 1)
+    ax_cpu.axhline(capacity, color="r", linewidth=0.8, label=f"{capacity:.0f} % = all cores")
+    ax_cpu.set_title("CPU use over the window")
+    ax_cpu.set_xlabel("K robots")
+    ax_cpu.set_ylabel("% of one core")
+    for ax in (ax_miss, ax_tick, ax_cpu):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+        ax.xaxis.get_major_locator().set_params(integer=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--modes", nargs="+", default=["sqp", "rti"], choices=["sqp", "rti"])
+    parser.add_argument("--max-k", type=int, default=12)
+    parser.add_argument("--ks", type=int, nargs="+", help="these K only (default 1..max-k)")
+    parser.add_argument("--seconds", type=float, default=11.0, help="measured window per K, s")
+    parser.add_argument("--warmup-steps", type=int, default=50)
+    parser.add_argument("--keep-going", action="store_true", help="go on after a K misses")
+    parser.add_argument("--domain-id", type=int, default=None)
+    parser.add_argument("--out", help="output folder (default runs/bench/many_robots)")
+    args = parser.parse_args(argv)
+    out = output_dir(args.out, "many_robots")
+    command = " ".join(["python -m bench.many_robots"] + (argv or sys.argv[1:]))
+    head = header_lines("many_robots", command)
+    monitor = MONITOR.start()
+    env = private_ros_env(args.domain_id)
+    domain = int(env["ROS_DOMAIN_ID"])
+    print(f"DDS domain {domain}, logs in {out / 'logs'}", flush=True)
+    obs, spin_until, shutdown = make_observer(domain)
+    results = []
+    try:
+        for mode in args.modes:
+            for k in args.ks or range(1, args.max_k + 1):
+                print(f"{mode}: K = {k} ...", flush=True)
+                try:
+                    r = run_k(obs, spin_until, env, out, mode, k, args)
+                except RuntimeError as exc:
+                    print(f"  {exc}", flush=True)
+                    results.append({"mode": mode, "K": k, "error": str(exc)})
+                    break
+                results.append(r)
+                print(
+                    f"  misses {r['deadline_misses']}, stale {r['stale_ticks']}, unanswered "
+                    f"{r['unanswered_states']}/{r['sim_steps']}, tick p50/p99 "
+                    f"{fmt(r['tick_ms']['median'], 1)}/{fmt(r['tick_ms']['p99'], 1)} ms, CPU "
+                    f"ours {fmt(r['cpu_percent']['ours'], 0)} % machine "
+                    f"{fmt(r['cpu_percent']['machine'], 0)} %",
+                    flush=True,
+                )
+                if not r["kept_deadline"] and not args.keep_going and not args.ks:
+                    break
+    finally:
+        shutdown()
+    head.append(monitor.line())
+    md = markdown(results, head, domain, args)
+    plot(results, out / "many_robots.png")
+    md += "\n\nFigure: `many_robots.png`; each node's log: `logs/<mode>_K<k>/`."
+    write_outputs(
+        out,
+        "many_robots",
+        {"args": vars(args), "domain": domain, "results": results, "concurrent": monitor.stop()},
+        md,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
