@@ -471,6 +471,7 @@ def plot(results: list[dict], path: Path) -> None:
     ax_tick.axhline(DT * 1e3, color="r", linewidth=0.8, label="dt = 40 ms")
     ax_tick.axhline(0.35 * DT * 1e3, color="gray", linewidth=0.8, label="budget 14 ms")
     ax_tick.set_yscale("log")
+    ax_tick.yaxis.set_major_locator(matplotlib.ticker.FixedLocator([1, 2, 5, 10, 20, 50, 100]))
     ax_tick.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax_tick.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax_tick.set_title("MPC tick (solve_time_ms)")
