@@ -44,6 +44,9 @@ STAGE_DIM = STATE_DIM + CONTROL_DIM
 FREE, AT_LOWER, AT_UPPER = 0, -1, 1
 ABOVE, BELOW, AT = 0, 1, 2
 
+# Accepted residual of A d = b, relative to |b|; a well-posed active set gives ~1e-12.
+EQUALITY_TOLERANCE = 1e-8
+
 # Band of S = A D Aᵀ: 6 x 6 blocks on three block diagonals.
 BANDWIDTH = 2 * STATE_DIM - 1
 
@@ -185,6 +188,11 @@ class ActiveSetBackend:
                 self.fallback_reason = "banded factorization failed"
                 break
             step, multipliers, changed = solved
+            if not changed and not self._satisfies_equalities(qp, step, prepared):
+                # A nearly singular system for this active set (an infeasible QP, or
+                # one pinned at too many bounds): its answer cannot be trusted.
+                self.fallback_reason = "equality residual too large (QP infeasible?)"
+                break
             if not changed:
                 return QPResult(
                     True,
@@ -208,6 +216,10 @@ class ActiveSetBackend:
         if res.found and self._layout_key is not None and self._applicable(qp):
             self._states_from_step(qp, res.step)
         return res
+
+    def _satisfies_equalities(self, qp: QPData, step: np.ndarray, prep: dict) -> bool:
+        residual = np.abs(self._apply_a(step, prep["ad"], prep["bd"]) - qp.b).max()
+        return float(residual) <= EQUALITY_TOLERANCE * (1.0 + float(np.abs(qp.b).max()))
 
     def _apply_a(self, v: np.ndarray, ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
         """``A v`` from the stage blocks: rows c0 = x0, c(k+1) = x(k+1) - A_k x(k) - B_k u(k)."""

@@ -18,6 +18,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
+from quad2d_mpc.active_set import ActiveSetBackend
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
 from quad2d_mpc.qp_backend import (
@@ -172,6 +173,10 @@ def qp_backend(solver: str, max_iterations: int = 0):
     if max_iterations == 0:
         return make_backend(solver)
     limit = {"max_iter": max_iterations}  # the name OSQP and PIQP both use
+    if solver == "active-set":
+        # an iteration = one banded factorization; PIQP, which takes the QPs
+        # that do not settle, gets the same limit
+        return ActiveSetBackend(max_iterations, fallback=PiqpBackend(limit))
     if solver == "piqp-persistent":
         return PiqpBackend(limit)
     if solver == "osqp-persistent":

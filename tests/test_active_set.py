@@ -7,7 +7,7 @@ import pytest
 
 from quad2d_mpc.active_set import ABOVE, AT, BELOW, ActiveSetBackend
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.ocp import CostWeights, TrajectoryProblem
+from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import PiqpBackend, make_backend
 from quad2d_mpc.reference import loop_reference
@@ -161,3 +161,15 @@ def test_unsettled_active_set_goes_to_the_fallback(qps):
 
 def test_make_backend_knows_the_active_set_solver():
     assert make_backend("active-set").solver == "active-set"
+
+
+def test_infeasible_qp_is_never_reported_solved():
+    """py >= 1 m as a hard bound from rest on the ground: no control reaches it by step 2,
+    so every QP is infeasible; the active-set answer must not pass for a solution."""
+    config = MPCConfig(altitude=AltitudeConstraint(mode="hard", py_min=1.0))
+    controller = MPCController(QuadrotorParams(), config)
+    assert controller.config.solver == "active-set"
+    for k in range(12):
+        out = controller.step(np.zeros(6), k)
+        assert out.fallback and "INFEASIBLE" in out.reason, (k, out.reason)
+    assert controller.backend.fallbacks >= 12

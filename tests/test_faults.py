@@ -174,7 +174,15 @@ class Graph:
 
     def until(self, condition, what: str, timeout: float) -> None:
         if not spin_until(self.executor, condition, timeout, step=0.01):
-            raise AssertionError(f"timed out waiting for {what}; {self.alive_report()}")
+            last = [
+                f"{label} {d[-1].level} {d[-1].message!r} {d[-1].values}"
+                for label, d in (("sim", self.obs.sim_diag), ("mpc", self.obs.mpc_diag))
+                if d
+            ]
+            raise AssertionError(
+                f"timed out waiting for {what}; {self.alive_report()}; last state step "
+                f"{self.obs.last_step()}; last diagnostics: {'; '.join(last)}"
+            )
 
     def alive_report(self) -> str:
         return "; ".join(
@@ -502,7 +510,9 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers(graph):
     """
     g, obs = graph, graph.obs
     steps = 200
-    g.start("mpc", "quad2d_mpc.mpc_node", "lockstep:=true")
+    # PIQP needs about a dozen interior-point iterations on every QP, so a limit
+    # of 1 fails them all (the active-set default often settles in one).
+    g.start("mpc", "quad2d_mpc.mpc_node", "lockstep:=true", "solver:=piqp-persistent")
     g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
     g.start(
         "sim",

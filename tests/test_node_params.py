@@ -115,7 +115,10 @@ def test_qp_iteration_limit_replaces_the_solver_and_keeps_the_warm_start():
     from quad2d_mpc.mpc_node import qp_backend
 
     with ros_context() as ctx:
-        node = MpcNode(context=ctx)
+        # PIQP needs about a dozen iterations per QP, so a limit of 1 fails every QP
+        node = MpcNode(
+            context=ctx, parameter_overrides=[Parameter("solver", value="piqp-persistent")]
+        )
         try:
             ticker, backend = node.ticker, node.ticker.controller.backend
             ticker.on_state(0, np.zeros(6))
@@ -134,6 +137,9 @@ def test_qp_iteration_limit_replaces_the_solver_and_keeps_the_warm_start():
             node.destroy_node()
     with pytest.raises(InvalidParameterError, match="qp_max_iterations"):
         qp_backend("not-a-solver", 3)
+    # the active-set solver: at most 3 banded factorizations, then PIQP with 3 iterations
+    limited = qp_backend("active-set", 3)
+    assert limited.max_iterations == 3 and limited.fallback.settings["max_iter"] == 3
 
 
 def test_rebuilt_controller_unwraps_the_angle_against_the_last_state():
