@@ -356,8 +356,12 @@ class MpcNode(Node):
             "u1": float(out.command[0]),
             "u2": float(out.command[1]),
             "budget_ms": (self.ticker.tick_budget or 0.0) * 1e3,
+            "solver": self.ticker.controller.config.solver,
             **self._counter_values(),
         }
+        backend = self.ticker.controller.backend
+        if hasattr(backend, "fallbacks"):  # the active-set solver: QPs it left to PIQP
+            values["qp_solver_fallbacks"] = backend.fallbacks
         self._publish_diagnostics(tick.stamp_ns, level, message, values)
 
     def _publish_diagnostics(self, stamp_ns: int, level: int, message: str, values: dict) -> None:
