@@ -44,6 +44,9 @@ STAGE_DIM = STATE_DIM + CONTROL_DIM
 FREE, AT_LOWER, AT_UPPER = 0, -1, 1
 ABOVE, BELOW, AT = 0, 1, 2
 
+# Multipliers this small (relative to the largest) mark an inactive constraint.
+MULTIPLIER_ZERO = 1e-6
+
 # Accepted residual of A d = b, relative to |b|; a well-posed active set gives ~1e-12.
 EQUALITY_TOLERANCE = 1e-8
 
@@ -62,7 +65,11 @@ class ActiveSetBackend:
 
     solver = "active-set"
 
-    def __init__(self, max_iterations: int = 25, fallback=None):
+    # Most QPs settle in 1-2 corrections; the ones that need many are pure-state
+    # (py floor) segments near the ground, where PDAS cycles.  Past this many
+    # corrections PIQP is the cheaper way to the answer (measured: RTI tick p99
+    # 2.5 ms with 6, 5 ms with 25).
+    def __init__(self, max_iterations: int = 6, fallback=None):
         from quad2d_mpc.qp_backend import PiqpBackend
 
         self.max_iterations = max_iterations
@@ -125,13 +132,22 @@ class ActiveSetBackend:
 
     # ------------------------------------------------------------- warm start
     def _states_from_multipliers(self, m: Multipliers) -> None:
-        """Active set from multipliers of an exact active-set solution (zero when inactive)."""
+        """Active set from multipliers (e.g. the previous tick's, shifted).
+
+        Ours are exactly zero on inactive constraints, an interior point's (a
+        fallback's) only small, so multipliers below MULTIPLIER_ZERO relative
+        to the largest count as zero.
+        """
         box = m.box[self._bounded]
-        self._bound_state = np.where(box < 0.0, AT_LOWER, np.where(box > 0.0, AT_UPPER, FREE))
+        zero = MULTIPLIER_ZERO * (1.0 + float(np.abs(m.box).max(initial=0.0)))
+        self._bound_state = np.where(
+            box < -zero, AT_LOWER, np.where(box > zero, AT_UPPER, FREE)
+        ).astype(np.int64)
         if self._slack.size:
             mu, nu_s = m.ineq, m.box[self._slack]
+            zero = MULTIPLIER_ZERO * (1.0 + float(np.abs(mu).max(initial=0.0)))
             self._altitude_state = np.where(
-                mu > 0.0, np.where(nu_s < 0.0, AT, BELOW), ABOVE
+                mu > zero, np.where(nu_s < -zero, AT, BELOW), ABOVE
             ).astype(np.int64)
 
     def _states_from_step(self, qp: QPData, step: np.ndarray) -> None:
@@ -177,6 +193,8 @@ class ActiveSetBackend:
             self._altitude_state = np.zeros(self._slack.size, dtype=np.int64)
 
         prepared = self._prepare(qp)
+        self._visited = {self._bound_state.tobytes() + self._altitude_state.tobytes()}
+        self._single_change = False
         for iteration in range(1, self.max_iterations + 1):
             solved = self._solve_active_set(qp, prepared)
             if solved is None and np.any(self._altitude_state == AT):
@@ -326,25 +344,24 @@ class ActiveSetBackend:
         # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
         residual = h * step + qp.g + at_lam
         box = np.zeros(qp.g.size)
-        changed = False
         tol = prep["tol"]
+        # Candidate corrections of the active set: (kind, index, new state, score);
+        # a primal one (a bound or floor crossed, score = by how much) or a dual one
+        # (a multiplier of the wrong sign, score = its size).
+        primal, dual = [], []
         if bounded.size:
             d_b = step[bounded]
             nu = -residual[bounded]
             box[fixed_b] = nu[lower | upper]
             lb_b, ub_b = prep["lb_b"], prep["ub_b"]
             free_b = ~(lower | upper)
-            below_lb = free_b & (d_b < lb_b - 1e-12 * (1.0 + np.abs(lb_b)))
-            above_ub = free_b & (d_b > ub_b + 1e-12 * (1.0 + np.abs(ub_b)))
-            released = (lower & (nu > tol)) | (upper & (nu < -tol))
-            new = np.where(
-                released,
-                FREE,
-                np.where(below_lb, AT_LOWER, np.where(above_ub, AT_UPPER, bstate)),
-            )
-            if np.any(new != bstate):
-                changed = True
-                self._bound_state = new
+            crossed_lb = np.where(free_b, lb_b - d_b, -np.inf)
+            crossed_ub = np.where(free_b, d_b - ub_b, -np.inf)
+            wrong_sign = np.where(lower, nu, np.where(upper, -nu, -np.inf))
+            eps = 1e-12 * (1.0 + np.abs(np.where(free_b, d_b, 0.0)))
+            primal.append((0, crossed_lb, AT_LOWER, eps))
+            primal.append((0, crossed_ub, AT_UPPER, eps))
+            dual.append((0, wrong_sign, FREE, tol))
         mu = np.zeros(slack.size)
         if slack.size:
             above = astate == ABOVE
@@ -356,13 +373,45 @@ class ActiveSetBackend:
             box[slack] = nu_s
             # ABOVE: py must stay above the floor; BELOW: the slack must stay >= 0;
             # AT: 0 <= μ (else the row is inactive), ν_s <= 0 (else the slack leaves 0).
-            to_at = (above & (d_py < floor - s_lb - 1e-12)) | (below & (d_s < s_lb - 1e-12))
-            new = np.where(
-                to_at,
-                AT,
-                np.where(at & (mu < -tol), ABOVE, np.where(at & (nu_s > tol), BELOW, astate)),
-            )
-            if np.any(new != astate):
-                changed = True
-                self._altitude_state = new
+            primal.append((1, np.where(above, floor - s_lb - d_py, -np.inf), AT, 1e-12))
+            primal.append((1, np.where(below, s_lb - d_s, -np.inf), AT, 1e-12))
+            dual.append((1, np.where(at, -mu, -np.inf), ABOVE, tol))
+            dual.append((1, np.where(at, nu_s, -np.inf), BELOW, tol))
+        changed = self._correct(primal, dual)
         return step, Multipliers(lam, mu, box), changed
+
+    def _correct(self, primal: list, dual: list) -> bool:
+        """Apply the corrections (every one, or one at a time once the states cycle).
+
+        Each entry is (0 for a bound / 1 for an altitude pair, scores per
+        constraint, the state it moves to, the score it must exceed).
+        """
+        states = (self._bound_state, self._altitude_state)
+        if not self._single_change:
+            new = [states[0].copy(), states[1].copy()]
+            for kind, score, target, threshold in primal + dual:
+                new[kind][score > threshold] = target
+            if np.array_equal(new[0], states[0]) and np.array_equal(new[1], states[1]):
+                return False
+            key = new[0].tobytes() + new[1].tobytes()
+            if key not in self._visited:
+                self._visited.add(key)
+                self._bound_state, self._altitude_state = new
+                return True
+            # Back to an active set seen in this solve: the all-at-once updates cycle.
+            self._single_change = True
+        # One change: the worst crossed bound first, else the worst multiplier sign.
+        for group in (primal, dual):
+            best = None
+            for kind, score, target, threshold in group:
+                if score.size == 0:
+                    continue
+                k = int(np.argmax(score))
+                excess = score[k] - (threshold[k] if np.ndim(threshold) else threshold)
+                if excess > 0.0 and (best is None or score[k] > best[0]):
+                    best = (score[k], kind, k, target)
+            if best is not None:
+                _, kind, k, target = best
+                states[kind][k] = target
+                return True
+        return False

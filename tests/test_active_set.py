@@ -101,7 +101,7 @@ def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
 
 
 def test_ground_qp_needs_the_penalized_state():
-    backend = ActiveSetBackend()
+    backend = ActiveSetBackend(max_iterations=25)  # from a cold start it takes ~10
     qp = ground_qp()
     res = backend.solve(qp)
     assert res.found and not res.extras["fallback"]
