@@ -618,13 +618,13 @@ def bars(data: dict) -> list[dict]:
 
     Tick p99s are the per-tick minimum over the repeats (the same iterations
     executed with the VM's stalls filtered out); both the full SQP and the
-    RTI rows are the MPC's default backend (``MPCConfig().solver``).
+    RTI rows are the MPC's default backends (``solver: auto``).
     """
     out = []
-    default = MPCConfig().solver
+    default = {mode: MPCConfig(mode=mode).qp_solver for mode in ("sqp", "rti")}
     for sc in data.get("mpc", {}).get("scenarios", []):
         rows = {r["controller"]: r for r in sc["rows"]}
-        sqp, rti = rows[f"ours sqp + {default}"], rows[f"ours rti + {default}"]
+        sqp, rti = rows[f"ours sqp + {default['sqp']}"], rows[f"ours rti + {default['rti']}"]
         ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi"))
         where = f"MPC, pushes {sc['short']}"
         out += [

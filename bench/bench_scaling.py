@@ -75,7 +75,7 @@ def mpc_run(horizon: int, mode: str, solver: str, ticks: int, seed: int, runs: i
     return {
         "horizon": horizon,
         "mode": mode,
-        "solver": solver,
+        "solver": MPCConfig(mode=mode, solver=solver).qp_solver,
         "ticks": ticks,
         "runs": runs,
         "n_variables": p.n_z,
@@ -198,7 +198,8 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=100)
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--runs", type=int, default=2, help="identical MPC runs per point")
-    parser.add_argument("--solver", default=MPCConfig().solver)
+    parser.add_argument("--solver", default=MPCConfig().solver, help="MPC QP solver")
+    parser.add_argument("--plan-solver", default="active-set", help="offline plan QP solver")
     parser.add_argument("--repeats", type=int, default=5, help="plan repeats per N")
     parser.add_argument(
         "--plan-max-iterations", type=int, default=0, help="0: the planner's default cap"
@@ -217,7 +218,9 @@ def main() -> None:
     plan_rows = []
     for n in args.plan_horizons:
         print(f"plan N={n} ...", flush=True)
-        plan_rows.append(plan_run(n, args.solver, args.repeats, args.plan_max_iterations))
+        plan_rows.append(
+            plan_run(n, args.plan_solver, args.repeats, args.plan_max_iterations)
+        )
 
     fits = {}
     notes = {}
@@ -314,7 +317,7 @@ def main() -> None:
             mrows,
         ),
         "",
-        f"### Offline plan vs N ({args.solver}, y = 0 start, {args.repeats} repeats, "
+        f"### Offline plan vs N ({args.plan_solver}, y = 0 start, {args.repeats} repeats, "
         f"iteration cap {plan_rows[0]['max_iterations']})",
         "",
         table(

@@ -22,6 +22,12 @@ from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
 
 MPC_MODES = ("sqp", "rti")
 
+# solver "auto": the full SQP's QPs are close to each other within a tick and
+# from tick to tick, so the active set carries over (p99 tick about half of
+# PIQP's); the RTI's one QP per tick moves further, where PIQP's steady dozen
+# interior-point iterations give the tighter tail (bench_compare).
+AUTO_SOLVER = {"sqp": "active-set", "rti": "piqp-persistent"}
+
 # A reference provider maps (first step, count) to desired states (count, 6).
 ReferenceFn = Callable[[int, int], np.ndarray]
 
@@ -42,7 +48,8 @@ class MPCConfig:
         mode: ``sqp`` (the report's method: iterate to the tolerance or the
             budget) or ``rti`` (the real-time iteration: one QP per tick around
             the shifted previous solution, full step).
-        solver: ``active-set`` (a primal-dual active-set solver on the banded
+        solver: ``auto`` (the default: the fastest we measured for the mode,
+            see AUTO_SOLVER), ``active-set`` (a primal-dual active-set solver on the banded
             KKT system of this problem, warm-started with the previous active
             set; PIQP takes the QPs it cannot), ``piqp-persistent`` (one PIQP
             interior-point workspace: steady
@@ -59,7 +66,7 @@ class MPCConfig:
     sqp: SQPSettings = field(
         default_factory=lambda: SQPSettings(max_iterations=30, step_tolerance=1e-4)
     )
-    solver: str = "active-set"
+    solver: str = "auto"
 
     mode: str = "sqp"
 
@@ -69,6 +76,11 @@ class MPCConfig:
             raise InvalidParameterError(
                 "mode", f"{self.mode!r} is not one of {', '.join(MPC_MODES)}"
             )
+
+    @property
+    def qp_solver(self) -> str:
+        """The QP solver used: ``solver``, with ``auto`` resolved for the mode."""
+        return AUTO_SOLVER[self.mode] if self.solver == "auto" else self.solver
 
 
 @dataclass
@@ -114,7 +126,7 @@ class MPCController:
         self.reference: ReferenceFn = reference or (
             lambda start, count: loop_reference(start, count, mode)
         )
-        self.backend = make_backend(self.config.solver)
+        self.backend = make_backend(self.config.qp_solver)
         self.reset()
 
     def reset(self) -> None:

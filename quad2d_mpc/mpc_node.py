@@ -157,8 +157,9 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec(
             "solver",
             d.solver,
-            "QP solver: a persistent workspace or a qpsolvers solver name",
-            choices=solver_choices(),
+            "QP solver: auto (active-set for sqp, piqp-persistent for rti), a persistent "
+            "workspace or a qpsolvers solver name",
+            choices=("auto", *solver_choices()),
         ),
     ]
 
@@ -229,7 +230,7 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         raise InvalidParameterError("tick_budget_fraction", str(exc)) from None
     controller = MPCController(params, config, reference)
     if values["qp_max_iterations"]:
-        controller.backend = qp_backend(values["solver"], values["qp_max_iterations"])
+        controller.backend = qp_backend(config.qp_solver, values["qp_max_iterations"])
     return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
 
 
@@ -254,7 +255,7 @@ class MpcNode(Node):
         self.get_logger().info(
             f"mpc ready: horizon {self.ticker.controller.config.horizon}, "
             f"{'lockstep' if self.ticker.lockstep else 'realtime'}, "
-            f"solver {self.ticker.controller.config.solver}"
+            f"solver {self.ticker.controller.config.qp_solver}"
         )
 
     def _reconfigure(self, ticker: MPCTicker) -> None:
@@ -356,7 +357,7 @@ class MpcNode(Node):
             "u1": float(out.command[0]),
             "u2": float(out.command[1]),
             "budget_ms": (self.ticker.tick_budget or 0.0) * 1e3,
-            "solver": self.ticker.controller.config.solver,
+            "solver": self.ticker.controller.config.qp_solver,
             **self._counter_values(),
         }
         backend = self.ticker.controller.backend

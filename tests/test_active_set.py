@@ -168,7 +168,7 @@ def test_infeasible_qp_is_never_reported_solved():
     so every QP is infeasible; the active-set answer must not pass for a solution."""
     config = MPCConfig(altitude=AltitudeConstraint(mode="hard", py_min=1.0))
     controller = MPCController(QuadrotorParams(), config)
-    assert controller.config.solver == "active-set"
+    assert controller.config.qp_solver == "active-set"
     for k in range(12):
         out = controller.step(np.zeros(6), k)
         assert out.fallback and "INFEASIBLE" in out.reason, (k, out.reason)

@@ -73,3 +73,12 @@ def test_trajectory_file_reference(tmp_path):
     np.savez(tmp_path / "bad.npz", y=x)
     with pytest.raises(InvalidParameterError, match="trajectory_file"):
         trajectory_reference(tmp_path / "bad.npz")
+
+
+def test_auto_solver_resolves_per_mode():
+    assert MPCConfig().solver == "auto"
+    assert MPCConfig().qp_solver == "active-set"
+    assert MPCConfig(mode="rti").qp_solver == "piqp-persistent"
+    assert MPCConfig(mode="rti", solver="active-set").qp_solver == "active-set"
+    controller = MPCController(QuadrotorParams(), MPCConfig(mode="rti"))
+    assert controller.backend.solver == "piqp-persistent"
