@@ -508,7 +508,8 @@ def markdown(loops: list[dict], pings: list[dict], domain: int, args, head: list
         "simulator and MPC are separate OS processes, the observer runs in the benchmark process",
         "",
         f"### Closed loop over DDS (simulator realtime, {args.steps} steps, no disturbance node; "
-        "MPC node defaults: H = 50, active-set, realtime budget 0.35·dt = 14 ms)",
+        "MPC node defaults: H = 50, solver auto (active-set for sqp, PIQP for rti), "
+        "realtime budget 0.35·dt = 14 ms)",
         "",
         table(
             [
