@@ -134,8 +134,7 @@ class MPCController:
         self._last_z: np.ndarray | None = None
         self._last_multipliers = None
         self._last_step: int | None = None
-        if hasattr(self.backend, "reset"):
-            self.backend.reset()
+        self.backend.reset()
 
     def _warm_start(self, x: np.ndarray, step: int) -> np.ndarray:
         p = self.problem
@@ -204,8 +203,7 @@ class MPCController:
             command, plan = self._fallback(step)
             fallback = True
             self._last_multipliers = None
-            if hasattr(self.backend, "reset"):
-                self.backend.reset()
+            self.backend.reset()
         clamped_command = clamp_command(command, self.params)
         return MPCOutput(
             command=clamped_command,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import qpsolvers
@@ -55,6 +56,30 @@ class QPResult:
     extras: dict = field(default_factory=dict)
 
 
+class QPBackend(Protocol):
+    """What the SQP asks of a QP solver (every backend here has this shape).
+
+    ``solve`` returns the step and the multipliers in qpsolvers' sign
+    convention (``P d + g + Aᵀy + Gᵀz + z_box = 0``, ``z >= 0``, ``z_box``
+    negative at a lower bound and positive at an upper one); ``warm_step`` and
+    ``warm_multipliers`` are hints a solver may ignore; ``time_limit`` (s)
+    caps the solve where the solver supports it.  ``reset`` forgets any warm
+    start carried between solves.
+    """
+
+    solver: str
+
+    def solve(
+        self,
+        qp: QPData,
+        warm_step: np.ndarray | None = None,
+        warm_multipliers: Multipliers | None = None,
+        time_limit: float | None = None,
+    ) -> QPResult: ...
+
+    def reset(self) -> None: ...
+
+
 class QpsolversBackend:
     """Solves :class:`QPData` with ``qpsolvers.solve_problem``.
 
@@ -71,6 +96,9 @@ class QpsolversBackend:
             )
         self.solver = solver
         self.settings = {**DEFAULT_SOLVER_SETTINGS.get(solver, {}), **(settings or {})}
+
+    def reset(self) -> None:
+        """Nothing is carried between solves."""
 
     def solve(
         self,
@@ -335,7 +363,7 @@ def solver_choices() -> tuple[str, ...]:
     return (*PERSISTENT_BACKENDS, *qpsolvers.available_solvers)
 
 
-def make_backend(solver: str):
+def make_backend(solver: str) -> QPBackend:
     """A QP backend by name: a persistent workspace, or a qpsolvers solver."""
     if solver in PERSISTENT_BACKENDS:
         return PERSISTENT_BACKENDS[solver]()

@@ -17,7 +17,7 @@ from enum import Enum
 import numpy as np
 
 from quad2d_mpc.ocp import Multipliers, TrajectoryProblem
-from quad2d_mpc.qp_backend import QpsolversBackend
+from quad2d_mpc.qp_backend import QPBackend, QpsolversBackend
 from quad2d_sim.errors import InvalidParameterError
 
 
@@ -152,7 +152,7 @@ def solve_sqp(
     problem: TrajectoryProblem,
     z0: np.ndarray,
     settings: SQPSettings | None = None,
-    backend: QpsolversBackend | None = None,
+    backend: QPBackend | None = None,
     multipliers: Multipliers | None = None,
 ) -> SQPResult:
     """Run the SQP from ``z0`` on ``problem`` (its reference and x_init already set).
