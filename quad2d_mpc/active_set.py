@@ -36,7 +36,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
-from quad2d_mpc.ocp import Multipliers, QPData
+from quad2d_mpc.ocp import Multipliers, QPData, jacobian_pattern
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM
@@ -49,9 +49,6 @@ MULTIPLIER_ZERO = 1e-6
 
 # Accepted residual of A d = b, relative to |b|; a well-posed active set gives ~1e-12.
 EQUALITY_TOLERANCE = 1e-8
-
-# Band of S = A D Aᵀ: 6 x 6 blocks on three block diagonals.
-BANDWIDTH = 2 * STATE_DIM - 1
 
 
 class ActiveSetBackend:
@@ -94,20 +91,28 @@ class ActiveSetBackend:
         self._n = n
         self._state_index = layout.state_index
         self._control_index = layout.control_index
-        # Positions in LAPACK's upper banded storage ab[BANDWIDTH + i - j, j] = S[i, j],
+        # Only the structural nonzeros of S's blocks are stored: S_jj[a, b] where
+        # rows a and b of [A B] share a column, S_j,j+1[i, k] where A_j[k, i] != 0.
+        # They set the band: 6 here (the thrust direction couples vx, vy and
+        # theta only), not the 11 of dense 6 x 6 blocks.
+        mask_a, mask_b = jacobian_pattern(layout.params)
+        stage = np.hstack([mask_a, mask_b]).astype(int)
+        diag_nz = (stage @ stage.T > 0) | np.eye(STATE_DIM, dtype=bool)
+        a, b = np.nonzero(np.triu(diag_nz))
+        oa, ob = np.nonzero(mask_a.T)
+        kd = max(int((b - a).max()), int((STATE_DIM + ob - oa).max()))
+        self._kd = kd
+        # Positions in LAPACK's upper banded storage ab[kd + i - j, j] = S[i, j],
         # kept in Fortran order (column j's entries are contiguous) for dpbtrf.
-        width = BANDWIDTH + 1
-        a, b = np.triu_indices(STATE_DIM)
-        rows = (STATE_DIM * np.arange(n_blocks)[:, None] + a[None, :]).ravel()
-        cols = (STATE_DIM * np.arange(n_blocks)[:, None] + b[None, :]).ravel()
-        self._diag_pos = cols * width + (BANDWIDTH + rows - cols)
+        width = kd + 1
+        blocks = STATE_DIM * np.arange(n_blocks)[:, None]
+        rows, cols = (blocks + a[None, :]).ravel(), (blocks + b[None, :]).ravel()
+        self._diag_pos = cols * width + (kd + rows - cols)
         self._diag_ab = (a, b)
-        self._eye_rows = np.arange(STATE_DIM)
-        a2, b2 = np.meshgrid(np.arange(STATE_DIM), np.arange(STATE_DIM), indexing="ij")
-        j = np.arange(layout.horizon)[:, None, None]
-        rows = STATE_DIM * j + a2[None]
-        cols = STATE_DIM * (j + 1) + b2[None]
-        self._off_pos = (cols * width + (BANDWIDTH + rows - cols)).ravel()
+        self._off_ab = (oa, ob)
+        rows = (blocks[:-1] + oa[None, :]).ravel()
+        cols = (blocks[:-1] + STATE_DIM + ob[None, :]).ravel()
+        self._off_pos = cols * width + (kd + rows - cols)
         self._ab = np.zeros((width, n), order="F")
         self._factor = np.zeros((width, n), order="F")
         self._ab_flat = self._ab.T.reshape(-1)  # a view: writes land in _ab
@@ -270,7 +275,7 @@ class ActiveSetBackend:
             "ad": ad,
             "bd": bd,
             "outer_t": outer.transpose(0, 2, 1).copy(),  # (N, 8, 21)
-            "minus_ad_t": -ad.transpose(0, 2, 1),
+            "minus_ad_t": -ad.transpose(0, 2, 1)[:, self._off_ab[0], self._off_ab[1]],
             "diag_mask": (a == b),
             "lb_b": qp.lb[self._bounded],
             "ub_b": qp.ub[self._bounded],
@@ -326,7 +331,7 @@ class ActiveSetBackend:
         upper_entries[:, prep["diag_mask"]] += d_x
         ab_flat = self._ab_flat
         ab_flat[self._diag_pos] = upper_entries.ravel()
-        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, :, None]).ravel()
+        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, self._off_ab[0]]).ravel()
         # dpbtrf fills the band in place; the template keeps the structural zeros
         np.copyto(self._factor, self._ab)
         factor, info = dpbtrf(self._factor, lower=0, overwrite_ab=1)

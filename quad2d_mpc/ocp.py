@@ -164,7 +164,7 @@ class Multipliers:
         )
 
 
-def _structural_pattern(params: QuadrotorParams) -> tuple[np.ndarray, np.ndarray]:
+def jacobian_pattern(params: QuadrotorParams) -> tuple[np.ndarray, np.ndarray]:
     """Boolean masks of the structural nonzeros of the discrete Jacobians.
 
     Evaluated at a generic point where no entry vanishes by accident
@@ -258,7 +258,7 @@ class TrajectoryProblem:
 
     def _build_eq_pattern(self) -> None:
         N = self.horizon
-        mask_a, mask_b = _structural_pattern(self.params)
+        mask_a, mask_b = jacobian_pattern(self.params)
         self._a_rows, self._a_cols = np.nonzero(mask_a)
         self._b_rows, self._b_cols = np.nonzero(mask_b)
         k = np.arange(N)[:, None]
