@@ -14,9 +14,12 @@ Kunisch's primal-dual active-set method) until it is consistent.
 
 Within an SQP and from one MPC tick to the next the active set barely moves,
 so a solve is usually one or two banded factorizations, against PIQP's dozen.
-When the structure does not apply (a zero Hessian entry, a QP without stage
-data) or the active-set iteration does not settle, the QP goes to the PIQP
-workspace instead, so every call still returns the QP's solution.
+When the structure does not apply (a zero Hessian entry on the states or
+thrusts, a QP without stage data), the active-set iteration does not settle,
+the banded factorization fails or the settled answer misses ``A d = b`` (a
+nearly singular system: typically an infeasible QP), the QP goes to the PIQP
+workspace instead; its answer (or its report that the QP is infeasible) is
+returned.
 
 Per constrained step the soft altitude pair ``(py, s)`` is in one of three
 states, because at the optimum ``s = max(0, py_min - py)``:
@@ -44,10 +47,10 @@ STAGE_DIM = STATE_DIM + CONTROL_DIM
 FREE, AT_LOWER, AT_UPPER = 0, -1, 1
 ABOVE, BELOW, AT = 0, 1, 2
 
-# Multipliers this small (relative to the largest) mark an inactive constraint.
+# Multipliers below this times (1 + the largest one) mark an inactive constraint.
 MULTIPLIER_ZERO = 1e-6
 
-# Accepted residual of A d = b, relative to |b|; a well-posed active set gives ~1e-12.
+# Accepted residual of A d = b, times (1 + max |b|); a well-posed active set gives ~1e-12.
 EQUALITY_TOLERANCE = 1e-8
 
 
@@ -93,8 +96,10 @@ class ActiveSetBackend:
         self._control_index = layout.control_index
         # Only the structural nonzeros of S's blocks are stored: S_jj[a, b] where
         # rows a and b of [A B] share a column, S_j,j+1[i, k] where A_j[k, i] != 0.
-        # They set the band: 6 here (the thrust direction couples vx, vy and
-        # theta only), not the 11 of dense 6 x 6 blocks.
+        # They set the band: the diagonal blocks reach distance 4 (B couples vx,
+        # vy and omega), and S_j,j+1 holds D_xj A_jᵀ, whose identity part sits at
+        # distance 6 and the rest closer (A_j is upper triangular in this state
+        # order) — so 6, not the 11 of dense 6 x 6 blocks.
         mask_a, mask_b = jacobian_pattern(layout.params)
         stage = np.hstack([mask_a, mask_b]).astype(int)
         diag_nz = (stage @ stage.T > 0) | np.eye(STATE_DIM, dtype=bool)
@@ -123,17 +128,24 @@ class ActiveSetBackend:
         self._alt_py = layout.state_index[layout.altitude_steps, PY]
         if self._slack.size == 0:
             self._alt_py = self._alt_py[:0]
-        self._layout_key = (qp.g.size, qp.b.size, self._bounded.size, self._slack.size)
+        self._layout_key = self._key_of(qp)
         self._bound_state = None
         self._altitude_state = None
 
+    @staticmethod
+    def _key_of(qp: QPData) -> tuple:
+        """What the set-up depends on: the problem, its sizes, which variables are bounded."""
+        bounded = np.isfinite(qp.lb) | np.isfinite(qp.ub)
+        return (id(qp.layout), qp.g.size, qp.b.size, bounded.tobytes())
+
     def _applicable(self, qp: QPData) -> bool:
-        return (
-            qp.layout is not None
-            and qp.stage_jacobians is not None
-            and qp.hessian_diag is not None
-            and bool(np.all(qp.hessian_diag > 0.0))
-        )
+        layout = qp.layout
+        if layout is None or qp.stage_jacobians is None or qp.hessian_diag is None:
+            return False
+        if layout.n_slack and qp.h is None:
+            return False
+        # the slacks never enter the banded system (a zero quadratic penalty is fine)
+        return bool(np.all(qp.hessian_diag[: layout.n_y] > 0.0))
 
     # ------------------------------------------------------------- warm start
     def _states_from_multipliers(self, m: Multipliers) -> None:
@@ -154,6 +166,12 @@ class ActiveSetBackend:
             self._altitude_state = np.where(
                 mu > zero, np.where(nu_s < -zero, AT, BELOW), ABOVE
             ).astype(np.int64)
+
+    def _informative(self, qp: QPData, m: Multipliers) -> bool:
+        """Multipliers of this QP's shape that say something (a cold start's are zeros)."""
+        if m.box.shape != qp.g.shape or m.ineq.shape != (self._slack.size,):
+            return False
+        return bool(np.any(m.box) or np.any(m.ineq))
 
     def _states_from_step(self, qp: QPData, step: np.ndarray) -> None:
         """Active set read off a primal solution (e.g. an interior point one)."""
@@ -187,10 +205,9 @@ class ActiveSetBackend:
         if not self._applicable(qp):
             self.fallback_reason = "no stage structure or a zero Hessian entry"
             return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
-        key = (qp.g.size, qp.b.size)
-        if self._layout_key is None or self._layout_key[:2] != key:
+        if self._layout_key != self._key_of(qp):
             self._setup(qp)
-        if warm_multipliers is not None:
+        if warm_multipliers is not None and self._informative(qp, warm_multipliers):
             self._states_from_multipliers(warm_multipliers)
         if self._bound_state is None:
             self._bound_state = np.zeros(self._bounded.size, dtype=np.int64)
@@ -217,6 +234,7 @@ class ActiveSetBackend:
                 self.fallback_reason = "equality residual too large (QP infeasible?)"
                 break
             if not changed:
+                self.fallback_reason = ""
                 return QPResult(
                     True,
                     step,
@@ -270,11 +288,11 @@ class ActiveSetBackend:
         # S_jj's upper entries are linear in the stage's inverse curvatures:
         # S_jj[a, b] = Σ_i D_i M_i[a] M_i[b] over the columns i of M = [A_j, B_j].
         m = np.concatenate([ad, bd], axis=2)  # (N, 6, 8)
-        outer = m[:, a, :] * m[:, b, :]  # (N, 21, 8)
+        outer = m[:, a, :] * m[:, b, :]  # (N, pairs, 8), pairs = S_jj's stored entries
         prep = {
             "ad": ad,
             "bd": bd,
-            "outer_t": outer.transpose(0, 2, 1).copy(),  # (N, 8, 21)
+            "outer_t": outer.transpose(0, 2, 1).copy(),  # (N, 8, pairs)
             "minus_ad_t": -ad.transpose(0, 2, 1)[:, self._off_ab[0], self._off_ab[1]],
             "diag_mask": (a == b),
             "lb_b": qp.lb[self._bounded],
@@ -319,7 +337,8 @@ class ActiveSetBackend:
             step[py_at] = (floor - s_lb)[at]
             free[py_at] = False
 
-        inv = np.where(free, 1.0 / curvature, 0.0)
+        inv = np.zeros_like(curvature)
+        np.divide(1.0, curvature, out=inv, where=free)  # fixed ones (incl. slacks) stay 0
         n = prep["n_stages"]
         stage_inv = inv[: STAGE_DIM * n].reshape(n, STAGE_DIM)  # (N, 8): D of (x_k, u_k)
         d_x = inv[self._state_index]  # (N+1, 6)

@@ -378,17 +378,22 @@ class TrajectoryProblem:
 
         The SQP evaluates each accepted trial point twice (its violation in
         the line search, then the next QP), so the last point's values are
-        kept; the returned array must not be modified.
+        kept (returned read-only).
         """
         cached = self._constraints_at
-        if cached is not None and cached[1] is self.x_init and np.array_equal(cached[0], z):
+        if (
+            cached is not None
+            and np.array_equal(cached[1], self.x_init)
+            and np.array_equal(cached[0], z)
+        ):
             return cached[2]
         x, u = self.split(z)
         c = np.empty((self.horizon + 1, STATE_DIM))
         c[0] = x[0] - self.x_init
         c[1:] = x[1:] - euler_step(x[:-1], u, self.params)
         c = c.ravel()
-        self._constraints_at = (np.array(z, copy=True), self.x_init, c)
+        c.flags.writeable = False
+        self._constraints_at = (np.array(z, copy=True), self.x_init.copy(), c)
         return c
 
     def inequalities(self, z: np.ndarray) -> np.ndarray:
@@ -407,10 +412,12 @@ class TrajectoryProblem:
         return v
 
     def eq_jacobian(self, z: np.ndarray) -> sp.csc_matrix:
-        """∇c(z) as CSC; the returned matrix is shared and overwritten by the next call.
+        """∇c(z) as CSC, a matrix of its own (the index arrays, never written, are shared).
 
         The SQP asks for it twice at each accepted point (stationarity, then
-        the next QP), so the values of the last point are kept.
+        the next QP), so the last point's matrix is kept.  A new point gets a
+        new matrix: a QPData kept from an earlier call stays consistent with
+        its own stage Jacobians.
         """
         if self._jacobian_at is not None and np.array_equal(self._jacobian_at, z):
             return self.A_eq
@@ -421,7 +428,10 @@ class TrajectoryProblem:
         values = self._eq_values
         values[self._eq_slices[0]] = -ad[:, self._a_rows, self._a_cols].ravel()
         values[self._eq_slices[1]] = -bd[:, self._b_rows, self._b_cols].ravel()
-        self.A_eq.data[:] = values[self._eq_perm]
+        pattern = self.A_eq
+        self.A_eq = sp.csc_matrix(
+            (values[self._eq_perm], pattern.indices, pattern.indptr), shape=pattern.shape
+        )
         return self.A_eq
 
     def qp(self, z: np.ndarray) -> QPData:

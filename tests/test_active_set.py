@@ -173,3 +173,48 @@ def test_infeasible_qp_is_never_reported_solved():
         out = controller.step(np.zeros(6), k)
         assert out.fallback and "INFEASIBLE" in out.reason, (k, out.reason)
     assert controller.backend.fallbacks >= 12
+
+
+def test_one_backend_across_problems_of_the_same_size():
+    """An OFF-altitude and a HARD-altitude plan QP have the same sizes: the set-up must
+    still follow the problem (the py bounds of the second are not dropped)."""
+    backend = ActiveSetBackend()
+    off = build_plan_problem(PlanConfig(horizon=30, altitude=False))
+    hard = build_plan_problem(PlanConfig(horizon=30))
+    assert off.n_z == hard.n_z
+    backend.solve(off.qp(off.initial_guess("hover")))
+    z = hard.initial_guess("hover")
+    z[hard.state_index[:, 2]] = 0.5  # hovering at 0.5 m
+    qp = hard.qp(z)
+    res = backend.solve(qp)
+    assert res.found
+    assert_kkt(qp, res)
+    assert np.all(res.step >= qp.lb - 1e-9)
+
+
+def test_a_kept_qp_keeps_its_own_jacobian():
+    problem = build_plan_problem(PlanConfig(horizon=10))
+    z1 = problem.initial_guess("hover")
+    z2 = z1.copy()
+    z2[problem.state_index[:, 4]] = 0.4  # tilted: other Jacobian values
+    qp1 = problem.qp(z1)
+    a1 = qp1.A.toarray()
+    problem.qp(z2)
+    np.testing.assert_array_equal(qp1.A.toarray(), a1)
+    forced = ActiveSetBackend(max_iterations=1)  # cold: needs corrections, so PIQP solves
+    np.testing.assert_allclose(
+        forced.solve(qp1).step, ActiveSetBackend().solve(qp1).step, atol=1e-6
+    )
+
+
+def test_zero_quadratic_slack_penalty_needs_no_fallback():
+    cfg = MPCConfig()
+    altitude = AltitudeConstraint(mode="soft", l1_penalty=300.0, l2_penalty=0.0)
+    problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, altitude)
+    problem.set_reference(loop_reference(0, cfg.horizon + 1))
+    problem.set_initial_state(np.array([0.0, 0.5, 0.01, -2.0, 0.3, 1.0]))
+    qp = problem.qp(problem.initial_guess("hover"))
+    backend = ActiveSetBackend(max_iterations=25)
+    res = backend.solve(qp)
+    assert res.found and not res.extras["fallback"], backend.fallback_reason
+    assert_kkt(qp, res)

@@ -144,3 +144,12 @@ def test_bad_inputs_refused():
         CostWeights.named("heavy")
     with pytest.raises(InvalidParameterError, match="altitude_mode"):
         AltitudeConstraint(mode="sometimes")
+
+
+def test_constraint_cache_follows_x_init_and_is_read_only():
+    problem = TrajectoryProblem(QuadrotorParams(), 5)
+    z = problem.initial_guess("hover")
+    c = problem.constraints(z)
+    assert not c.flags.writeable
+    problem.x_init[:] = 1.0  # changed in place, not through set_initial_state
+    np.testing.assert_allclose(problem.constraints(z)[:6], z[:6] - 1.0)
