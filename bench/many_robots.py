@@ -25,9 +25,10 @@ they are told apart by the status name, ``quad<i>/mpc`` and
   (``/proc/stat``, 200 % = both cores), which includes anything else running.
 
 Modes: ``sqp`` (the default full SQP, 14 ms budget) and ``rti`` (one QP per
-tick).  K grows until a K misses a deadline (``--keep-going`` to go on up to
-``--max-k``).  Writes ``many_robots.json``, ``many_robots.md`` and
-``many_robots.png`` to ``runs/bench/many_robots/`` (or ``--out``).
+tick).  K grows until a K misses deadlines on more than ``--stop-fraction``
+(1 %) of its steps (``--keep-going``: up to ``--max-k``).  Writes
+``many_robots.json``, ``many_robots.md`` and ``many_robots.png`` to
+``runs/bench/many_robots/`` (or ``--out``).
 
     python -m bench.many_robots [--modes sqp rti] [--max-k 12] [--seconds 11]
         [--domain-id N] [--keep-going] [--ks 1 2 4]
@@ -498,7 +499,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ks", type=int, nargs="+", help="these K only (default 1..max-k)")
     parser.add_argument("--seconds", type=float, default=11.0, help="measured window per K, s")
     parser.add_argument("--warmup-steps", type=int, default=50)
-    parser.add_argument("--keep-going", action="store_true", help="go on after a K misses")
+    parser.add_argument(
+        "--stop-fraction",
+        type=float,
+        default=0.01,
+        help="stop after the first K whose deadline misses + stale ticks exceed this "
+        "fraction of its steps (this VM stalls now and then: one miss alone is no overload)",
+    )
+    parser.add_argument("--keep-going", action="store_true", help="go on up to --max-k")
     parser.add_argument("--domain-id", type=int, default=None)
     parser.add_argument("--out", help="output folder (default runs/bench/many_robots)")
     args = parser.parse_args(argv)
@@ -530,7 +538,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"{fmt(r['cpu_percent']['machine'], 0)} %",
                     flush=True,
                 )
-                if not r["kept_deadline"] and not args.keep_going and not args.ks:
+                overloaded = (r["deadline_misses"] + r["stale_ticks"]) > args.stop_fraction * max(
+                    r["sim_steps"], 1
+                )
+                if overloaded and not args.keep_going and not args.ks:
                     break
     finally:
         shutdown()
