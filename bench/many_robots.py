@@ -15,10 +15,12 @@ they are told apart by the status name, ``quad<i>/mpc`` and
 * MPC ``deadline_misses`` (a tick that took longer than dt) and the
   simulator's ``stale_ticks`` (a step taken without a fresh command): the
   closed loop kept its deadline when both are zero for every robot;
-* states not answered (simulator steps − MPC ticks; the MPC answers the
-  newest state, so a late MPC skips states), fallbacks, ticks not converged;
-* the state rate of each simulator (steps between its first and last
-  diagnostics in the window over their source timestamps);
+* states not answered (1 − the MPC's tick rate over the simulator's state
+  rate; the MPC answers the newest state, so a late MPC skips states),
+  fallbacks, ticks not converged;
+* the state rate of each simulator (steps between its diagnostics at the
+  window's ends over their source timestamps; the simulators run with
+  ``diagnostics_period:=5`` so that the ends are at most 5 steps apart);
 * the MPC tick (``solve_time_ms`` of every tick in the window): p50, p99, max;
 * CPU: each child's user + system time over the window (``/proc/<pid>/stat``;
   100 % = one core), this observer process, and the whole machine
@@ -58,6 +60,9 @@ from bench.common import (
 )
 
 DT = 0.04
+# The simulators publish diagnostics every this many steps (default 25): the
+# window's ends are read off them, so this is the steps-resolution of a window.
+SIM_DIAG_PERIOD = 5
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -221,14 +226,16 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
         for ns in names:
             procs[f"{ns}/simulator"] = start_child(
                 ["-m", "quad2d_sim.simulator_node", "--ros-args", "-r", f"__ns:=/{ns}"]
-                + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"],
+                + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"]
+                + ["-p", f"diagnostics_period:={SIM_DIAG_PERIOD}"],
                 env,
                 logs / f"{ns}_simulator.log",
             )
 
         def steady() -> bool:
             for ns in names:
-                sim, mpc = obs.latest_step_diag(f"{ns}/simulator"), obs.latest(f"{ns}/mpc")
+                sim = obs.latest_step_diag(f"{ns}/simulator", SIM_DIAG_PERIOD)
+                mpc = obs.latest(f"{ns}/mpc")
                 if sim is None or mpc is None or int(sim[1]["step"]) < args.warmup_steps:
                     return False
             return True
@@ -255,7 +262,7 @@ def snapshot(obs, procs: dict[str, subprocess.Popen], names: list[str]) -> dict:
         "rss_mb": {n: rss_mb(p.pid) for n, p in procs.items()},
         "self_cpu": sum(os.times()[:2]),
         "machine": machine_cpu(),
-        "sim": {ns: obs.latest_step_diag(f"{ns}/simulator") for ns in names},
+        "sim": {ns: obs.latest_step_diag(f"{ns}/simulator", SIM_DIAG_PERIOD) for ns in names},
         "mpc": {ns: obs.latest(f"{ns}/mpc") for ns in names},
         "diag_counts": {ns: len(obs.diag.get(f"{ns}/mpc", [])) for ns in names},
     }
@@ -281,16 +288,23 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
         ]
         ticks_ms += window
         mpc_ticks = _diff(mb, ma, "ticks")
+        mpc_span = (mb_t - ma_t) * 1e-9
+        # The two windows' ends differ by up to a few steps: compare rates.
+        state_rate = sim_steps / span if span > 0 else None
+        tick_rate = mpc_ticks / mpc_span if mpc_span > 0 else None
+        answered = min(1.0, tick_rate / state_rate) if state_rate and tick_rate else 0.0
         robots.append(
             {
                 "robot": ns,
                 "sim_steps": sim_steps,
                 "sim_time_s": sim_steps * DT,
-                "state_rate_hz": sim_steps / span if span > 0 else None,
+                "state_rate_hz": state_rate,
+                "mpc_tick_rate_hz": tick_rate,
+                "answered_fraction": answered,
                 "stale_ticks": _diff(sb, sa, "stale_ticks"),
                 "mpc_ticks": mpc_ticks,
                 "mpc_tick_samples": len(window),
-                "unanswered_states": max(0, sim_steps - mpc_ticks),
+                "unanswered_states": round((1.0 - answered) * sim_steps),
                 "deadline_misses": _diff(mb, ma, "deadline_misses"),
                 "fallbacks": _diff(mb, ma, "fallbacks"),
                 "not_converged": _diff(mb, ma, "not_converged"),
@@ -340,9 +354,7 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
             "machine": 100.0 * n_cpu * busy / total if total > 0 else None,
             "machine_capacity": 100.0 * n_cpu,
         },
-        "rss_mb_mpc_mean": float(
-            np.mean([v for n, v in b["rss_mb"].items() if n.endswith("/mpc") and v])
-        ),
+        "rss_mb_mpc": [v for n, v in b["rss_mb"].items() if n.endswith("/mpc")],
     }
 
 
@@ -517,6 +529,11 @@ def main(argv: list[str] | None = None) -> int:
     env = private_ros_env(args.domain_id)
     domain = int(env["ROS_DOMAIN_ID"])
     print(f"DDS domain {domain}, logs in {out / 'logs'}", flush=True)
+
+    def on_sigterm(signum, frame):
+        raise KeyboardInterrupt  # the finally clauses stop every child
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     obs, spin_until, shutdown = make_observer(domain)
     results = []
     try:

@@ -304,6 +304,15 @@ def figure(results: dict[str, dict], path: Path) -> None:
             alpha=0.7,
             label=f"{mode}: pushes recovered",
         )
+        a.plot(
+            amps,
+            [100 * t["below_ground_runs"] / t["runs"] for t in table],
+            marker=marker,
+            color=color,
+            linestyle=":",
+            alpha=0.7,
+            label=f"{mode}: runs below -ground_tol",
+        )
         data = [
             [
                 s * DT
@@ -330,7 +339,7 @@ def figure(results: dict[str, dict], path: Path) -> None:
     b.set_xlabel("push amplitude")
     b.set_ylabel("recovery time [s] (recovered pushes)")
     b.grid(True, alpha=0.4)
-    b.legend(fontsize=8)
+    b.legend(fontsize=8, loc="upper left")
     recover_m = next(iter(results.values()))["args"]["recover_m"] if results else 0.0
     b.set_title(f"time back to within {recover_m:g} m of the undisturbed run")
     fig.tight_layout()
