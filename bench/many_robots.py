@@ -52,6 +52,7 @@ from bench.common import (
     MONITOR,
     fmt,
     header_lines,
+    other_quad2d_processes,
     output_dir,
     private_ros_env,
     stats,
@@ -265,6 +266,7 @@ def snapshot(obs, procs: dict[str, subprocess.Popen], names: list[str]) -> dict:
         "sim": {ns: obs.latest_step_diag(f"{ns}/simulator", SIM_DIAG_PERIOD) for ns in names},
         "mpc": {ns: obs.latest(f"{ns}/mpc") for ns in names},
         "diag_counts": {ns: len(obs.diag.get(f"{ns}/mpc", [])) for ns in names},
+        "others": [p for p in other_quad2d_processes() if "__ns:=/quad" not in p],
     }
 
 
@@ -325,6 +327,7 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
     misses = sum(r["deadline_misses"] for r in robots)
     stale = sum(r["stale_ticks"] for r in robots)
     return {
+        "other_processes": sorted(set(a["others"]) | set(b["others"])),
         "window_s": wall,
         "robots": robots,
         "deadline_misses": misses,
@@ -353,6 +356,7 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
             "ours": ours,
             "machine": 100.0 * n_cpu * busy / total if total > 0 else None,
             "machine_capacity": 100.0 * n_cpu,
+            "others": (100.0 * n_cpu * busy / total - ours) if total > 0 else None,
         },
         "rss_mb_mpc": [v for n, v in b["rss_mb"].items() if n.endswith("/mpc")],
     }
@@ -363,7 +367,7 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
     rows = []
     for r in results:
         if "error" in r:
-            rows.append([r["mode"], r["K"], f"**{r['error']}**"] + [""] * 11)
+            rows.append([r["mode"], r["K"], f"**{r['error']}**"] + [""] * 12)
             continue
         t, c = r["tick_ms"], r["cpu_percent"]
         rows.append(
@@ -381,9 +385,10 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
                 else "-",
                 r["fallbacks"],
                 f"{fmt(c['mpc_mean'], 0)} / {fmt(c['sim_mean'], 0)}",
-                f"{fmt(c['ours'], 0)} / {fmt(c['machine'], 0)} of {c['machine_capacity']:.0f}",
+                f"{fmt(c['ours'], 0)} / {fmt(c['others'], 0)} / {fmt(c['machine'], 0)}",
                 "yes" if r["kept_deadline"] else "**no**",
                 ", ".join(r.get("foreign_nodes_during") or []) or "none",
+                len(r.get("other_processes") or []),
             ]
         )
     modes = dict.fromkeys(r["mode"] for r in results)
@@ -420,16 +425,20 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
                 "not converged",
                 "fallbacks",
                 "CPU % per MPC / per sim",
-                "CPU % ours / machine",
+                "CPU % ours / others / machine",
                 "deadline kept",
                 "foreign nodes",
+                "other quad2d / bench processes",
             ],
             rows,
         ),
         "",
         "CPU: 100 % = one core (the machine has "
         f"{os.cpu_count()}); 'ours' = all simulators + MPCs + this observer; 'machine' = "
-        "every process on the machine (/proc/stat) over the same window.  Deadline kept = no "
+        "every process on the machine (/proc/stat) over the same window, 'others' the "
+        "difference (anything else running, e.g. another benchmark); 'other quad2d / bench "
+        "processes' = such processes seen at the window's ends (listed in the JSON).  "
+        "Deadline kept = no "
         "MPC tick longer than dt and no simulator step without a fresh command.",
     ]
     return "\n".join(lines)
