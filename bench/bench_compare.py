@@ -18,6 +18,9 @@
     step from k to k+1 as in ``run_closed_loop``).  No wall-clock budget:
     ours stops at its tolerance or 30 SQP iterations, as in lockstep.
 
+(c) Optionally (``--seed-sweep 0 1 ... 9``), the closed loop of our MPC and
+    of the Ipopt NMPC for several push seeds: RMSE, min py, final theta.
+
     python -m bench.bench_compare [--repeats 10] [--steps 300] [--out DIR]
 """
 
@@ -27,9 +30,9 @@ import argparse
 import sys
 import time
 
-import casadi as ca
 import numpy as np
 
+from bench.casadi_models import IpoptNMPC, build_ipopt_plan
 from bench.common import (
     MONITOR,
     TimedBackend,
@@ -40,209 +43,24 @@ from bench.common import (
     table,
     write_outputs,
 )
-from quad2d_mpc.closed_loop import loop_metrics
+from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.ocp import AltitudeMode, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.sqp import solve_sqp
-from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, QuadrotorParams, euler_step
+from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 
-PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent")
+PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent", "active-set")
 MPC_CONFIGS = (
+    ("sqp", "active-set"),
     ("sqp", "piqp-persistent"),
     ("sqp", "osqp-persistent"),
+    ("rti", "active-set"),
     ("rti", "piqp-persistent"),
     ("rti", "osqp-persistent"),
 )
-IPOPT_BASE_OPTIONS = {
-    "ipopt.print_level": 0,
-    "ipopt.sb": "yes",
-    "print_time": 0,
-    "record_time": True,  # t_wall_total in stats()
-}
-
-
-# --------------------------------------------------------------------- CasADi models
-def _dynamics(x, u, p: QuadrotorParams):
-    """Continuous vector field f(x, u) of SPEC §1, written from the spec."""
-    thrust = u[0] + u[1]
-    return ca.vertcat(
-        x[1],
-        -thrust * ca.sin(x[4]) / p.mass,
-        x[3],
-        thrust * ca.cos(x[4]) / p.mass - p.gravity,
-        x[5],
-        p.arm_length * (u[0] - u[1]) / p.inertia,
-    )
-
-
-def _quad(e, w):
-    return 0.5 * ca.dot(e, ca.vertcat(*w) * e)
-
-
-def build_ipopt_plan(problem: TrajectoryProblem, tol: float):
-    """nlpsol for the offline NLP of ``problem`` (hard or no altitude), with its bounds."""
-    p, N = problem.params, problem.horizon
-    w = problem.weights
-    y = ca.SX.sym("y", problem.n_y)
-    X = [y[8 * k : 8 * k + 6] for k in range(N + 1)]
-    U = [y[8 * k + 6 : 8 * k + 8] for k in range(N)]
-    xr = problem.x_ref
-    cost = 0
-    g = [X[0] - problem.x_init]
-    for k in range(N):
-        cost += _quad(X[k] - xr[k], w.state) + _quad(U[k], w.control)
-        g.append(X[k + 1] - X[k] - p.dt * _dynamics(X[k], U[k], p))
-    cost += _quad(X[N] - xr[N], w.terminal)
-    lbx = np.full(problem.n_y, -np.inf)
-    ubx = np.full(problem.n_y, np.inf)
-    lbx[problem.control_index] = p.thrust_min
-    ubx[problem.control_index] = p.thrust_max
-    if problem.altitude.mode is AltitudeMode.HARD:
-        lbx[problem.state_index[:, PY]] = problem.altitude.py_min
-    opts = {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol}
-    solver = ca.nlpsol("plan", "ipopt", {"x": y, "f": cost, "g": ca.vertcat(*g)}, opts)
-    return solver, lbx, ubx
-
-
-class IpoptNMPC:
-    """CasADi + Ipopt NMPC on the MPC's horizon problem, one nlpsol for every tick.
-
-    Decision vector ``[x0, u0, ..., x(H-1), u(H-1), xH, s_2 .. s_H]``;
-    parameters ``[x_init; x_ref (H+1, 6) row-major]``.  Cost: the tuned
-    stage cost, terminal weight, ``l1 Σ s + ½ l2 Σ s²``; constraints: Euler
-    dynamics, ``py_k + s_k >= py_min`` (k = 2..H), ``s >= 0``, thrust bounds.
-    Warm start: the previous solution shifted by one step (last control
-    repeated, last state its Euler step), its x0 replaced by the measurement;
-    with ``warm_duals`` also the shifted multipliers and Ipopt's
-    ``warm_start_init_point``.
-    """
-
-    def __init__(self, mpc: MPCConfig, params: QuadrotorParams, tol: float, warm_duals: bool):
-        H, p, w, alt = mpc.horizon, params, mpc.weights, mpc.altitude
-        self.H, self.params, self.warm_duals = H, params, warm_duals
-        self.n_y = 8 * H + 6
-        self.n_s = H - 1
-        v = ca.SX.sym("v", self.n_y + self.n_s)
-        par = ca.SX.sym("p", STATE_DIM * (H + 2))
-        x_init = par[:STATE_DIM]
-        X = [v[8 * k : 8 * k + 6] for k in range(H + 1)]
-        U = [v[8 * k + 6 : 8 * k + 8] for k in range(H)]
-        S = v[self.n_y :]
-        xr = [par[STATE_DIM * (k + 1) : STATE_DIM * (k + 2)] for k in range(H + 1)]
-        cost = alt.l1_penalty * ca.sum1(S) + 0.5 * alt.l2_penalty * ca.dot(S, S)
-        g = [X[0] - x_init]
-        for k in range(H):
-            cost += _quad(X[k] - xr[k], w.state) + _quad(U[k], w.control)
-            g.append(X[k + 1] - X[k] - p.dt * _dynamics(X[k], U[k], p))
-        cost += _quad(X[H] - xr[H], w.terminal)
-        g += [X[k][2] + S[k - 2] for k in range(2, H + 1)]
-        self.n_eq = STATE_DIM * (H + 1)
-        self.lbg = np.r_[np.zeros(self.n_eq), np.full(self.n_s, alt.py_min)]
-        self.ubg = np.r_[np.zeros(self.n_eq), np.full(self.n_s, np.inf)]
-        self.lbx = np.full(self.n_y + self.n_s, -np.inf)
-        self.ubx = np.full(self.n_y + self.n_s, np.inf)
-        for k in range(H):
-            self.lbx[8 * k + 6 : 8 * k + 8] = p.thrust_min
-            self.ubx[8 * k + 6 : 8 * k + 8] = p.thrust_max
-        self.lbx[self.n_y :] = 0.0
-        opts = {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol}
-        if warm_duals:
-            opts.update(
-                {
-                    "ipopt.warm_start_init_point": "yes",
-                    "ipopt.warm_start_bound_push": 1e-6,
-                    "ipopt.warm_start_mult_bound_push": 1e-6,
-                    "ipopt.mu_init": 1e-4,
-                }
-            )
-        nlp = {"x": v, "p": par, "f": cost, "g": ca.vertcat(*g)}
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        self.reference_mode = mpc.reference_mode
-        self.reset()
-
-    def reset(self) -> None:
-        self._v = None
-        self._lam_x = None
-        self._lam_g = None
-
-    def _warm_start(self, x: np.ndarray) -> np.ndarray:
-        H, p = self.H, self.params
-        if self._v is None:
-            xs = np.repeat(x[None, :], H + 1, axis=0)
-            us = np.full((H, CONTROL_DIM), p.hover_thrust)
-            s = np.zeros(self.n_s)
-        else:
-            y = self._v[: self.n_y]
-            xs = np.vstack([y[8 * k : 8 * k + 6] for k in range(H + 1)])
-            us = np.vstack([y[8 * k + 6 : 8 * k + 8] for k in range(H)])
-            last = euler_step(xs[-1], us[-1], p)
-            xs = np.vstack([xs[1:], last[None, :]])
-            us = np.vstack([us[1:], us[-1:]])
-            s_old = self._v[self.n_y :]
-            s = np.r_[s_old[1:], s_old[-1:]]
-        xs[0] = x
-        v = np.empty(self.n_y + self.n_s)
-        for k in range(H):
-            v[8 * k : 8 * k + 6] = xs[k]
-            v[8 * k + 6 : 8 * k + 8] = us[k]
-        v[8 * H : 8 * H + 6] = xs[H]
-        v[self.n_y :] = s
-        return v
-
-    def _shifted_duals(self):
-        lx, lg = self._lam_x, self._lam_g
-        lx_new = np.zeros_like(lx)
-        lx_new[: self.n_y - 8] = lx[8 : self.n_y]
-        lx_new[self.n_y - 8 : self.n_y] = lx[self.n_y - 8 : self.n_y]
-        sx = lx[self.n_y :]
-        lx_new[self.n_y :] = np.r_[sx[1:], sx[-1:]]
-        eq = lg[: self.n_eq].reshape(self.H + 1, STATE_DIM)
-        eq = np.vstack([eq[1:], eq[-1:]]).ravel()
-        ineq = lg[self.n_eq :]
-        return lx_new, np.r_[eq, ineq[1:], ineq[-1:]]
-
-    def step(self, x: np.ndarray, k: int) -> dict:
-        """One tick: warm start, solve (timed on its own), first control."""
-        t0 = time.perf_counter()
-        ref = loop_reference(k, self.H + 1, self.reference_mode)
-        par = np.r_[x, ref.ravel()]
-        v0 = self._warm_start(x)
-        kwargs = {}
-        if self.warm_duals and self._lam_x is not None:
-            kwargs["lam_x0"], kwargs["lam_g0"] = self._shifted_duals()
-        t1 = time.perf_counter()
-        res = self.solver(
-            x0=v0, p=par, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg, **kwargs
-        )
-        t2 = time.perf_counter()
-        st = self.solver.stats()
-        v = np.asarray(res["x"]).ravel()
-        if np.all(np.isfinite(v)):
-            self._v = v
-            self._lam_x = np.asarray(res["lam_x"]).ravel()
-            self._lam_g = np.asarray(res["lam_g"]).ravel()
-            u = v[6:8].copy()
-        else:
-            u = np.full(CONTROL_DIM, self.params.hover_thrust)
-        u = np.clip(u, self.params.thrust_min, self.params.thrust_max)
-        t3 = time.perf_counter()
-        return {
-            "command": u,
-            "tick_time": t3 - t0,
-            "solve_call_time": t2 - t1,
-            "ipopt_wall": float(st.get("t_wall_total", np.nan)),
-            "function_eval": float(sum(v for k, v in st.items() if k.startswith("t_wall_nlp_"))),
-            "iterations": int(st["iter_count"]),
-            "success": bool(st["success"]),
-            "status": st["return_status"],
-            "cost": float(res["f"]),
-        }
-
-
 # ------------------------------------------------------------------ (a) offline plan
 def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
     problem = build_plan_problem(PlanConfig(horizon=horizon))
@@ -569,6 +387,82 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
     }
 
 
+def seed_sweep(seeds: list[int], steps: int, ipopt_tol: float) -> dict:
+    """Closed-loop figures of our MPC and the Ipopt NMPC on the same pushes, per seed.
+
+    Both solve the same horizon problem at every tick; when both converge,
+    the closed loops can only differ by the solvers' tolerances, so equal
+    figures say the spread over seeds is the formulation's, not our solver's.
+    """
+    params = QuadrotorParams()
+    nmpc = IpoptNMPC(MPCConfig(), params, ipopt_tol, False)
+    rows = []
+    for seed in seeds:
+        print(f"  seed {seed}", flush=True)
+        pushes = disturbance_schedule(steps, seed)
+        controller = MPCController(params, MPCConfig())
+        ours = run_closed_loop(controller, np.zeros(STATE_DIM), steps, pushes)
+        nmpc.reset()
+
+        def tick(x, k):
+            r = nmpc.step(x, k)
+            return r["command"], r
+
+        ipopt = _closed_loop(tick, params, steps, pushes)
+        m_ours = loop_metrics(ours.x, ours.u, ours.x_ref, (params.thrust_min, params.thrust_max))
+        keys = ("rmse_m", "min_py_m", "final_theta_rad")
+        rows.append(
+            {
+                "seed": seed,
+                "ours": {k: m_ours[k] for k in keys},
+                "ipopt": {k: ipopt["metrics"][k] for k in keys},
+                "ours_converged_fraction": float(ours.converged.mean()),
+                "ipopt_success_fraction": float(ipopt["a"]["success"].mean()),
+                "max_state_difference": float(np.max(np.abs(ours.x - ipopt["x"]))),
+            }
+        )
+    return {"steps": steps, "ipopt_tol": ipopt_tol, "rows": rows}
+
+
+def seed_sweep_markdown(s: dict) -> str:
+    cells = [
+        [
+            r["seed"],
+            fmt(r["ours"]["rmse_m"], 3),
+            fmt(r["ipopt"]["rmse_m"], 3),
+            fmt(r["ours"]["min_py_m"], 3),
+            fmt(r["ipopt"]["min_py_m"], 3),
+            fmt(r["ours"]["final_theta_rad"], 2),
+            fmt(r["ipopt"]["final_theta_rad"], 2),
+            f"{100 * r['ours_converged_fraction']:.0f} % / "
+            f"{100 * r['ipopt_success_fraction']:.0f} %",
+            f"{r['max_state_difference']:.2g}",
+        ]
+        for r in s["rows"]
+    ]
+    return "\n".join(
+        [
+            f"### (c) Closed loop per push seed, ours (MPC defaults) vs CasADi + Ipopt NMPC "
+            f"(tol {s['ipopt_tol']:g}), {s['steps']} steps, U(-1, 1) pushes every 25 steps",
+            "",
+            table(
+                [
+                    "seed",
+                    "RMSE ours m",
+                    "RMSE Ipopt m",
+                    "min py ours m",
+                    "min py Ipopt m",
+                    "final θ ours",
+                    "final θ Ipopt",
+                    "converged ours / Ipopt",
+                    "max |x_ours - x_ipopt|",
+                ],
+                cells,
+            ),
+        ]
+    )
+
+
 def mpc_markdown(m: dict) -> str:
     lines = [
         f"### (b) MPC tick, H = {m['horizon']}, {m['steps']} steps, x0 = 0, "
@@ -689,6 +583,94 @@ def mpc_markdown(m: dict) -> str:
     return "\n".join(lines)
 
 
+# Issue 6's bars: (name, target, unit, "max" when the measured value must not exceed the
+# target, "min" when it must reach it).
+BAR_TARGETS = {
+    "full-SQP tick p99": (5.0, "ms", "max"),
+    "RTI tick p99": (2.0, "ms", "max"),
+    "full SQP converged ticks": (99.0, "%", "min"),
+    "Ipopt p99 / full-SQP p99": (2.0, "x", "min"),
+    "RTI RMSE over full-SQP RMSE": (105.0, "%", "max"),
+    "plan wall time / Ipopt": (1.5, "x", "max"),
+    "plan cost difference vs Ipopt": (0.1, "%", "max"),
+}
+
+
+def _bar(name: str, measured: float, where: str) -> dict:
+    target, unit, sense = BAR_TARGETS[name]
+    met = measured <= target if sense == "max" else measured >= target
+    # how far off, as a factor of the target (> 1 means missed)
+    off = measured / target if sense == "max" else target / max(measured, 1e-12)
+    return {
+        "bar": name,
+        "where": where,
+        "target": target,
+        "unit": unit,
+        "sense": sense,
+        "measured": measured,
+        "met": bool(met),
+        "factor": off,
+    }
+
+
+def bars(data: dict) -> list[dict]:
+    """Every bar the data of this run can decide, measured against its target.
+
+    Tick p99s are the per-tick minimum over the repeats (the same iterations
+    executed with the VM's stalls filtered out); both the full SQP and the
+    RTI rows are the MPC's default backends (``solver: auto``).
+    """
+    out = []
+    default = {mode: MPCConfig(mode=mode).qp_solver for mode in ("sqp", "rti")}
+    for sc in data.get("mpc", {}).get("scenarios", []):
+        rows = {r["controller"]: r for r in sc["rows"]}
+        sqp, rti = rows[f"ours sqp + {default['sqp']}"], rows[f"ours rti + {default['rti']}"]
+        ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi"))
+        where = f"MPC, pushes {sc['short']}"
+        out += [
+            _bar("full-SQP tick p99", sqp["tick_ms_min_of_repeats"]["p99"], where),
+            _bar("RTI tick p99", rti["tick_ms_min_of_repeats"]["p99"], where),
+            _bar("full SQP converged ticks", 100 * sqp["converged_fraction"], where),
+            _bar(
+                "Ipopt p99 / full-SQP p99",
+                ipopt["tick_ms_min_of_repeats"]["p99"] / sqp["tick_ms_min_of_repeats"]["p99"],
+                where,
+            ),
+            _bar("RTI RMSE over full-SQP RMSE", 100 * rti["rmse_m"] / sqp["rmse_m"], where),
+        ]
+    if "plan" in data:
+        s = data["plan"]["summary"]
+        where = f"plan N = {data['plan']['horizon']} ({s['best_ours']})"
+        out += [
+            _bar("plan wall time / Ipopt", s["ratio_ours_over_ipopt"], where),
+            _bar("plan cost difference vs Ipopt", 100 * s["cost_rel_diff_vs_ipopt"], where),
+        ]
+    return out
+
+
+def bars_markdown(rows: list[dict]) -> str:
+    cells = [
+        [
+            r["bar"],
+            r["where"],
+            f"{'<=' if r['sense'] == 'max' else '>='} {r['target']:g} {r['unit']}",
+            f"{r['measured']:.3g} {r['unit']}",
+            "met" if r["met"] else f"**missed** ({r['factor']:.2f}x off)",
+        ]
+        for r in rows
+    ]
+    return "\n".join(
+        [
+            "### Bars (issue 6)",
+            "",
+            table(["bar", "where", "target", "measured", "verdict"], cells),
+            "",
+            "`x off` = measured / target for an upper bar, target / measured for a lower one. "
+            "The DDS round-trip bar is measured by `python -m bench.bench_dds`.",
+        ]
+    )
+
+
 def plot_ticks(m: dict, path) -> None:
     import matplotlib
 
@@ -731,6 +713,13 @@ def main() -> None:
         action="store_true",
         help="skip the Ipopt NMPC variant warm-started with shifted multipliers",
     )
+    parser.add_argument(
+        "--seed-sweep",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also run ours and the Ipopt NMPC closed loop for these push seeds",
+    )
     parser.add_argument("--skip-plan", action="store_true")
     parser.add_argument("--skip-mpc", action="store_true")
     parser.add_argument("--out", help="output folder (default runs/bench/bench_compare)")
@@ -755,6 +744,13 @@ def main() -> None:
         parts += [mpc_markdown(data["mpc"]), ""]
         plot_ticks(data["mpc"], out / "tick_time_cdf.png")
         parts.append("Plot: `tick_time_cdf.png` (CDF of tick times, log x).")
+    if args.seed_sweep:
+        print("(c) seed sweep ...", flush=True)
+        data["seed_sweep"] = seed_sweep(args.seed_sweep, args.steps, args.mpc_ipopt_tol)
+        parts += [seed_sweep_markdown(data["seed_sweep"]), ""]
+    data["bars"] = bars(data)
+    if data["bars"]:
+        parts += [bars_markdown(data["bars"]), ""]
     parts.insert(n_head, monitor.line())
     data["concurrent_processes"] = monitor.stop()
     write_outputs(out, "bench_compare", data, "\n".join(parts))

@@ -18,6 +18,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
+from quad2d_mpc.active_set import ActiveSetBackend
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
 from quad2d_mpc.qp_backend import (
@@ -156,8 +157,9 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec(
             "solver",
             d.solver,
-            "QP solver: a persistent workspace or a qpsolvers solver name",
-            choices=solver_choices(),
+            "QP solver: auto (active-set for sqp, piqp-persistent for rti), a persistent "
+            "workspace or a qpsolvers solver name",
+            choices=("auto", *solver_choices()),
         ),
     ]
 
@@ -172,6 +174,10 @@ def qp_backend(solver: str, max_iterations: int = 0):
     if max_iterations == 0:
         return make_backend(solver)
     limit = {"max_iter": max_iterations}  # the name OSQP and PIQP both use
+    if solver == "active-set":
+        # an iteration = one banded factorization; PIQP, which takes the QPs
+        # that do not settle, gets the same limit
+        return ActiveSetBackend(max_iterations, fallback=PiqpBackend(limit))
     if solver == "piqp-persistent":
         return PiqpBackend(limit)
     if solver == "osqp-persistent":
@@ -224,7 +230,7 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         raise InvalidParameterError("tick_budget_fraction", str(exc)) from None
     controller = MPCController(params, config, reference)
     if values["qp_max_iterations"]:
-        controller.backend = qp_backend(values["solver"], values["qp_max_iterations"])
+        controller.backend = qp_backend(config.qp_solver, values["qp_max_iterations"])
     return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
 
 
@@ -249,7 +255,7 @@ class MpcNode(Node):
         self.get_logger().info(
             f"mpc ready: horizon {self.ticker.controller.config.horizon}, "
             f"{'lockstep' if self.ticker.lockstep else 'realtime'}, "
-            f"solver {self.ticker.controller.config.solver}"
+            f"solver {self.ticker.controller.config.qp_solver}"
         )
 
     def _reconfigure(self, ticker: MPCTicker) -> None:
@@ -351,8 +357,12 @@ class MpcNode(Node):
             "u1": float(out.command[0]),
             "u2": float(out.command[1]),
             "budget_ms": (self.ticker.tick_budget or 0.0) * 1e3,
+            "solver": self.ticker.controller.config.qp_solver,
             **self._counter_values(),
         }
+        backend = self.ticker.controller.backend
+        if hasattr(backend, "fallbacks"):  # the active-set solver: QPs it left to PIQP
+            values["qp_solver_fallbacks"] = backend.fallbacks
         self._publish_diagnostics(tick.stamp_ns, level, message, values)
 
     def _publish_diagnostics(self, stamp_ns: int, level: int, message: str, values: dict) -> None:
