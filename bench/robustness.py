@@ -153,7 +153,8 @@ def markdown(results: dict[str, dict]) -> str:
     for mode, res in results.items():
         a = res["args"]
         lines.append(
-            f"- `{mode}`: {a['seeds']} seeds per amplitude, {res['wall_s']:.0f} s "
+            f"- `{mode}` (QP solver {res.get('solver', '?')}): {a['seeds']} seeds per amplitude, "
+            f"{res['wall_s']:.0f} s "
             f"with {a['workers']} worker(s); `{res['command']}`"
         )
     first = next(iter(results.values()))["args"]
@@ -227,6 +228,7 @@ def run_mode(mode: str, args, command: str) -> dict:
                 )
     return {
         "mode": mode,
+        "solver": MPCConfig(mode=mode).qp_solver,
         "machine": machine(),
         "command": command,
         "args": {
