@@ -15,19 +15,22 @@ they are told apart by the status name, ``quad<i>/mpc`` and
 * MPC ``deadline_misses`` (a tick that took longer than dt) and the
   simulator's ``stale_ticks`` (a step taken without a fresh command): the
   closed loop kept its deadline when both are zero for every robot;
-* states not answered (simulator steps − MPC ticks; the MPC answers the
-  newest state, so a late MPC skips states), fallbacks, ticks not converged;
-* the state rate of each simulator (steps between its first and last
-  diagnostics in the window over their source timestamps);
+* states not answered (1 − the MPC's tick rate over the simulator's state
+  rate; the MPC answers the newest state, so a late MPC skips states),
+  fallbacks, ticks not converged;
+* the state rate of each simulator (steps between its diagnostics at the
+  window's ends over their source timestamps; the simulators run with
+  ``diagnostics_period:=5`` so that the ends are at most 5 steps apart);
 * the MPC tick (``solve_time_ms`` of every tick in the window): p50, p99, max;
 * CPU: each child's user + system time over the window (``/proc/<pid>/stat``;
   100 % = one core), this observer process, and the whole machine
   (``/proc/stat``, 200 % = both cores), which includes anything else running.
 
 Modes: ``sqp`` (the default full SQP, 14 ms budget) and ``rti`` (one QP per
-tick).  K grows until a K misses a deadline (``--keep-going`` to go on up to
-``--max-k``).  Writes ``many_robots.json``, ``many_robots.md`` and
-``many_robots.png`` to ``runs/bench/many_robots/`` (or ``--out``).
+tick).  K grows until a K misses deadlines on more than ``--stop-fraction``
+(1 %) of its steps (``--keep-going``: up to ``--max-k``).  Writes
+``many_robots.json``, ``many_robots.md`` and ``many_robots.png`` to
+``runs/bench/many_robots/`` (or ``--out``).
 
     python -m bench.many_robots [--modes sqp rti] [--max-k 12] [--seconds 11]
         [--domain-id N] [--keep-going] [--ks 1 2 4]
@@ -49,6 +52,7 @@ from bench.common import (
     MONITOR,
     fmt,
     header_lines,
+    other_quad2d_processes,
     output_dir,
     private_ros_env,
     stats,
@@ -57,6 +61,9 @@ from bench.common import (
 )
 
 DT = 0.04
+# The simulators publish diagnostics every this many steps (default 25): the
+# window's ends are read off them, so this is the steps-resolution of a window.
+SIM_DIAG_PERIOD = 5
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -220,14 +227,16 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
         for ns in names:
             procs[f"{ns}/simulator"] = start_child(
                 ["-m", "quad2d_sim.simulator_node", "--ros-args", "-r", f"__ns:=/{ns}"]
-                + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"],
+                + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"]
+                + ["-p", f"diagnostics_period:={SIM_DIAG_PERIOD}"],
                 env,
                 logs / f"{ns}_simulator.log",
             )
 
         def steady() -> bool:
             for ns in names:
-                sim, mpc = obs.latest_step_diag(f"{ns}/simulator"), obs.latest(f"{ns}/mpc")
+                sim = obs.latest_step_diag(f"{ns}/simulator", SIM_DIAG_PERIOD)
+                mpc = obs.latest(f"{ns}/mpc")
                 if sim is None or mpc is None or int(sim[1]["step"]) < args.warmup_steps:
                     return False
             return True
@@ -254,9 +263,10 @@ def snapshot(obs, procs: dict[str, subprocess.Popen], names: list[str]) -> dict:
         "rss_mb": {n: rss_mb(p.pid) for n, p in procs.items()},
         "self_cpu": sum(os.times()[:2]),
         "machine": machine_cpu(),
-        "sim": {ns: obs.latest_step_diag(f"{ns}/simulator") for ns in names},
+        "sim": {ns: obs.latest_step_diag(f"{ns}/simulator", SIM_DIAG_PERIOD) for ns in names},
         "mpc": {ns: obs.latest(f"{ns}/mpc") for ns in names},
         "diag_counts": {ns: len(obs.diag.get(f"{ns}/mpc", [])) for ns in names},
+        "others": [p for p in other_quad2d_processes() if "__ns:=/quad" not in p],
     }
 
 
@@ -280,16 +290,23 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
         ]
         ticks_ms += window
         mpc_ticks = _diff(mb, ma, "ticks")
+        mpc_span = (mb_t - ma_t) * 1e-9
+        # The two windows' ends differ by up to a few steps: compare rates.
+        state_rate = sim_steps / span if span > 0 else None
+        tick_rate = mpc_ticks / mpc_span if mpc_span > 0 else None
+        answered = min(1.0, tick_rate / state_rate) if state_rate and tick_rate else 0.0
         robots.append(
             {
                 "robot": ns,
                 "sim_steps": sim_steps,
                 "sim_time_s": sim_steps * DT,
-                "state_rate_hz": sim_steps / span if span > 0 else None,
+                "state_rate_hz": state_rate,
+                "mpc_tick_rate_hz": tick_rate,
+                "answered_fraction": answered,
                 "stale_ticks": _diff(sb, sa, "stale_ticks"),
                 "mpc_ticks": mpc_ticks,
                 "mpc_tick_samples": len(window),
-                "unanswered_states": max(0, sim_steps - mpc_ticks),
+                "unanswered_states": round((1.0 - answered) * sim_steps),
                 "deadline_misses": _diff(mb, ma, "deadline_misses"),
                 "fallbacks": _diff(mb, ma, "fallbacks"),
                 "not_converged": _diff(mb, ma, "not_converged"),
@@ -310,6 +327,7 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
     misses = sum(r["deadline_misses"] for r in robots)
     stale = sum(r["stale_ticks"] for r in robots)
     return {
+        "other_processes": sorted(set(a["others"]) | set(b["others"])),
         "window_s": wall,
         "robots": robots,
         "deadline_misses": misses,
@@ -338,10 +356,9 @@ def analyse(obs, a: dict, b: dict, names: list[str], args) -> dict:
             "ours": ours,
             "machine": 100.0 * n_cpu * busy / total if total > 0 else None,
             "machine_capacity": 100.0 * n_cpu,
+            "others": (100.0 * n_cpu * busy / total - ours) if total > 0 else None,
         },
-        "rss_mb_mpc_mean": float(
-            np.mean([v for n, v in b["rss_mb"].items() if n.endswith("/mpc") and v])
-        ),
+        "rss_mb_mpc": [v for n, v in b["rss_mb"].items() if n.endswith("/mpc")],
     }
 
 
@@ -350,7 +367,7 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
     rows = []
     for r in results:
         if "error" in r:
-            rows.append([r["mode"], r["K"], f"**{r['error']}**"] + [""] * 11)
+            rows.append([r["mode"], r["K"], f"**{r['error']}**"] + [""] * 12)
             continue
         t, c = r["tick_ms"], r["cpu_percent"]
         rows.append(
@@ -368,9 +385,10 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
                 else "-",
                 r["fallbacks"],
                 f"{fmt(c['mpc_mean'], 0)} / {fmt(c['sim_mean'], 0)}",
-                f"{fmt(c['ours'], 0)} / {fmt(c['machine'], 0)} of {c['machine_capacity']:.0f}",
+                f"{fmt(c['ours'], 0)} / {fmt(c['others'], 0)} / {fmt(c['machine'], 0)}",
                 "yes" if r["kept_deadline"] else "**no**",
                 ", ".join(r.get("foreign_nodes_during") or []) or "none",
+                len(r.get("other_processes") or []),
             ]
         )
     modes = dict.fromkeys(r["mode"] for r in results)
@@ -407,16 +425,20 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
                 "not converged",
                 "fallbacks",
                 "CPU % per MPC / per sim",
-                "CPU % ours / machine",
+                "CPU % ours / others / machine",
                 "deadline kept",
                 "foreign nodes",
+                "other quad2d / bench processes",
             ],
             rows,
         ),
         "",
         "CPU: 100 % = one core (the machine has "
         f"{os.cpu_count()}); 'ours' = all simulators + MPCs + this observer; 'machine' = "
-        "every process on the machine (/proc/stat) over the same window.  Deadline kept = no "
+        "every process on the machine (/proc/stat) over the same window, 'others' the "
+        "difference (anything else running, e.g. another benchmark); 'other quad2d / bench "
+        "processes' = such processes seen at the window's ends (listed in the JSON).  "
+        "Deadline kept = no "
         "MPC tick longer than dt and no simulator step without a fresh command.",
     ]
     return "\n".join(lines)
@@ -498,7 +520,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ks", type=int, nargs="+", help="these K only (default 1..max-k)")
     parser.add_argument("--seconds", type=float, default=11.0, help="measured window per K, s")
     parser.add_argument("--warmup-steps", type=int, default=50)
-    parser.add_argument("--keep-going", action="store_true", help="go on after a K misses")
+    parser.add_argument(
+        "--stop-fraction",
+        type=float,
+        default=0.01,
+        help="stop after the first K whose deadline misses + stale ticks exceed this "
+        "fraction of its steps (this VM stalls now and then: one miss alone is no overload)",
+    )
+    parser.add_argument("--keep-going", action="store_true", help="go on up to --max-k")
     parser.add_argument("--domain-id", type=int, default=None)
     parser.add_argument("--out", help="output folder (default runs/bench/many_robots)")
     args = parser.parse_args(argv)
@@ -509,6 +538,11 @@ def main(argv: list[str] | None = None) -> int:
     env = private_ros_env(args.domain_id)
     domain = int(env["ROS_DOMAIN_ID"])
     print(f"DDS domain {domain}, logs in {out / 'logs'}", flush=True)
+
+    def on_sigterm(signum, frame):
+        raise KeyboardInterrupt  # the finally clauses stop every child
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     obs, spin_until, shutdown = make_observer(domain)
     results = []
     try:
@@ -530,7 +564,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"{fmt(r['cpu_percent']['machine'], 0)} %",
                     flush=True,
                 )
-                if not r["kept_deadline"] and not args.keep_going and not args.ks:
+                overloaded = (r["deadline_misses"] + r["stale_ticks"]) > args.stop_fraction * max(
+                    r["sim_steps"], 1
+                )
+                if overloaded and not args.keep_going and not args.ks:
                     break
     finally:
         shutdown()

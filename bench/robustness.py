@@ -153,7 +153,8 @@ def markdown(results: dict[str, dict]) -> str:
     for mode, res in results.items():
         a = res["args"]
         lines.append(
-            f"- `{mode}`: {a['seeds']} seeds per amplitude, {res['wall_s']:.0f} s "
+            f"- `{mode}` (QP solver {res.get('solver', '?')}): {a['seeds']} seeds per amplitude, "
+            f"{res['wall_s']:.0f} s "
             f"with {a['workers']} worker(s); `{res['command']}`"
         )
     first = next(iter(results.values()))["args"]
@@ -227,6 +228,7 @@ def run_mode(mode: str, args, command: str) -> dict:
                 )
     return {
         "mode": mode,
+        "solver": MPCConfig(mode=mode).qp_solver,
         "machine": machine(),
         "command": command,
         "args": {
@@ -304,6 +306,15 @@ def figure(results: dict[str, dict], path: Path) -> None:
             alpha=0.7,
             label=f"{mode}: pushes recovered",
         )
+        a.plot(
+            amps,
+            [100 * t["below_ground_runs"] / t["runs"] for t in table],
+            marker=marker,
+            color=color,
+            linestyle=":",
+            alpha=0.7,
+            label=f"{mode}: runs below -ground_tol",
+        )
         data = [
             [
                 s * DT
@@ -324,13 +335,14 @@ def figure(results: dict[str, dict], path: Path) -> None:
     a.set_ylabel("%")
     a.set_ylim(0, 105)
     a.grid(True, alpha=0.4)
-    a.legend(fontsize=8)
+    a.legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 0.03), framealpha=0.9)
     a.set_title("success per run, recovery per push")
     b.set_xticks(range(len(all_amps)), [f"{amp:g}" for amp in all_amps])
     b.set_xlabel("push amplitude")
     b.set_ylabel("recovery time [s] (recovered pushes)")
     b.grid(True, alpha=0.4)
-    b.legend(fontsize=8)
+    b.set_ylim(0, PERIOD * DT * 1.25)
+    b.legend(fontsize=8, loc="upper center", ncol=2)
     recover_m = next(iter(results.values()))["args"]["recover_m"] if results else 0.0
     b.set_title(f"time back to within {recover_m:g} m of the undisturbed run")
     fig.tight_layout()
