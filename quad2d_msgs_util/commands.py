@@ -55,44 +55,44 @@ def thrust_to_msg(u: np.ndarray) -> Float64MultiArray:
 def msg_to_thrust(msg: Float64MultiArray, require_layout: bool = True) -> np.ndarray:
     """Control ``u = [u1, u2]`` (N), shape (2,), of a ``quad2d/thrust`` message.
 
-    Checks, in order: ``data`` holds exactly 2 values; the layout, if it has
-    dimensions, is exactly one dimension with ``size == 2`` and
-    ``stride == 2`` and ``data_offset == 0`` (the label is not checked); with
-    ``require_layout`` (the default, per the spec) a layout without
-    dimensions is refused too; every value is finite.
+    The layout follows ``std_msgs/MultiArrayLayout``: one dimension of
+    ``size == 2`` (SPEC: labelled ``rotor``), after ``data_offset`` padding
+    values at the front of ``data``.  What a one-dimensional array does not
+    need is not checked: the label and the stride (publishers often leave it
+    0).  With ``require_layout`` (the default, per the spec) a layout without
+    dimensions is refused; without it ``data`` must be exactly the 2 values.
+    Every value must be finite.
 
     Raises:
         InvalidInputError: any check fails; the message says which.
     """
-    data = np.array(msg.data, dtype=float)
-    if data.shape != (CONTROL_DIM,):
-        raise InvalidInputError(
-            f"thrust message: expected {CONTROL_DIM} data values [u1, u2], got {data.size}"
-        )
+    data = np.array(msg.data, dtype=float).reshape(-1)
     dims = list(msg.layout.dim)
+    offset = int(msg.layout.data_offset)
     if not dims:
-        if require_layout:
-            raise InvalidInputError(
-                "thrust message: layout is missing (layout.dim is empty); expected "
-                f"dim[0] = (label={THRUST_LABEL!r}, size={CONTROL_DIM}, stride={CONTROL_DIM})"
-            )
+        offset = 0  # an offset without a dimension means nothing
     else:
         if len(dims) != 1:
             raise InvalidInputError(
                 f"thrust message: malformed layout, expected 1 dimension, got {len(dims)}"
             )
-        dim = dims[0]
-        if dim.size != CONTROL_DIM or dim.stride != CONTROL_DIM:
+        if dims[0].size != CONTROL_DIM:
             raise InvalidInputError(
-                "thrust message: malformed layout, expected "
-                f"dim[0].size == dim[0].stride == {CONTROL_DIM}, "
-                f"got size={dim.size}, stride={dim.stride} (label={dim.label!r})"
+                f"thrust message: malformed layout, expected dim[0].size == {CONTROL_DIM}, "
+                f"got size={dims[0].size} (label={dims[0].label!r})"
             )
-        if msg.layout.data_offset != 0:
-            raise InvalidInputError(
-                f"thrust message: malformed layout, expected data_offset 0, "
-                f"got {msg.layout.data_offset}"
-            )
+    if data.size != offset + CONTROL_DIM:
+        raise InvalidInputError(
+            f"thrust message: expected {CONTROL_DIM} data values [u1, u2]"
+            + (f" after data_offset {offset}" if offset else "")
+            + f", got {data.size} values"
+        )
+    if not dims and require_layout:
+        raise InvalidInputError(
+            "thrust message: layout is missing (layout.dim is empty); expected "
+            f"dim[0] = (label={THRUST_LABEL!r}, size={CONTROL_DIM})"
+        )
+    data = data[offset:]
     check_finite(data, "thrust message", CONTROL_NAMES)
     return data
 

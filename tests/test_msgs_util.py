@@ -152,9 +152,10 @@ def test_thrust_round_trip_and_layout():
     assert msg.layout.data_offset == 0
 
 
-def _thrust(data, dims=(("rotor", 2, 2),)):
+def _thrust(data, dims=(("rotor", 2, 2),), offset=0):
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=lb, size=s, stride=st) for lb, s, st in dims]
+    msg.layout.data_offset = offset
     msg.data = list(data)
     return msg
 
@@ -167,11 +168,11 @@ def _thrust(data, dims=(("rotor", 2, 2),)):
         (_thrust([1.0, -math.inf]), "non-finite"),
         (_thrust([1.0]), "expected 2 data values.*got 1"),
         (_thrust([1.0, 2.0, 3.0]), "expected 2 data values.*got 3"),
+        (_thrust([1.0, 2.0], offset=1), "2 data values.*after data_offset 1.*got 2"),
         (_thrust([], dims=()), "got 0"),
         (_thrust([1.0, 2.0], dims=()), "layout is missing"),
         (_thrust([1.0, 2.0], dims=(("rotor", 3, 3),)), "malformed layout.*size=3"),
         (_thrust([1.0, 2.0], dims=(("rotor", 1, 2),)), "malformed layout.*size=1"),
-        (_thrust([1.0, 2.0], dims=(("rotor", 2, 0),)), "malformed layout.*stride=0"),
         (_thrust([1.0, 2.0], dims=(("rotor", 2, 2), ("x", 1, 1))), "1 dimension, got 2"),
     ],
 )
@@ -185,10 +186,24 @@ def test_thrust_empty_layout_allowed_only_when_not_required():
     np.testing.assert_array_equal(msg_to_thrust(msg, require_layout=False), [1.0, 2.0])
     with pytest.raises(InvalidInputError, match="non-finite"):
         msg_to_thrust(_thrust([math.nan, 2.0], dims=()), require_layout=False)
-    bad_offset = thrust_to_msg([1.0, 2.0])
-    bad_offset.layout.data_offset = 1
-    with pytest.raises(InvalidInputError, match="data_offset"):
-        msg_to_thrust(bad_offset)
+    # the offset belongs to the layout: without one, data is exactly [u1, u2]
+    with pytest.raises(InvalidInputError, match="got 3"):
+        msg_to_thrust(_thrust([0.0, 1.0, 2.0], dims=(), offset=1), require_layout=False)
+
+
+@pytest.mark.parametrize(
+    ("dims", "offset", "data"),
+    [
+        ((("rotor", 2, 0),), 0, [1.0, 2.0]),  # stride left at its default
+        ((("rotor", 2, 1),), 0, [1.0, 2.0]),
+        ((("", 2, 2),), 0, [1.0, 2.0]),  # no label
+        ((("rotor", 2, 2),), 1, [-7.0, 1.0, 2.0]),  # one padding value in front
+    ],
+)
+def test_thrust_layouts_other_publishers_send(dims, offset, data):
+    """What a one-dimensional MultiArray does not need (label, stride) is not checked."""
+    msg = _thrust(data, dims=dims, offset=offset)
+    np.testing.assert_array_equal(msg_to_thrust(msg), [1.0, 2.0])
 
 
 def test_thrust_to_msg_rejects_bad_input():
