@@ -61,6 +61,8 @@ MPC_CONFIGS = (
     ("rti", "piqp-persistent"),
     ("rti", "osqp-persistent"),
 )
+
+
 # ------------------------------------------------------------------ (a) offline plan
 def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
     problem = build_plan_problem(PlanConfig(horizon=horizon))

@@ -44,6 +44,7 @@ from bench.common import (
     DOMAIN_COUNT,
     DOMAIN_FIRST,
     MONITOR,
+    SpinningNode,
     fmt,
     header_lines,
     output_dir,
@@ -134,11 +135,8 @@ def echo_child_main() -> int:
 # ------------------------------------------------------------------- parent side
 def make_ros(domain: int):
     """rclpy pieces, imported only after the environment is set."""
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile
     from std_msgs.msg import Float64MultiArray
@@ -209,25 +207,8 @@ def make_ros(domain: int):
                 msg.data[2],
             )
 
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    node = Observer(context=ctx)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-
-    def spin_until(cond, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            executor.spin_once(timeout_sec=0.02)
-        return cond()
-
-    def shutdown():
-        executor.remove_node(node)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-
+    ros = SpinningNode(Observer, domain)
+    node, executor, spin_until, shutdown = ros.node, ros.executor, ros.spin_until, ros.shutdown
     return node, executor, spin_until, shutdown, Float64MultiArray, STATE_TOPIC, THRUST_TOPIC
 
 

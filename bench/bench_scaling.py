@@ -218,9 +218,7 @@ def main() -> None:
     plan_rows = []
     for n in args.plan_horizons:
         print(f"plan N={n} ...", flush=True)
-        plan_rows.append(
-            plan_run(n, args.plan_solver, args.repeats, args.plan_max_iterations)
-        )
+        plan_rows.append(plan_run(n, args.plan_solver, args.repeats, args.plan_max_iterations))
 
     fits = {}
     notes = {}

@@ -204,8 +204,6 @@ class IpoptNMPC:
         }
 
 
-
-
 def solve_plan_with_ipopt(problem: TrajectoryProblem, z0: np.ndarray, tol: float = 1e-10):
     """(cost, y) of Ipopt's local optimum of the offline NLP from ``z0``; raises if it fails."""
     assert problem.altitude.mode is not AltitudeMode.SOFT

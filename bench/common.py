@@ -238,6 +238,40 @@ def private_ros_env(domain_id: int | None = None) -> dict[str, str]:
     return env
 
 
+class SpinningNode:
+    """A node of ours on its own rclpy context and single-threaded executor.
+
+    Import only after :func:`private_ros_env` (rclpy reads the environment
+    at import).  ``make_node(context=...)`` builds the node.
+    """
+
+    def __init__(self, make_node, domain: int):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self._rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = make_node(context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, cond, timeout: float) -> bool:
+        """Spin until ``cond()`` holds or ``timeout`` s pass; returns ``cond()``."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            self.executor.spin_once(timeout_sec=0.02)
+        return cond()
+
+    def shutdown(self) -> None:
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.context)
+
+
 class TimedBackend:
     """Wraps a QP backend and accumulates the wall time and count of its solves."""
 

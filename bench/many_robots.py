@@ -50,6 +50,7 @@ import numpy as np
 
 from bench.common import (
     MONITOR,
+    SpinningNode,
     fmt,
     header_lines,
     other_quad2d_processes,
@@ -127,10 +128,7 @@ def stop_children(procs: dict[str, subprocess.Popen], timeout: float = 20.0) -> 
 # ------------------------------------------------------------------ the observer
 def make_observer(domain: int):
     """rclpy pieces, imported only after the environment is set."""
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile
 
@@ -175,26 +173,8 @@ def make_observer(domain: int):
                 if (n, ns) not in expected and n != "many_robots_observer"
             )
 
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    node = Observer(context=ctx)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-
-    def spin_until(cond, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            executor.spin_once(timeout_sec=0.02)
-        return cond()
-
-    def shutdown() -> None:
-        executor.remove_node(node)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-
-    return node, spin_until, shutdown
+    ros = SpinningNode(Observer, domain)
+    return ros.node, ros.spin_until, ros.shutdown
 
 
 # ------------------------------------------------------------------ one K

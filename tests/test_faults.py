@@ -218,6 +218,14 @@ class Graph:
         self.executor.shutdown()
         self.obs.destroy_node()
 
+    def start_mpc(self, name: str, *params: str) -> subprocess.Popen:
+        """Start an MPC and wait until it listens to the states (with the observer: 2)."""
+        proc = self.start(name, "quad2d_mpc.mpc_node", *params)
+        self.until(
+            lambda: self.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT
+        )
+        return proc
+
     def state_subscribers(self) -> int:
         return self.obs.count_subscribers(STATE_TOPIC)
 
@@ -270,8 +278,7 @@ def simulator_params(steps: int, subscribers: int) -> tuple[str, ...]:
 # --------------------------------------------------------------------------- tests
 def test_mpc_killed_and_restarted_mid_run(graph):
     g, obs = graph, graph.obs
-    g.start("mpc1", "quad2d_mpc.mpc_node")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc1")
     # observer + MPC listening: the simulator starts at once (it stops itself at 600 steps)
     g.start("sim", "quad2d_sim.simulator_node", *simulator_params(600, 2))
     g.until(lambda: len(obs.answered()) >= 25, "a second of closed loop", START_TIMEOUT)
@@ -377,8 +384,7 @@ def test_mpc_killed_and_restarted_mid_run(graph):
 
 def test_simulator_restarted_while_the_mpc_runs(graph):
     g, obs = graph, graph.obs
-    g.start("mpc", "quad2d_mpc.mpc_node")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc")
     g.start("sim1", "quad2d_sim.simulator_node", *simulator_params(600, 2))
     # the first run goes further than the whole second one: every new stamp is earlier
     steps = 40
@@ -439,8 +445,7 @@ def test_simulator_restarted_while_the_mpc_runs(graph):
 
 def test_disturbance_node_absent_nothing_waits(graph):
     g, obs = graph, graph.obs
-    g.start("mpc", "quad2d_mpc.mpc_node")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc")
     steps = 75
     g.start("sim", "quad2d_sim.simulator_node", *simulator_params(steps, 2))
     g.until(
@@ -512,8 +517,7 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers(graph):
     steps = 200
     # PIQP needs about a dozen interior-point iterations on every QP, so a limit
     # of 1 fails them all (the active-set default often settles in one).
-    g.start("mpc", "quad2d_mpc.mpc_node", "lockstep:=true", "solver:=piqp-persistent")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc", "lockstep:=true", "solver:=piqp-persistent")
     g.start(
         "sim",
         "quad2d_sim.simulator_node",
@@ -587,8 +591,7 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     """py >= 1 m as a hard bound, from the ground: no control meets it two steps on, so
     every QP is infeasible from the start (no plan yet: hover); realtime."""
     g, obs = graph, graph.obs
-    g.start("mpc", "quad2d_mpc.mpc_node", "altitude_constraint:=hard", "py_min:=1.0")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc", "altitude_constraint:=hard", "py_min:=1.0")
     g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
     g.until(
         lambda: sum(d.level == LEVEL_ERROR for d in obs.mpc_diag) >= 25,
@@ -650,8 +653,7 @@ def test_disturbance_node_started_late_realtime(graph):
     the draw of its period (as if it had run from the start), applied once, after its stamp."""
     g, obs = graph, graph.obs
     seed = 5
-    g.start("mpc", "quad2d_mpc.mpc_node")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc")
     g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
     g.until(lambda: obs.last_step() >= 40, "40 steps without a disturbance node", START_TIMEOUT)
     k_launch = obs.last_step()
@@ -706,8 +708,7 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
     (WARN, naming it; state 0 re-sent), and the late run equals the offline one."""
     g, obs = graph, graph.obs
     steps, seed = 60, 4
-    g.start("mpc", "quad2d_mpc.mpc_node", "lockstep:=true")
-    g.until(lambda: g.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT)
+    g.start_mpc("mpc", "lockstep:=true")
     g.start(
         "sim",
         "quad2d_sim.simulator_node",
