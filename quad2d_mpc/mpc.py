@@ -136,18 +136,40 @@ class MPCController:
         self._last_step: int | None = None
         self.backend.reset()
 
+    def _steps_since_last(self, step: int) -> int | None:
+        """Steps from the last solved tick to ``step`` when its plan still covers it.
+
+        In realtime the MPC answers only the newest state, so a tick may come
+        several steps after the last one: its plan, shifted that far, is still
+        the best start.
+        """
+        if self._last_z is None or self._last_step is None:
+            return None
+        gap = step - self._last_step
+        return gap if 0 <= gap <= self.problem.horizon else None
+
     def _warm_start(self, x: np.ndarray, step: int) -> np.ndarray:
         p = self.problem
-        if self._last_z is not None and self._last_step == step - 1:
-            z0 = p.shift(self._last_z)
-        elif self._last_z is not None and self._last_step == step:
+        gap = self._steps_since_last(step)
+        if gap is not None:
             z0 = self._last_z.copy()
+            for _ in range(gap):
+                z0 = p.shift(z0)
         else:
             xs = np.repeat(x[None, :], p.horizon + 1, axis=0)
             us = np.full((p.horizon, CONTROL_DIM), self.params.hover_thrust)
             z0 = p.pack(xs, us)
         z0[p.state_index[0]] = x  # the measured state satisfies c0 exactly
         return z0
+
+    def _warm_multipliers(self, step: int):
+        gap = self._steps_since_last(step)
+        if gap is None or gap == 0 or self._last_multipliers is None:
+            return None
+        m = self._last_multipliers
+        for _ in range(gap):
+            m = self.problem.shift_multipliers(m)
+        return m
 
     def _fallback(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Previous plan shifted by the steps elapsed, or hover if there is none."""
@@ -179,9 +201,7 @@ class MPCController:
         p.set_reference(reference)
         p.set_initial_state(x)
         z0 = self._warm_start(x, step)
-        multipliers = None
-        if self._last_multipliers is not None and self._last_step == step - 1:
-            multipliers = p.shift_multipliers(self._last_multipliers)
+        multipliers = self._warm_multipliers(step)
         settings = settings or self.config.sqp
         if self.config.mode == "rti":
             settings = replace(settings, max_iterations=1)

@@ -82,3 +82,22 @@ def test_auto_solver_resolves_per_mode():
     assert MPCConfig(mode="rti", solver="active-set").qp_solver == "active-set"
     controller = MPCController(QuadrotorParams(), MPCConfig(mode="rti"))
     assert controller.backend.solver == "piqp-persistent"
+
+
+def test_a_tick_after_skipped_states_starts_from_the_plan_shifted_that_far():
+    """Realtime answers only the newest state: three steps on, the last plan is still the start."""
+    params = QuadrotorParams()
+    every_tick = run_closed_loop(MPCController(params), np.zeros(6), 31)
+    skipping = MPCController(params)
+    run_closed_loop(skipping, np.zeros(6), 28)  # ticks 0..27: the same states as above
+    x30 = every_tick.x[30]
+    from_plan = skipping.step(x30, 30)  # states 28 and 29 never reached it
+    from_hover = MPCController(params).step(x30, 30)
+    assert from_plan.result.converged and from_hover.result.converged
+    assert from_plan.result.iterations < from_hover.result.iterations
+    np.testing.assert_allclose(from_plan.command, every_tick.u[30], atol=1e-3)
+    # beyond the horizon the old plan says nothing: a cold start, as a new controller's
+    later = 30 + skipping.config.horizon + 1
+    beyond, fresh = skipping.step(x30, later), MPCController(params).step(x30, later)
+    assert beyond.result.iterations == fresh.result.iterations
+    np.testing.assert_allclose(beyond.command, fresh.command, atol=1e-9)
