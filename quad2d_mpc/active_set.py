@@ -186,9 +186,9 @@ class ActiveSetBackend:
             row = step[self._alt_py] + step[self._slack] + qp.h
             s_new = step[self._slack] - qp.lb[self._slack]
             above = row - s_new > tol  # py above the floor
-            self._altitude_state = np.where(
-                above, ABOVE, np.where(s_new > tol, BELOW, AT)
-            ).astype(np.int64)
+            self._altitude_state = np.where(above, ABOVE, np.where(s_new > tol, BELOW, AT)).astype(
+                np.int64
+            )
 
     # ------------------------------------------------------------------ solve
     def solve(
