@@ -43,7 +43,7 @@ import json
 import math
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -196,6 +196,16 @@ class Run:
     def simulator_diagnostics(self) -> list[DiagnosticRecord]:
         """The simulator's statuses (name ending with ``simulator``), in order."""
         return self._named(SIMULATOR_STATUS_SUFFIX)
+
+    def recorded_model(self) -> dict[str, float]:
+        """The simulator's model (``QuadrotorParams`` fields) from its first status
+        that carries it (``model.<field>``); empty for a bag without one."""
+        for record in self.simulator_diagnostics():
+            model = {f.name: record.number(f"model.{f.name}") for f in fields(QuadrotorParams)}
+            model = {k: v for k, v in model.items() if math.isfinite(v)}
+            if model:
+                return model
+        return {}
 
 
 def _normalize_topic(name: str) -> str:
@@ -517,7 +527,7 @@ def build_report(
     out_dir: str | Path | None = None,
     *,
     namespace: str | None = None,
-    thrust_bounds: tuple[float, float] = DEFAULT_THRUST_BOUNDS,
+    thrust_bounds: tuple[float, float] | None = None,
     dt: float | None = None,
     reference_mode: str | ReferenceMode = ReferenceMode.REPEAT,
     animation: bool = True,
@@ -529,8 +539,11 @@ def build_report(
         bag_path: the rosbag2 bag.
         out_dir: output folder, created if missing.
         namespace: robot namespace (see :func:`read_run`).
-        thrust_bounds: (thrust_min, thrust_max) in N, drawn and checked.
-        dt: step, s; default: inferred from the state stamps (0.04 with one state).
+        thrust_bounds: (thrust_min, thrust_max) in N, drawn and checked;
+            default: the simulator's, recorded in its diagnostics (``model.*``),
+            else (0, 10).
+        dt: step, s; default: the simulator's recorded one, else inferred from
+            the state stamps (0.04 with one state).
         reference_mode: the loop reference's ``repeat`` or ``hold`` mode.
         animation: write the GIF (and MP4 with ffmpeg).
         max_frames: most frames of the animation.
@@ -539,15 +552,24 @@ def build_report(
         ReportError: see :func:`read_run`.
         InvalidParameterError: bad bounds, dt or reference mode.
     """
-    lo, hi = (float(b) for b in thrust_bounds)
     run = read_run(bag_path, namespace)
+    recorded = run.recorded_model()
+    model_source = "simulator diagnostics" if recorded else "defaults (none recorded)"
     dt_source = "option"
+    if dt is None and "dt" in recorded:
+        dt, dt_source = recorded["dt"], "simulator diagnostics"
     if dt is None:
         dt = run.infer_dt()
         dt_source = "state stamps"
         if dt is None:
             dt, dt_source = QuadrotorParams().dt, "default (one state only)"
-    params = QuadrotorParams(dt=float(dt), thrust_min=lo, thrust_max=hi)
+    if thrust_bounds is None:
+        thrust_bounds = (
+            recorded.get("thrust_min", DEFAULT_THRUST_BOUNDS[0]),
+            recorded.get("thrust_max", DEFAULT_THRUST_BOUNDS[1]),
+        )
+    lo, hi = (float(b) for b in thrust_bounds)
+    params = QuadrotorParams(**{**recorded, "dt": float(dt), "thrust_min": lo, "thrust_max": hi})
     mode = parse_reference_mode(reference_mode)
 
     bag = Path(bag_path)
@@ -634,6 +656,8 @@ def build_report(
         "rejected_messages": run.rejected,
         "dt_s": float(dt),
         "dt_source": dt_source,
+        "model": asdict(params),
+        "model_source": model_source,
         "first_step": first,
         "last_step": last,
         "missing_steps": int(last - first + 1 - np.unique(steps).size),
@@ -773,8 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         type=float,
         metavar=("MIN", "MAX"),
-        default=list(DEFAULT_THRUST_BOUNDS),
-        help="rotor thrust bounds, N (default 0 10)",
+        help="rotor thrust bounds, N (default: the simulator's, from its diagnostics, else 0 10)",
     )
     parser.add_argument("--dt", type=float, help="step, s (default: from the state stamps)")
     parser.add_argument(
@@ -792,9 +815,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    lo, hi = args.thrust_bounds
-    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
-        parser.error(f"--thrust-bounds: need finite MIN < MAX, got {lo} {hi}")
+    if args.thrust_bounds is not None:
+        lo, hi = args.thrust_bounds
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+            parser.error(f"--thrust-bounds: need finite MIN < MAX, got {lo} {hi}")
     if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
         parser.error(f"--dt: must be > 0, got {args.dt}")
     if args.max_frames < 1:
@@ -804,7 +828,7 @@ def main(argv: list[str] | None = None) -> int:
             args.bag,
             args.out,
             namespace=args.namespace,
-            thrust_bounds=(lo, hi),
+            thrust_bounds=args.thrust_bounds,
             dt=args.dt,
             reference_mode=args.reference_mode,
             animation=not args.no_animation,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -345,6 +346,8 @@ class SimulatorNode(Node):
             "seconds_since_command": age,
             "awaited_push_step": -1 if push_step is None else push_step,
             "finished": self.finished,
+            # the model this run steps, so a bag's reader needs no copy of our defaults
+            **{f"model.{k}": v for k, v in asdict(self.core.params).items()},
         }
         name = f"{self.get_namespace().rstrip('/')}/{self.get_name()}".lstrip("/")
         status = diagnostic_status(name, level, message, values, hardware_id="quad2d")

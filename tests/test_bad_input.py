@@ -12,6 +12,7 @@ state after each command is known to the last bit.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -264,6 +265,9 @@ def test_realtime_simulator_keeps_the_last_valid_command(ctx):
         g.until(lambda: any(lvl == LEVEL_OK for lvl, _ in t.diag["simulator"][n_diag:]), "OK again")
         assert sim.core.counters.rejected_commands == n_bad
         assert np.all(np.isfinite(sim.core.state))
+        # every status names the model stepped (a bag's reader needs no defaults)
+        _, values = t.diag["simulator"][-1]
+        assert {k: float(values[f"model.{k}"]) for k in asdict(PARAMS)} == asdict(PARAMS)
     finally:
         g.close()
 

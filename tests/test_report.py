@@ -161,6 +161,7 @@ def write_bag(
     writer: Writer | None = None,
     conns: dict | None = None,
     offset_ns: int = 0,
+    sim_model: dict | None = None,
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
@@ -215,6 +216,7 @@ def write_bag(
                 )
         if int(step) % 25 == 0:
             sim_values = {"mode": "lockstep", "step": int(step), "clamped_commands": 1}
+            sim_values.update({f"model.{k}": v for k, v in (sim_model or {}).items()})
             put("/diagnostics", DIAG, diagnostics(sim_name, 0, sim_values, stamp), wall + 60_000)
     if own:
         writer.close()
@@ -308,6 +310,7 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
     assert s["thrust_min_N"] == -0.25 and s["thrust_max_N"] == 10.5
     assert s["thrust_bound_violations"] == 2
     assert s["thrust_bounds_N"] == [0.0, 10.0]
+    assert s["model_source"] == "defaults (none recorded)"
 
     # Solve times and counters: from the diagnostics that were written.
     assert s["mpc_ticks"] == run.u.shape[0]
@@ -337,6 +340,24 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
     for rmse in s["rmse_per_loop_m"]:
         assert f"{rmse:.4f} m" in md
     assert "| `/quad2d/state` | `nav_msgs/msg/Odometry` | 252 |" in md
+
+
+def test_the_model_comes_from_the_simulator_diagnostics(tmp_path, sim_run) -> None:
+    """Bounds, dt and the rotor geometry are the recorded simulator's, not our defaults."""
+    path = tmp_path / "bag"
+    model = {"mass": 0.6, "arm_length": 0.2, "thrust_min": 0.5, "thrust_max": 3.0, "dt": 0.04}
+    write_bag(path, sim_run, sim_model=model)
+    s = report_cli.build_report(path, tmp_path / "report", animation=False)
+    assert s["model_source"] == "simulator diagnostics"
+    assert {k: s["model"][k] for k in model} == model
+    assert s["thrust_bounds_N"] == [0.5, 3.0] and s["dt_source"] == "simulator diagnostics"
+    u = sim_run.u
+    assert s["thrust_bound_violations"] == int(np.sum((u < 0.5) | (u > 3.0))) > 2
+    # an option still wins over the recording
+    s = report_cli.build_report(
+        path, tmp_path / "report2", animation=False, thrust_bounds=(0.0, 10.0)
+    )
+    assert s["thrust_bounds_N"] == [0.0, 10.0] and s["thrust_bound_violations"] == 2
 
 
 def test_both_storages_and_a_bare_mcap_file_read_the_same(tmp_path, sim_run) -> None:
