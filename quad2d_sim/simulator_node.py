@@ -13,6 +13,10 @@ Modes (read-only parameter ``mode``):
   ``lockstep_resend_period`` s (the MPC answers a stamp only once).  A run
   is therefore reproducible exactly, however fast the controller is.
 
+In both modes a push stamped k dt is applied right after the step from k to
+k + 1; one that arrives later is applied after the next step and counted
+(``late_disturbances``), one stamped ahead waits for its step.
+
 In both modes nothing happens until the state topic has
 ``wait_for_subscribers`` matched subscribers (default 1, 0 = start at once):
 then state 0 goes out and stepping starts.
@@ -145,7 +149,8 @@ class SimulatorNode(Node):
         self.unexpected_commands = 0
         self.finished = False
         self._last_command_wall = time.monotonic()
-        self._pushes: dict[int, np.ndarray] = {}  # step -> push (lockstep); realtime: any key
+        self._pushes: dict[int, np.ndarray] = {}  # stamped step -> push (summed), not yet applied
+        self.late_disturbances = 0  # pushes applied after a later step than their stamp
         self._awaiting: bool = False  # lockstep: a state is out, its answer not yet in
         self._answer: np.ndarray | None = None
         self._sent_at = 0.0
@@ -218,6 +223,19 @@ class SimulatorNode(Node):
     def _done(self) -> bool:
         return self.cfg["steps"] > 0 and self.core.step_index >= self.cfg["steps"]
 
+    def _due_pushes(self) -> list[np.ndarray]:
+        """The pushes to apply after the step from k to k + 1: those stamped k dt, and
+        late ones stamped earlier (applied now, counted); later stamps wait for their step."""
+        k = self.core.step_index
+        due = sorted(step for step in self._pushes if step <= k)
+        late = [step for step in due if step < k]
+        if late:
+            self.late_disturbances += len(late)
+            self.get_logger().warn(
+                f"push stamped for step(s) {late} arrived after them: applied after step {k}"
+            )
+        return [self._pushes.pop(step) for step in due]
+
     def _step_and_publish(self, u: np.ndarray, pushes: list[np.ndarray]) -> None:
         self.core.step(u)  # validated already; saturation counted in the core
         self._applied, _ = self.core.saturate(u)
@@ -263,9 +281,7 @@ class SimulatorNode(Node):
             self.stale_ticks += 1
             self.last_stale_step = self.core.step_index
         self.fresh_command = False
-        pushes = list(self._pushes.values())
-        self._pushes.clear()
-        self._step_and_publish(self.held_command, pushes)
+        self._step_and_publish(self.held_command, self._due_pushes())
         self._check_command_age()  # WARN / ERROR / OK go out when the level changes
 
     def _lockstep_watchdog(self) -> None:
@@ -290,9 +306,8 @@ class SimulatorNode(Node):
         if period > 0 and k % period == 0 and k not in self._pushes:
             return  # the push for this step is still on its way
         u, self._answer = self._answer, None
-        push = self._pushes.pop(k, None)
         # The new state (also the last one, when finished) awaits its answer.
-        self._step_and_publish(u, [] if push is None else [push])
+        self._step_and_publish(u, self._due_pushes())
 
     # --------------------------------------------------------- diagnostics
     def _awaited_push(self) -> int | None:
@@ -343,6 +358,7 @@ class SimulatorNode(Node):
             "unexpected_commands": self.unexpected_commands,
             "disturbances_applied": c.disturbances_applied,
             "rejected_disturbances": c.rejected_disturbances,
+            "late_disturbances": self.late_disturbances,
             "seconds_since_command": age,
             "awaited_push_step": -1 if push_step is None else push_step,
             "finished": self.finished,

@@ -345,6 +345,21 @@ def test_simulator_refuses_bad_pushes(ctx):
             ),
             "diagnostics after the pushes",
         )
+
+        # A push stamped ahead waits for its step; one for a step already taken
+        # is applied after the next step and counted as late.
+        ahead = np.array([0.0, 0.0, 0.3])
+        t.push_pub.publish(disturbance_to_msg(ahead, 7 * PARAMS.dt))
+        g.until(lambda: 7 in sim._pushes, "push for step 7 queued")
+        step_with(hover, 6)  # 5 -> 6: not yet
+        step_with(hover, 7)
+        step_with(hover, 8, ahead)  # 7 -> 8: now
+        late = np.array([0.2, 0.0, 0.0])
+        t.push_pub.publish(disturbance_to_msg(late, 4 * PARAMS.dt))
+        g.until(lambda: 4 in sim._pushes, "late push queued")
+        step_with(hover, 9, late)
+        assert sim.late_disturbances == 1 and sim.core.counters.disturbances_applied == 5
+        g.until(lambda: sim_diag_with(t, step=9, late_disturbances=1), "late push counted")
         assert np.all(np.isfinite(sim.core.state))
     finally:
         g.close()
