@@ -6,6 +6,7 @@ Only node modules import this (it imports rclpy); the algorithm does not.
 from __future__ import annotations
 
 import math
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -20,9 +21,10 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy._rclpy_pybind11 import RCLError
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from quad2d_sim.errors import InvalidParameterError
 
@@ -175,19 +177,55 @@ class ParameterSet:
         return SetParametersResult(successful=True)
 
 
+# How long the executor waits at most before it looks at the stop flag again, s.
+STOP_POLL_PERIOD = 0.1
+
+
+class SignalFlag:
+    """SIGINT/SIGTERM set a flag (checked between spins); a second one interrupts.
+
+    rclpy's own handlers raise ``KeyboardInterrupt`` wherever the main thread
+    happens to be; one landing inside rclpy's ``Task`` constructor leaves a
+    half-built object whose ``__del__`` prints a traceback at exit.
+    """
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous = {}
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def _handle(self, signum, _frame) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Spin one node until Ctrl-C / SIGTERM; a bad parameter exits 2 with a message."""
-    rclpy.init(args=args)
+    """Spin one node until SIGINT / SIGTERM; a bad parameter exits 2 with a message."""
+    flag = SignalFlag()
+    flag.install()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = make_node()
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while flag.received is None and rclpy.ok():
+            executor.spin_once(timeout_sec=STOP_POLL_PERIOD)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:
-        # SIGINT/SIGTERM shut the context down while the executor was building
-        # its wait set: that is a shutdown too, anything else is re-raised.
+        # The context was shut down (by another thread or process) while the
+        # executor was building its wait set: that is a shutdown too.
         if rclpy.ok():
             raise
     except (
@@ -201,6 +239,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        flag.restore()
     return code
 
 

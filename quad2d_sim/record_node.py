@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import signal
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -87,7 +86,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
-from quad2d_sim.base_node import CLOCK_TOPIC, DIAGNOSTICS_TOPIC
+from quad2d_sim.base_node import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, SignalFlag
 from quad2d_sim.errors import InvalidParameterError
 
 RECORD_DEPTH = 1000
@@ -411,33 +410,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class _SignalFlag:
-    """SIGINT/SIGTERM set a flag (checked between spins); a second one interrupts."""
-
-    def __init__(self):
-        self.received: int | None = None
-        self._previous = {}
-
-    def install(self) -> None:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self._previous[sig] = signal.signal(sig, self._handle)
-
-    def restore(self) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-        self._previous.clear()
-
-    def _handle(self, signum, _frame) -> None:
-        if self.received is not None:
-            raise KeyboardInterrupt
-        self.received = signum
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     full = ["quad2d-record", *argv]
     opts = build_parser().parse_args(remove_ros_args(full)[1:])
-    flag = _SignalFlag()
+    flag = SignalFlag()
     flag.install()
     # rclpy's own handlers would shut the context down (or raise) in the middle
     # of a write; ours only set a flag.

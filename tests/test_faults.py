@@ -672,14 +672,6 @@ def test_disturbance_node_started_late_realtime(graph):
     assert [k for _, k in obs.states] == list(range(end + 1))
     answered = obs.answered()
     assert len(answered) >= end + 1 - max(2, MISS_FRACTION * (end + 1))
-    # What the node sent: every period step from its first one, the draws of those periods.
-    sequence = PushSequence(seed, 1.0)
-    stamps = [j for j, _ in obs.pushes]
-    assert stamps[0] > k_launch and stamps[0] % PERIOD == 0
-    assert stamps == list(range(stamps[0], end + 1, PERIOD))
-    for j, push in obs.pushes:
-        np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
-
     # What the simulator applied: each state minus the Euler step from the one before
     # under the thrusts it stepped with (shown by its markers) leaves only the pushes.
     x = states_by_step(obs)
@@ -692,14 +684,24 @@ def test_disturbance_node_started_late_realtime(graph):
     assert np.abs(residual[:, [PX, PY, THETA]]).max() < 1e-9  # pushes change velocities only
     velocity = residual[:, [VX, VY, OMEGA]]
     pushed = [k for k in range(end) if np.abs(velocity[k]).max() > 1e-6]
-    sent = [(j, push) for j, push in obs.pushes if j < end]
-    assert len(pushed) == len(sent), (pushed, [j for j, _ in sent])
-    for k, (j, push) in zip(pushed, sent):
+    # The node's pushes: every period step from the first one it saw after its launch,
+    # each the draw of its period (as if it had run from the start).  This observer
+    # may discover the node later than the simulator does, so it can miss the first.
+    sequence = PushSequence(seed, 1.0)
+    first = pushed[0] // PERIOD * PERIOD
+    assert first > k_launch
+    expected = list(range(first, end, PERIOD))
+    assert len(pushed) == len(expected), (pushed, expected)
+    for k, j in zip(pushed, expected):
         # on the first tick after it arrived: never before its stamp, before the next push
         assert j <= k < j + PERIOD, (k, j)
-        np.testing.assert_allclose(velocity[k], push, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(velocity[k], sequence.push(j // PERIOD), rtol=0, atol=1e-8)
+    stamps = [j for j, _ in obs.pushes]
+    assert stamps and stamps == list(range(stamps[0], end + 1, PERIOD)) and stamps[0] >= first
+    for j, push in obs.pushes:
+        np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
     sim_final = finished(obs).values
-    assert sim_final["disturbances_applied"] == str(len(sent))
+    assert sim_final["disturbances_applied"] == str(len(expected))
     assert sim_final["rejected_disturbances"] == "0"
 
 
@@ -751,8 +753,10 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
     np.testing.assert_allclose(np.array([x[k] for k in range(steps + 1)]), x_off, atol=1e-9, rtol=0)
     for d in obs.mpc_diag:
         np.testing.assert_allclose(command_of(d), u_off[int(d.values["step"])], atol=1e-9, rtol=0)
+    # (this observer may discover the node after its first pushes: a suffix of them)
     sequence = PushSequence(seed, 1.0)
-    assert [j for j, _ in obs.pushes] == list(range(0, steps + 1, PERIOD))
+    stamps = [j for j, _ in obs.pushes]
+    assert stamps and stamps == list(range(0, steps + 1, PERIOD))[-len(stamps) :]
     for j, push in obs.pushes:
         np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
     sim_final = finished(obs).values
