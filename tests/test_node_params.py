@@ -159,3 +159,77 @@ def test_rebuilt_controller_unwraps_the_angle_against_the_last_state():
             assert node.ticker.is_duplicate(60 * 40_000_000)
         finally:
             node.destroy_node()
+
+
+# ------------------------------------------------------------ every parameter, swept
+def bad_values(spec) -> list:
+    """Values ``spec`` must refuse: the wrong type, non-finite, out of range, bad choice/length."""
+    d = spec.default
+    if isinstance(d, bool):
+        return ["yes", 1]
+    if isinstance(d, str):
+        return [3.0] + (["not-a-choice"] if spec.choices else [])
+    if isinstance(d, int):
+        out = [1.5, "many"]
+        out += [int(spec.low) - 1] if spec.low is not None else []
+        out += [int(spec.high) + 1] if spec.high is not None else []
+        return out
+    if isinstance(d, float):
+        out = [math.nan, math.inf, -math.inf, "fast"]
+        out += [spec.low - 1e-3 * max(1.0, abs(spec.low))] if spec.low is not None else []
+        out += [spec.high + 1e-3 * max(1.0, abs(spec.high))] if spec.high is not None else []
+        return out
+    # double arrays
+    good = [float(v) for v in d]
+    out = [["a"] * len(good), good[:-1] + [math.nan]]
+    out += [good + [good[-1]]] if spec.length is not None else []
+    if spec.low is not None:
+        out.append([spec.low - 1.0] + good[1:])
+    if spec.high is not None:
+        out.append(good[:-1] + [spec.high + 1.0])
+    return out
+
+
+def _sweep():
+    from quad2d_mpc.mpc_node import mpc_param_specs
+    from quad2d_sim.disturbance_node import disturbance_param_specs
+    from quad2d_sim.simulator_node import simulator_param_specs
+
+    for node_cls, specs in (
+        (SimulatorNode, simulator_param_specs()),
+        (MpcNode, mpc_param_specs()),
+        (DisturbanceNode, disturbance_param_specs()),
+    ):
+        for spec in specs:
+            yield node_cls, spec, bad_values(spec)
+
+
+SWEEP = list(_sweep())
+
+
+@pytest.mark.parametrize(
+    "node_cls, spec, values", SWEEP, ids=[f"{c.__name__}.{s.name}" for c, s, _ in SWEEP]
+)
+def test_every_parameter_refuses_bad_values_at_start_and_at_run_time(node_cls, spec, values):
+    assert values, "no bad value generated"
+    with ros_context() as ctx:
+        for value in values:
+            with pytest.raises(START_ERRORS) as info:
+                node = node_cls(
+                    context=ctx, parameter_overrides=[Parameter(spec.name, value=value)]
+                )
+                node.destroy_node()
+            assert spec.name in str(info.value), (value, str(info.value))
+        node = node_cls(context=ctx)
+        try:
+            old = node.get_parameter(spec.name).value
+            for value in values:
+                try:
+                    result = node.set_parameters([Parameter(spec.name, value=value)])[0]
+                    assert not result.successful, value
+                except START_ERRORS:
+                    pass  # rclpy refuses a type change before our check sees it
+                now = node.get_parameter(spec.name).value
+                assert now == old or (isinstance(old, float) and math.isnan(old)), (value, now)
+        finally:
+            node.destroy_node()
