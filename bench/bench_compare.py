@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -53,14 +54,20 @@ from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 
 PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent", "active-set")
-MPC_CONFIGS = (
-    ("sqp", "active-set"),
-    ("sqp", "piqp-persistent"),
-    ("sqp", "osqp-persistent"),
-    ("rti", "active-set"),
-    ("rti", "piqp-persistent"),
-    ("rti", "osqp-persistent"),
+GN, CURVED = "gauss-newton", "theta-curvature"
+MPC_CONFIGS = (  # (mode, QP solver, SQP Hessian)
+    ("sqp", "active-set", GN),
+    ("sqp", "active-set", CURVED),
+    ("sqp", "piqp-persistent", GN),
+    ("sqp", "osqp-persistent", GN),
+    ("rti", "active-set", GN),
+    ("rti", "piqp-persistent", GN),
+    ("rti", "osqp-persistent", GN),
 )
+
+
+def ours_label(mode: str, solver: str, hessian: str = GN) -> str:
+    return f"ours {mode} + {solver}" + ("" if hessian == GN else f", {hessian}")
 
 
 # ------------------------------------------------------------------ (a) offline plan
@@ -257,11 +264,13 @@ def _repeated(make_tick, params, steps: int, pushes: dict, repeats: int, time_ke
     }
 
 
-def run_ours(mode: str, solver: str, steps: int, pushes: dict, repeats: int) -> dict:
+def run_ours(mode: str, solver: str, hessian: str, steps: int, pushes: dict, repeats: int) -> dict:
     params = QuadrotorParams()
+    config = MPCConfig(mode=mode, solver=solver)
+    config = replace(config, sqp=replace(config.sqp, hessian=hessian))
 
     def make_tick():
-        controller = MPCController(params, MPCConfig(mode=mode, solver=solver))
+        controller = MPCController(params, config)
         timed = TimedBackend(controller.backend)
         controller.backend = timed
 
@@ -291,7 +300,7 @@ def run_ours(mode: str, solver: str, steps: int, pushes: dict, repeats: int) -> 
     }
     qp_calls = a["qp_calls"].sum()
     return {
-        "controller": f"ours {mode} + {solver}",
+        "controller": ours_label(mode, solver, hessian),
         **rep["summary"],
         "converged_fraction": float(rep["runs"][0]["a"]["converged"].mean()),
         "fallbacks": int(rep["runs"][0]["a"]["fallback"].sum()),
@@ -359,9 +368,9 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
     ):
         print(f"  scenario: {name}", flush=True)
         rows = []
-        for mode, solver in MPC_CONFIGS:
-            print(f"    ours {mode} + {solver}", flush=True)
-            rows.append(run_ours(mode, solver, steps, pushes, repeats))
+        for mode, solver, hessian in MPC_CONFIGS:
+            print(f"    {ours_label(mode, solver, hessian)}", flush=True)
+            rows.append(run_ours(mode, solver, hessian, steps, pushes, repeats))
         for label, n in nmpcs:
             print(f"    {label}", flush=True)
             rows.append(run_ipopt(n, steps, pushes, label, repeats))
@@ -626,7 +635,8 @@ def bars(data: dict) -> list[dict]:
     default = {mode: MPCConfig(mode=mode).qp_solver for mode in ("sqp", "rti")}
     for sc in data.get("mpc", {}).get("scenarios", []):
         rows = {r["controller"]: r for r in sc["rows"]}
-        sqp, rti = rows[f"ours sqp + {default['sqp']}"], rows[f"ours rti + {default['rti']}"]
+        sqp, rti = rows[ours_label("sqp", default["sqp"])], rows[ours_label("rti", default["rti"])]
+        curved = rows.get(ours_label("sqp", default["sqp"], CURVED))
         ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi"))
         where = f"MPC, pushes {sc['short']}"
         out += [
@@ -640,6 +650,19 @@ def bars(data: dict) -> list[dict]:
             ),
             _bar("RTI RMSE over full-SQP RMSE", 100 * rti["rmse_m"] / sqp["rmse_m"], where),
         ]
+        if curved is not None:  # the same bars for the option, beside the default
+            out += [
+                _bar(
+                    "full-SQP tick p99",
+                    curved["tick_ms_min_of_repeats"]["p99"],
+                    where + ", θ-curv.",
+                ),
+                _bar(
+                    "full SQP converged ticks",
+                    100 * curved["converged_fraction"],
+                    where + ", θ-curv.",
+                ),
+            ]
     if "plan" in data:
         s = data["plan"]["summary"]
         where = f"plan N = {data['plan']['horizon']} ({s['best_ours']})"

@@ -28,7 +28,7 @@ from quad2d_mpc.qp_backend import (
     make_backend,
     solver_choices,
 )
-from quad2d_mpc.sqp import SQPSettings
+from quad2d_mpc.sqp import HESSIANS, SQPSettings
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_msgs_util import (
     LEVEL_ERROR,
@@ -129,6 +129,13 @@ def mpc_param_specs() -> list[ParamSpec]:
             1.0,
         ),
         ParamSpec(
+            "hessian",
+            d.sqp.hessian,
+            "QP Hessian: gauss-newton (the cost's, SPEC) or theta-curvature (plus the "
+            "dynamics' curvature on the attitude diagonal: fewer SQP iterations)",
+            choices=HESSIANS,
+        ),
+        ParamSpec(
             "line_search_rho", d.sqp.rho, "step reduction factor of the line search", 1e-3, 0.999
         ),
         ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
@@ -208,6 +215,7 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         step_tolerance=tol,
         rho=values["line_search_rho"],
         alpha_min=values["line_search_alpha_min"],
+        hessian=values["hessian"],
     )
     config = MPCConfig(
         values["horizon"],

@@ -33,6 +33,8 @@ from quad2d_sim.model import (
     PY,
     STATE_DIM,
     THETA,
+    VX,
+    VY,
     QuadrotorParams,
     discrete_jacobians,
     euler_step,
@@ -238,7 +240,10 @@ class TrajectoryProblem:
         p[self.control_index] = self.weights.control
         p[self.slack_index] = self.altitude.l2_penalty
         self.hessian_diag = p
-        self.P = sp.diags(p, format="csc")
+        # every diagonal entry stored (zeros too): a QP with other curvature
+        # values has the same pattern, so persistent workspaces only update them
+        n = self.n_z
+        self.P = sp.csc_matrix((p, np.arange(n), np.arange(n + 1)), shape=(n, n))
         self.linear_cost = np.zeros(self.n_z)
         self.linear_cost[self.slack_index] = self.altitude.l1_penalty
 
@@ -434,15 +439,49 @@ class TrajectoryProblem:
         )
         return self.A_eq
 
-    def qp(self, z: np.ndarray) -> QPData:
-        """The SQP subproblem at z (Gauss-Newton: the Hessian is the cost's P)."""
+    def theta_curvature(self, z: np.ndarray, eq_multipliers: np.ndarray) -> np.ndarray:
+        """``∂²/∂θ_k² (λᵀ c)`` at z for k < N, clipped at 0, shape (N,).
+
+        The dynamics' curvature that the Gauss-Newton Hessian drops, on the
+        only diagonal entries it has (the thrust tilt ``sin θ``, ``cos θ`` in
+        the velocity rows): ``-dt T_k (λ_vx sin θ_k - λ_vy cos θ_k) / m`` with
+        λ the multipliers of ``c(k+1)`` and T_k the total thrust.  The θ-u cross
+        terms are left out (the Hessian stays diagonal) and a negative value
+        is dropped (it stays positive definite).
+        """
+        x, u = self.split(z)
+        lam = np.asarray(eq_multipliers, dtype=float).reshape(self.horizon + 1, STATE_DIM)[1:]
+        theta = x[:-1, THETA]
+        total = u[:, 0] + u[:, 1]
+        curvature = (
+            -self.params.dt
+            * total
+            * (lam[:, VX] * np.sin(theta) - lam[:, VY] * np.cos(theta))
+            / self.params.mass
+        )
+        return np.maximum(curvature, 0.0)
+
+    def qp(self, z: np.ndarray, curvature_multipliers: Multipliers | None = None) -> QPData:
+        """The SQP subproblem at z.
+
+        Gauss-Newton (SPEC §2): the Hessian is the cost's P.  With
+        ``curvature_multipliers`` (the current multiplier estimate) the θ
+        diagonal also gets :meth:`theta_curvature`.
+        """
         A = self.eq_jacobian(z)
+        hessian_diag, P = self.hessian_diag, self.P
+        if curvature_multipliers is not None:
+            hessian_diag = hessian_diag.copy()
+            hessian_diag[self.state_index[:-1, THETA]] += self.theta_curvature(
+                z, curvature_multipliers.eq
+            )
+            P = sp.csc_matrix((hessian_diag, P.indices, P.indptr), shape=P.shape)
         if self.n_ineq:
             h = -self.inequalities(z) - self.altitude.py_min
         else:
             h = None
         return QPData(
-            P=self.P,
+            P=P,
             g=self.gradient(z),
             A=A,
             b=-self.constraints(z),
@@ -450,7 +489,7 @@ class TrajectoryProblem:
             h=h,
             lb=self.lb_qp - z,
             ub=self.ub_qp - z,
-            hessian_diag=self.hessian_diag,
+            hessian_diag=hessian_diag,
             stage_jacobians=self._stage_jacobians,
             layout=self,
         )

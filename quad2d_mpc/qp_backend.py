@@ -9,6 +9,7 @@ from typing import Protocol
 
 import numpy as np
 import qpsolvers
+import scipy.sparse as sp
 
 from quad2d_mpc.ocp import Multipliers, QPData
 from quad2d_sim.errors import InvalidParameterError
@@ -161,7 +162,6 @@ class OsqpBackend:
 
     def _setup(self, qp: QPData) -> None:
         import osqp
-        import scipy.sparse as sp
 
         n = qp.g.size
         self._bounded = np.flatnonzero(np.isfinite(qp.lb) | np.isfinite(qp.ub))
@@ -193,6 +193,7 @@ class OsqpBackend:
         )
         self._key = (n, qp.A.nnz, None if qp.G is None else qp.G.nnz, tuple(self._bounded[:3]))
         self._y = np.zeros(stacked.shape[0])
+        self._P = qp.P
 
     def _fill(self, qp: QPData) -> None:
         ne, ni = self._n_eq, self._n_ineq
@@ -231,6 +232,9 @@ class OsqpBackend:
         else:
             self._fill(qp)
             self._workspace.update(q=qp.g, l=self._l, u=self._u, Ax=self._values[self._perm])
+            if qp.P is not self._P:  # new curvature values, same pattern
+                self._workspace.update(Px=sp.triu(qp.P, format="csc").data)
+                self._P = qp.P
         x0 = np.zeros(qp.g.size) if warm_step is None else warm_step
         if warm_multipliers is not None:
             ne, ni = self._n_eq, self._n_ineq
@@ -311,6 +315,7 @@ class PiqpBackend:
         else:
             self._workspace.setup(qp.P, qp.g, qp.A, qp.b, None, None, None, lb, ub)
         self._key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        self._P = qp.P
 
     def solve(
         self,
@@ -326,10 +331,16 @@ class PiqpBackend:
         key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
         if self._workspace is None or self._key != key:
             self._setup(qp, qp.lb, qp.ub)
-        elif qp.G is not None:
-            self._workspace.update(c=qp.g, A=qp.A, b=qp.b, h_u=qp.h, x_l=qp.lb, x_u=qp.ub)
         else:
-            self._workspace.update(c=qp.g, A=qp.A, b=qp.b, x_l=qp.lb, x_u=qp.ub)
+            # P only when its values changed (same pattern): PIQP refactors either way
+            p_new = {} if qp.P is self._P else {"P": qp.P}
+            self._P = qp.P
+            if qp.G is not None:
+                self._workspace.update(
+                    c=qp.g, A=qp.A, b=qp.b, h_u=qp.h, x_l=qp.lb, x_u=qp.ub, **p_new
+                )
+            else:
+                self._workspace.update(c=qp.g, A=qp.A, b=qp.b, x_l=qp.lb, x_u=qp.ub, **p_new)
         status = self._workspace.solve()
         elapsed = time.perf_counter() - start
         r = self._workspace.result

@@ -29,6 +29,9 @@ class SQPStatus(str, Enum):
     BUDGET_EXHAUSTED = "budget_exhausted"  # stopped by the caller's time budget
 
 
+HESSIANS = ("gauss-newton", "theta-curvature")
+
+
 @dataclass(frozen=True)
 class SQPSettings:
     """Iteration and line search settings.
@@ -42,6 +45,11 @@ class SQPSettings:
         alpha_min: smallest step tried before the line search gives up.
         time_budget: wall-clock seconds after which the SQP returns its
             current iterate (``None``: no limit).
+        hessian: the QP's Hessian: ``gauss-newton`` (SPEC §2: the cost's P)
+            or ``theta-curvature`` (P plus the dynamics' curvature on the θ
+            diagonal, :meth:`TrajectoryProblem.theta_curvature`, from the
+            current multipliers).  The stopping rule is the same, so both end
+            at the same KKT points.
     """
 
     max_iterations: int = 100
@@ -50,8 +58,13 @@ class SQPSettings:
     rho: float = 0.5
     alpha_min: float = 1e-6
     time_budget: float | None = None
+    hessian: str = "gauss-newton"
 
     def __post_init__(self) -> None:
+        if self.hessian not in HESSIANS:
+            raise InvalidParameterError(
+                "hessian", f"{self.hessian!r} is not one of {', '.join(HESSIANS)}"
+            )
         if (
             isinstance(self.max_iterations, bool)
             or not isinstance(self.max_iterations, int)
@@ -191,7 +204,7 @@ def solve_sqp(
                 status = SQPStatus.BUDGET_EXHAUSTED
                 break
         t0 = time.perf_counter()
-        qp = problem.qp(z)
+        qp = problem.qp(z, lam if settings.hessian == "theta-curvature" else None)
         t1 = time.perf_counter()
         # Successive Gauss-Newton steps shrink geometrically with nearly the
         # same direction: the last step is a good primal start for the QP.

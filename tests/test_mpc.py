@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -101,3 +103,21 @@ def test_a_tick_after_skipped_states_starts_from_the_plan_shifted_that_far():
     beyond, fresh = skipping.step(x30, later), MPCController(params).step(x30, later)
     assert beyond.result.iterations == fresh.result.iterations
     np.testing.assert_allclose(beyond.command, fresh.command, atol=1e-9)
+
+
+def test_theta_curvature_hessian_reaches_the_same_loop_in_fewer_iterations():
+    """The stop rule is the Lagrangian's, so the Hessian changes the path, not the answer."""
+    params = QuadrotorParams()
+    runs = {}
+    for hessian in ("gauss-newton", "theta-curvature"):
+        config = MPCConfig()
+        config = replace(config, sqp=replace(config.sqp, hessian=hessian))
+        runs[hessian] = run_closed_loop(MPCController(params, config), np.zeros(6), 100)
+    gn, curved = runs["gauss-newton"], runs["theta-curvature"]
+    assert curved.sqp_iterations.sum() < 0.85 * gn.sqp_iterations.sum()  # 995 vs 1271 here
+    assert curved.converged.mean() > gn.converged.mean()
+    both = gn.converged & curved.converged
+    # converged ticks from the same state answer alike; the loops stay within mm
+    np.testing.assert_allclose(curved.x, gn.x, atol=5e-3)
+    assert both.sum() > 80
+    assert abs(tracking_rmse(curved.x, curved.x_ref) - tracking_rmse(gn.x, gn.x_ref)) < 1e-3

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, TrajectoryProblem
+from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, Multipliers, TrajectoryProblem
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import QuadrotorParams, discrete_jacobians, euler_step
+from quad2d_sim.model import THETA, QuadrotorParams, discrete_jacobians, euler_step
 
 N = 4
 
@@ -153,3 +153,39 @@ def test_constraint_cache_follows_x_init_and_is_read_only():
     assert not c.flags.writeable
     problem.x_init[:] = 1.0  # changed in place, not through set_initial_state
     np.testing.assert_allclose(problem.constraints(z)[:6], z[:6] - 1.0)
+
+
+def test_theta_curvature_is_the_lagrangian_second_derivative_on_theta():
+    """∂²(λᵀc)/∂θ_k² by central differences of c, clipped at 0, on every stage k < N."""
+    params = QuadrotorParams()
+    problem = TrajectoryProblem(params, N)
+    rng = np.random.default_rng(11)
+    z = rng.normal(size=problem.n_z)
+    z[problem.control_index] = rng.uniform(0.5, 6.0, size=(N, 2))
+    lam = rng.normal(scale=20.0, size=problem.n_eq)
+    h = 1e-4
+
+    def lagrangian_c(zz):
+        return float(lam @ problem.constraints(zz))
+
+    expected = []
+    for k in range(N):
+        i = problem.state_index[k, THETA]
+        up, down = z.copy(), z.copy()
+        up[i] += h
+        down[i] -= h
+        second = (lagrangian_c(up) - 2 * lagrangian_c(z) + lagrangian_c(down)) / h**2
+        expected.append(max(second, 0.0))
+    got = problem.theta_curvature(z, lam)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert np.any(got > 0.0) and np.any(np.array(expected) == 0.0)  # both cases seen
+
+    # the QP carries it on the θ diagonal, nothing else changes
+    base = problem.qp(z)
+    curved = problem.qp(z, Multipliers(lam, np.zeros(problem.n_ineq), np.zeros(problem.n_z)))
+    added = curved.hessian_diag - base.hessian_diag
+    np.testing.assert_allclose(added[problem.state_index[:-1, THETA]], got, atol=1e-12)
+    added[problem.state_index[:-1, THETA]] = 0.0
+    assert not np.any(added)
+    np.testing.assert_array_equal(curved.P.diagonal(), curved.hessian_diag)
+    np.testing.assert_array_equal(base.P.diagonal(), problem.hessian_diag)  # P itself kept

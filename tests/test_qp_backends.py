@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from quad2d_mpc.mpc import MPCConfig
-from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp import Multipliers, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import QpsolversBackend, make_backend, solver_choices
 from quad2d_mpc.reference import loop_reference
@@ -75,3 +75,27 @@ def test_unknown_solver_is_refused():
     with pytest.raises(InvalidParameterError, match="solver"):
         make_backend("simplex-by-hand")
     assert "piqp-persistent" in solver_choices() and "osqp" in solver_choices()
+
+
+@pytest.mark.parametrize("solver", ["active-set", "osqp-persistent", "piqp-persistent"])
+def test_a_workspace_follows_new_curvature_values(solver):
+    """theta-curvature QPs change P's values (same pattern): a workspace set up on the
+    Gauss-Newton QP must solve the curved one as a fresh solver does."""
+    reference = QpsolversBackend("osqp", TIGHT)
+    persistent = make_backend(solver)
+    rng = np.random.default_rng(8)
+    for problem, z, qp in mpc_qps(2):
+        assert persistent.solve(qp).found  # set up (or updated) with P
+        lam = rng.normal(scale=30.0, size=problem.n_eq)
+        curved = problem.qp(z, Multipliers(lam, np.zeros(problem.n_ineq), np.zeros(problem.n_z)))
+        assert np.any(curved.hessian_diag != qp.hessian_diag)
+        a, b = reference.solve(curved), persistent.solve(curved)
+        assert a.found and b.found
+        np.testing.assert_allclose(b.step, a.step, atol=TOLERANCE.get(solver, 1e-3))
+        assert objective(curved, b.step) == pytest.approx(
+            objective(curved, a.step), rel=1e-6, abs=1e-6
+        )
+        # and back: the Gauss-Newton QP again gives the Gauss-Newton answer
+        np.testing.assert_allclose(
+            persistent.solve(qp).step, reference.solve(qp).step, atol=TOLERANCE.get(solver, 1e-3)
+        )
