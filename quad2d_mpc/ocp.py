@@ -20,6 +20,7 @@ one vectorized call over the horizon.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from enum import Enum
@@ -133,7 +134,9 @@ class QPData:
     Structure for solvers that exploit it (``None`` for a generic QP):
     ``hessian_diag`` is P's diagonal (P is diagonal), ``stage_jacobians`` the
     discrete Jacobians (A_k (N, 6, 6), B_k (N, 6, 2)) behind the rows of A,
-    ``layout`` the problem that says where each stage's variables are.
+    ``layout`` the problem that says where each stage's variables are,
+    ``point`` the linearization point z and ``curvature_multipliers`` the
+    multiplier estimate that curvature terms of the Hessian came from.
     """
 
     P: sp.csc_matrix
@@ -147,6 +150,8 @@ class QPData:
     hessian_diag: np.ndarray | None = None
     stage_jacobians: tuple[np.ndarray, np.ndarray] | None = None
     layout: TrajectoryProblem | None = None
+    point: np.ndarray | None = None  # the z the QP is taken at
+    curvature_multipliers: Multipliers | None = None  # behind a non-Gauss-Newton Hessian
 
 
 @dataclass
@@ -475,7 +480,10 @@ class TrajectoryProblem:
             hessian_diag[self.state_index[:-1, THETA]] += self.theta_curvature(
                 z, curvature_multipliers.eq
             )
-            P = sp.csc_matrix((hessian_diag, P.indices, P.indptr), shape=P.shape)
+            # a matrix of its own with these values; the index arrays (never
+            # written) are shared, which skips scipy's format checks
+            P = copy.copy(P)
+            P.data = hessian_diag
         if self.n_ineq:
             h = -self.inequalities(z) - self.altitude.py_min
         else:
@@ -492,6 +500,8 @@ class TrajectoryProblem:
             hessian_diag=hessian_diag,
             stage_jacobians=self._stage_jacobians,
             layout=self,
+            point=np.array(z, copy=True),
+            curvature_multipliers=curvature_multipliers,
         )
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:
