@@ -60,6 +60,7 @@ from bench.common import (
     table,
     write_outputs,
 )
+from quad2d_mpc.mpc import MPCConfig
 
 DT = 0.04
 # The simulators publish diagnostics every this many steps (default 25): the
@@ -384,8 +385,9 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
         f"- DDS: Fast DDS, domain {domain}, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; one "
         "simulator and one MPC process per robot (namespace /quad<i>), observer in this process",
         f"- per K: {args.seconds:g} s window of wall time after every robot had stepped "
-        f"{args.warmup_steps} steps; MPC node defaults (H = 50, piqp-persistent, realtime "
-        "budget 14 ms)",
+        f"{args.warmup_steps} steps; MPC node defaults (H = 50, solver "
+        f"{' / '.join(f'{m}: {MPCConfig(mode=m).qp_solver}' for m in args.modes)}, "
+        "realtime budget 14 ms)",
         "",
         f"Largest K with no deadline miss and no stale tick: {largest('kept_deadline')}",
         "",
