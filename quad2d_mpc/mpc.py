@@ -159,6 +159,7 @@ class MPCController:
             xs = np.repeat(x[None, :], p.horizon + 1, axis=0)
             us = np.full((p.horizon, CONTROL_DIM), self.params.hover_thrust)
             z0 = p.pack(xs, us)
+            self.backend.reset()  # an active set from another plan says nothing here
         z0[p.state_index[0]] = x  # the measured state satisfies c0 exactly
         return z0
 

@@ -249,6 +249,9 @@ class TrajectoryProblem:
         # values has the same pattern, so persistent workspaces only update them
         n = self.n_z
         self.P = sp.csc_matrix((p, np.arange(n), np.arange(n + 1)), shape=(n, n))
+        # P's values are never written in place (a backend tells new values by a new
+        # object), and hessian_diag is P.data: neither is ever modified after this.
+        self.hessian_diag.flags.writeable = False
         self.linear_cost = np.zeros(self.n_z)
         self.linear_cost[self.slack_index] = self.altitude.l1_penalty
 
@@ -475,11 +478,12 @@ class TrajectoryProblem:
         """
         A = self.eq_jacobian(z)
         hessian_diag, P = self.hessian_diag, self.P
+        curvature = None
         if curvature_multipliers is not None:
+            curvature = self.theta_curvature(z, curvature_multipliers.eq)
+        if curvature is not None and np.any(curvature):
             hessian_diag = hessian_diag.copy()
-            hessian_diag[self.state_index[:-1, THETA]] += self.theta_curvature(
-                z, curvature_multipliers.eq
-            )
+            hessian_diag[self.state_index[:-1, THETA]] += curvature
             # a matrix of its own with these values; the index arrays (never
             # written) are shared, which skips scipy's format checks
             P = copy.copy(P)

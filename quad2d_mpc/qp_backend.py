@@ -231,10 +231,12 @@ class OsqpBackend:
             self._setup(qp)
         else:
             self._fill(qp)
-            self._workspace.update(q=qp.g, l=self._l, u=self._u, Ax=self._values[self._perm])
-            if qp.P is not self._P:  # new curvature values, same pattern
-                self._workspace.update(Px=sp.triu(qp.P, format="csc").data)
-                self._P = qp.P
+            # new curvature values come with the same pattern: one update, one refactorization
+            p_new = {} if qp.P is self._P else {"Px": sp.triu(qp.P, format="csc").data}
+            self._P = qp.P
+            self._workspace.update(
+                q=qp.g, l=self._l, u=self._u, Ax=self._values[self._perm], **p_new
+            )
         x0 = np.zeros(qp.g.size) if warm_step is None else warm_step
         if warm_multipliers is not None:
             ne, ni = self._n_eq, self._n_ineq

@@ -198,9 +198,10 @@ class Run:
         return self._named(SIMULATOR_STATUS_SUFFIX)
 
     def recorded_model(self) -> dict[str, float]:
-        """The simulator's model (``QuadrotorParams`` fields) from its first status
-        that carries it (``model.<field>``); empty for a bag without one."""
-        for record in self.simulator_diagnostics():
+        """The simulator's model (``QuadrotorParams`` fields) from its last status
+        that carries it (``model.<field>``; run-time changes count); empty for a
+        bag without one."""
+        for record in reversed(self.simulator_diagnostics()):
             model = {f.name: record.number(f"model.{f.name}") for f in fields(QuadrotorParams)}
             model = {k: v for k, v in model.items() if math.isfinite(v)}
             if model:
@@ -799,7 +800,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("MIN", "MAX"),
         help="rotor thrust bounds, N (default: the simulator's, from its diagnostics, else 0 10)",
     )
-    parser.add_argument("--dt", type=float, help="step, s (default: from the state stamps)")
+    parser.add_argument(
+        "--dt",
+        type=float,
+        help="step, s (default: the simulator's recorded dt, else from the state stamps)",
+    )
     parser.add_argument(
         "--reference-mode",
         choices=[m.value for m in ReferenceMode],

@@ -212,10 +212,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
     """Spin one node until SIGINT / SIGTERM; a bad parameter exits 2 with a message."""
     flag = SignalFlag()
     flag.install()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node = executor = None
     code = 0
     try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = make_node()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -236,6 +236,8 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         print(f"refusing to start: {exc}", file=sys.stderr)
         code = 2
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
