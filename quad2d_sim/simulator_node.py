@@ -70,6 +70,12 @@ from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import STATE_DIM
 from quad2d_sim.simulation import SimulatorCore, validate_disturbance
 
+# A push stamped further ahead of the state than this (sim time) is refused:
+# nothing waits that long, and a wall-clock stamp would never come due.
+MAX_PUSH_LEAD_S = 10.0
+# Re-sent pushes are recognised for this many steps after their stamp.
+PUSH_MEMORY_STEPS = 1000
+
 
 def simulator_param_specs() -> list[ParamSpec]:
     return model_param_specs() + [
@@ -150,6 +156,8 @@ class SimulatorNode(Node):
         self.finished = False
         self._last_command_wall = time.monotonic()
         self._pushes: dict[int, np.ndarray] = {}  # stamped step -> push (summed), not yet applied
+        self._received_pushes: dict[tuple[int, bytes], int] = {}  # (step, values) -> step
+        self._refused_push_steps: set[int] = set()
         self.late_disturbances = 0  # pushes applied after a later step than their stamp
         self._awaiting: bool = False  # lockstep: a state is out, its answer not yet in
         self._answer: np.ndarray | None = None
@@ -205,19 +213,42 @@ class SimulatorNode(Node):
         self.fresh_command = True
 
     def _on_disturbance(self, msg: TwistStamped) -> None:
+        step = int(round(time_to_nanoseconds(msg.header.stamp) / (self.core.params.dt * 1e9)))
         try:
             push = validate_disturbance(msg_to_disturbance(msg), self.cfg["max_push"])
+            lead = step - self.core.step_index
+            if lead * self.core.params.dt > MAX_PUSH_LEAD_S:
+                raise InvalidInputError(
+                    f"push stamped {lead} steps ahead of the state (more than "
+                    f"{MAX_PUSH_LEAD_S:g} s of sim time: a wall-clock stamp?)"
+                )
         except InvalidInputError as exc:
             self.core.counters.rejected_disturbances += 1
             self.get_logger().warn(f"disturbance rejected: {exc}")
+            self._refused_push_steps.add(step)  # it came: the hand-shake need not wait
+            self._trigger_advance()
             return
-        step = int(round(time_to_nanoseconds(msg.header.stamp) / (self.core.params.dt * 1e9)))
+        key = (step, push.tobytes())
+        if key in self._received_pushes:
+            return  # the same push again (re-sent for a re-sent state): taken once
+        self._received_pushes[key] = step
         if step in self._pushes:
             self._pushes[step] = self._pushes[step] + push
         else:
             self._pushes[step] = push
+        self._forget_old_pushes()
+        self._trigger_advance()
+
+    def _trigger_advance(self) -> None:
         if self.lockstep:
             self._advance_gc.trigger()
+
+    def _forget_old_pushes(self) -> None:
+        """Re-send bookkeeping only for recent stamps (bounded memory on long runs)."""
+        oldest = self.core.step_index - PUSH_MEMORY_STEPS
+        if len(self._received_pushes) > 64:
+            self._received_pushes = {k: v for k, v in self._received_pushes.items() if v >= oldest}
+            self._refused_push_steps = {k for k in self._refused_push_steps if k >= oldest}
 
     # ------------------------------------------------------------- stepping
     def _done(self) -> bool:
@@ -303,7 +334,8 @@ class SimulatorNode(Node):
             return
         k = self.core.step_index
         period = self.cfg["lockstep_disturbance_period"]
-        if period > 0 and k % period == 0 and k not in self._pushes:
+        arrived = k in self._pushes or k in self._refused_push_steps
+        if period > 0 and k % period == 0 and not arrived:
             return  # the push for this step is still on its way
         u, self._answer = self._answer, None
         # The new state (also the last one, when finished) awaits its answer.

@@ -323,12 +323,12 @@ def test_simulator_refuses_bad_pushes(ctx):
         step_with(hover, 2, good)
         assert sim.core.counters.disturbances_applied == 1
 
-        # Two valid pushes for the same step add up beyond max_push: both were
-        # accepted, so both are applied (this used to raise inside the callback).
+        # Two different valid pushes for the same step add up beyond max_push: both
+        # were accepted, so both are applied (this used to raise inside the callback).
         t.push_pub.publish(disturbance_to_msg(np.array([1.5, 0.0, 0.0]), 2 * PARAMS.dt))
-        t.push_pub.publish(disturbance_to_msg(np.array([1.5, 0.0, 0.0]), 2 * PARAMS.dt))
-        g.until(lambda: np.array_equal(sim._pushes.get(2, 0.0), [3.0, 0.0, 0.0]), "two pushes")
-        step_with(hover, 3, np.array([3.0, 0.0, 0.0]))
+        t.push_pub.publish(disturbance_to_msg(np.array([1.25, 0.0, 0.0]), 2 * PARAMS.dt))
+        g.until(lambda: np.array_equal(sim._pushes.get(2, 0.0), [2.75, 0.0, 0.0]), "two pushes")
+        step_with(hover, 3, np.array([2.75, 0.0, 0.0]))
 
         # max_push lowered after a push was accepted: the queued push still applies.
         t.push_pub.publish(disturbance_to_msg(np.array([0.0, 1.0, 0.0]), 3 * PARAMS.dt))
@@ -360,7 +360,53 @@ def test_simulator_refuses_bad_pushes(ctx):
         step_with(hover, 9, late)
         assert sim.late_disturbances == 1 and sim.core.counters.disturbances_applied == 5
         g.until(lambda: sim_diag_with(t, step=9, late_disturbances=1), "late push counted")
+
+        # The same push again (re-sent for a re-sent state) is taken once; a push
+        # stamped more than 10 s of sim time ahead (a wall-clock stamp) is refused.
+        again = np.array([0.0, 0.1, 0.0])
+        t.push_pub.publish(disturbance_to_msg(again, 9 * PARAMS.dt))
+        t.push_pub.publish(disturbance_to_msg(again, 9 * PARAMS.dt))
+        t.push_pub.publish(disturbance_to_msg(again, 1.7e9))
+        n_rejected = len(bad) + 2
+        g.until(lambda: sim.core.counters.rejected_disturbances == n_rejected, "far stamp refused")
+        step_with(hover, 10, again)  # once, not twice
+        assert not sim._pushes
         assert np.all(np.isfinite(sim.core.state))
+    finally:
+        g.close()
+
+
+def test_lockstep_hand_shake_takes_a_refused_or_re_sent_push_as_arrived(ctx):
+    """With lockstep_disturbance_period the simulator waits for each period step's push;
+    a refused one also ends the wait (nothing would ever come), applied as nothing."""
+    sim = make_simulator(ctx, "lockstep", max_push=1.0, lockstep_disturbance_period=2)
+    g = Graph(ctx, sim)
+    t = g.tester
+    hover = np.full(2, PARAMS.hover_thrust)
+    try:
+        g.until(lambda: t.push_pub.get_subscription_count() >= 1, "push match", MATCH_TIMEOUT)
+        g.until(lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
+        g.until(lambda: 0 in t.steps_seen(), "state 0")
+        x0 = sim.core.state.copy()
+        t.thrust_pub.publish(thrust_to_msg(hover))
+        g.until(lambda: sim._answer is not None, "the command for state 0")
+        assert sim.core.step_index == 0  # holding it: push 0 has not come
+        t.push_pub.publish(disturbance_to_msg(np.array([5.0, 0.0, 0.0]), 0.0))  # > max_push
+        g.until(lambda: 1 in t.steps_seen(), "state 1 after the refused push")
+        np.testing.assert_array_equal(sim.core.state, euler_step(x0, hover, PARAMS))
+        t.thrust_pub.publish(thrust_to_msg(hover))  # step 1 is no period step
+        g.until(lambda: 2 in t.steps_seen(), "state 2")
+        x2 = sim.core.state.copy()
+        t.thrust_pub.publish(thrust_to_msg(hover))
+        push = np.array([0.0, 0.5, 0.0])
+        for _ in range(2):  # a re-send of the same push counts once
+            t.push_pub.publish(disturbance_to_msg(push, 2 * PARAMS.dt))
+        g.until(lambda: 3 in t.steps_seen(), "state 3")
+        expected = euler_step(x2, hover, PARAMS)
+        expected[[VX, VY, OMEGA]] += push
+        np.testing.assert_array_equal(sim.core.state, expected)
+        assert sim.core.counters.rejected_disturbances == 1
+        assert sim.core.counters.disturbances_applied == 1
     finally:
         g.close()
 

@@ -755,7 +755,8 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
         np.testing.assert_allclose(command_of(d), u_off[int(d.values["step"])], atol=1e-9, rtol=0)
     # (this observer may discover the node after its first pushes: a suffix of them)
     sequence = PushSequence(seed, 1.0)
-    stamps = [j for j, _ in obs.pushes]
+    # (a push re-sent for a re-sent state appears twice; the simulator took it once)
+    stamps = sorted({j for j, _ in obs.pushes})
     assert stamps and stamps == list(range(0, steps + 1, PERIOD))[-len(stamps) :]
     for j, push in obs.pushes:
         np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
