@@ -142,6 +142,15 @@ class Graph:
         for node in self.nodes:
             node.destroy_node()
 
+    def simulator_at_state_0(self) -> None:
+        """The tester's push and thrust publishers matched, and state 0 received."""
+        t = self.tester
+        self.until(lambda: t.push_pub.get_subscription_count() >= 1, "push match", MATCH_TIMEOUT)
+        self.until(
+            lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT
+        )
+        self.until(lambda: 0 in t.steps_seen(), "state 0")
+
 
 @pytest.fixture
 def ctx():
@@ -288,9 +297,7 @@ def test_simulator_refuses_bad_pushes(ctx):
     t = g.tester
     hover = np.full(2, PARAMS.hover_thrust)
     try:
-        g.until(lambda: t.push_pub.get_subscription_count() >= 1, "push match", MATCH_TIMEOUT)
-        g.until(lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
-        g.until(lambda: 0 in t.steps_seen(), "state 0")
+        g.simulator_at_state_0()
 
         def step_with(u, step, push=None):
             before = sim.core.state.copy()
@@ -384,9 +391,7 @@ def test_lockstep_hand_shake_takes_a_refused_or_re_sent_push_as_arrived(ctx):
     t = g.tester
     hover = np.full(2, PARAMS.hover_thrust)
     try:
-        g.until(lambda: t.push_pub.get_subscription_count() >= 1, "push match", MATCH_TIMEOUT)
-        g.until(lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
-        g.until(lambda: 0 in t.steps_seen(), "state 0")
+        g.simulator_at_state_0()
         x0 = sim.core.state.copy()
         t.thrust_pub.publish(thrust_to_msg(hover))
         g.until(lambda: sim._answer is not None, "the command for state 0")
