@@ -152,9 +152,7 @@ class MPCController:
         p = self.problem
         gap = self._steps_since_last(step)
         if gap is not None:
-            z0 = self._last_z.copy()
-            for _ in range(gap):
-                z0 = p.shift(z0)
+            z0 = p.shift(self._last_z, gap)
         else:
             xs = np.repeat(x[None, :], p.horizon + 1, axis=0)
             us = np.full((p.horizon, CONTROL_DIM), self.params.hover_thrust)
@@ -167,19 +165,13 @@ class MPCController:
         gap = self._steps_since_last(step)
         if gap is None or gap == 0 or self._last_multipliers is None:
             return None
-        m = self._last_multipliers
-        for _ in range(gap):
-            m = self.problem.shift_multipliers(m)
-        return m
+        return self.problem.shift_multipliers(self._last_multipliers, gap)
 
     def _fallback(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Previous plan shifted by the steps elapsed, or hover if there is none."""
         p = self.problem
         if self._last_z is not None and self._last_step is not None and step >= self._last_step:
-            z = self._last_z
-            for _ in range(min(step - self._last_step, p.horizon)):
-                z = p.shift(z)
-            xs, us = p.split(z)
+            xs, us = p.split(p.shift(self._last_z, min(step - self._last_step, p.horizon)))
             return us[0].copy(), xs
         hover = np.full(CONTROL_DIM, self.params.hover_thrust)
         return hover, np.zeros((p.horizon + 1, STATE_DIM))

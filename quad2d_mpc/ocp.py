@@ -150,7 +150,7 @@ class QPData:
     hessian_diag: np.ndarray | None = None
     stage_jacobians: tuple[np.ndarray, np.ndarray] | None = None
     layout: TrajectoryProblem | None = None
-    point: np.ndarray | None = None  # the z the QP is taken at
+    point: np.ndarray | None = None  # the z the QP is taken at (the caller's, not copied)
     curvature_multipliers: Multipliers | None = None  # behind a non-Gauss-Newton Hessian
 
 
@@ -478,9 +478,11 @@ class TrajectoryProblem:
         """
         A = self.eq_jacobian(z)
         hessian_diag, P = self.hessian_diag, self.P
-        curvature = None
-        if curvature_multipliers is not None:
-            curvature = self.theta_curvature(z, curvature_multipliers.eq)
+        curvature = (
+            None
+            if curvature_multipliers is None
+            else self.theta_curvature(z, curvature_multipliers.eq)
+        )
         if curvature is not None and np.any(curvature):
             hessian_diag = hessian_diag.copy()
             hessian_diag[self.state_index[:-1, THETA]] += curvature
@@ -504,7 +506,7 @@ class TrajectoryProblem:
             hessian_diag=hessian_diag,
             stage_jacobians=self._stage_jacobians,
             layout=self,
-            point=np.array(z, copy=True),
+            point=z,
             curvature_multipliers=curvature_multipliers,
         )
 
@@ -536,31 +538,37 @@ class TrajectoryProblem:
             return self.pack(x, u)
         raise InvalidParameterError("initial_guess", f"{kind!r} is not one of zero, hover")
 
-    def shift(self, z: np.ndarray) -> np.ndarray:
-        """Warm start for the next tick: drop stage 0, extend the end by one step.
+    def shift(self, z: np.ndarray, steps: int = 1) -> np.ndarray:
+        """Warm start ``steps`` ticks later: drop the first stages, extend the end.
 
-        The new last control repeats the old one and the new last state is its
-        Euler step from the old last state, so the tail stays dynamically
-        consistent.
+        Each new last control repeats the old one and each new last state is
+        its Euler step from the old last state, so the tail stays dynamically
+        consistent.  ``steps = 0`` gives a copy.
         """
-        x, u = self.split(z)
-        x_last = euler_step(x[-1], u[-1], self.params)
-        x_next = np.vstack([x[1:], x_last[None, :]])
-        u_next = np.vstack([u[1:], u[-1:]])
-        slack = None
-        if self.n_slack:
-            slack = np.r_[z[self.slack_index][1:], z[self.slack_index][-1:]]
-        return self.pack(x_next, u_next, slack)
+        z = np.array(z, dtype=float, copy=True)
+        for _ in range(steps):
+            x, u = self.split(z)
+            x_last = euler_step(x[-1], u[-1], self.params)
+            x_next = np.vstack([x[1:], x_last[None, :]])
+            u_next = np.vstack([u[1:], u[-1:]])
+            slack = None
+            if self.n_slack:
+                slack = np.r_[z[self.slack_index][1:], z[self.slack_index][-1:]]
+            z = self.pack(x_next, u_next, slack)
+        return z
 
-    def shift_multipliers(self, m: Multipliers) -> Multipliers:
-        """The multipliers matching :meth:`shift` (stage 0 dropped, last stage repeated)."""
-        eq = m.eq.reshape(self.horizon + 1, STATE_DIM)
-        eq = np.vstack([eq[1:], eq[-1:]]).ravel()
-        ineq = np.r_[m.ineq[1:], m.ineq[-1:]] if self.n_ineq else m.ineq.copy()
-        box = np.zeros_like(m.box)
-        box[: self.n_y - STAGE_DIM] = m.box[STAGE_DIM : self.n_y]
-        box[self.n_y - STAGE_DIM : self.n_y] = m.box[self.n_y - STAGE_DIM : self.n_y]
-        if self.n_slack:
-            s = m.box[self.slack_index]
-            box[self.slack_index] = np.r_[s[1:], s[-1:]]
-        return Multipliers(eq, ineq, box)
+    def shift_multipliers(self, m: Multipliers, steps: int = 1) -> Multipliers:
+        """The multipliers matching :meth:`shift` (first stages dropped, last one repeated)."""
+        eq = m.eq.reshape(self.horizon + 1, STATE_DIM).copy()
+        ineq = m.ineq.copy()
+        box = m.box.copy()
+        y_box = box[: self.n_y].reshape(-1)  # stages of (x, u), then x_N
+        s = self.slack_index
+        for _ in range(steps):
+            eq = np.vstack([eq[1:], eq[-1:]])
+            if self.n_ineq:
+                ineq = np.r_[ineq[1:], ineq[-1:]]
+            y_box[: self.n_y - STAGE_DIM] = y_box[STAGE_DIM : self.n_y].copy()
+            if self.n_slack:
+                box[s] = np.r_[box[s][1:], box[s][-1:]]
+        return Multipliers(eq.ravel(), ineq, box)

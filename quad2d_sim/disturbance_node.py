@@ -84,15 +84,11 @@ class DisturbanceNode(Node):
         step = int(round(stamp_ns / (cfg["dt"] * 1e9)))
         if self._last_step is not None and step < self._last_step:
             self._sequence = self._new_sequence()  # the simulator restarted
-        elif self._last_step is not None and step == self._last_step and not self._unsent:
-            # A re-sent state (lockstep: the simulator is still waiting): send its push
-            # again, the simulator takes a push it already has only once.
-            if cfg["enabled"] and step % cfg["period_steps"] == 0:
-                push = self._sequence.push(step // cfg["period_steps"])
-                self.pub.publish(disturbance_to_msg(push, stamp_ns * 1e-9))
-            return
-        elif self._last_step is not None and step == self._last_step:
-            return  # its push still waits for a subscriber
+        elif step == self._last_step and self._unsent:
+            return  # a re-sent state whose push still waits for a subscriber
+        # A re-sent state otherwise (lockstep: the simulator still waits) gets its push
+        # again: one lost to discovery is replaced, and the simulator takes a push it
+        # already has only once.
         self._last_step = step
         if not cfg["enabled"] or step % cfg["period_steps"] != 0:
             return

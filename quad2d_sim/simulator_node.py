@@ -156,7 +156,7 @@ class SimulatorNode(Node):
         self.finished = False
         self._last_command_wall = time.monotonic()
         self._pushes: dict[int, np.ndarray] = {}  # stamped step -> push (summed), not yet applied
-        self._received_pushes: dict[tuple[int, bytes], int] = {}  # (step, values) -> step
+        self._received_pushes: set[tuple[int, bytes]] = set()  # (stamped step, values)
         self._refused_push_steps: set[int] = set()
         self.late_disturbances = 0  # pushes applied after a later step than their stamp
         self._awaiting: bool = False  # lockstep: a state is out, its answer not yet in
@@ -231,7 +231,7 @@ class SimulatorNode(Node):
         key = (step, push.tobytes())
         if key in self._received_pushes:
             return  # the same push again (re-sent for a re-sent state): taken once
-        self._received_pushes[key] = step
+        self._received_pushes.add(key)
         if step in self._pushes:
             self._pushes[step] = self._pushes[step] + push
         else:
@@ -247,7 +247,7 @@ class SimulatorNode(Node):
         """Re-send bookkeeping only for recent stamps (bounded memory on long runs)."""
         oldest = self.core.step_index - PUSH_MEMORY_STEPS
         if len(self._received_pushes) > 64:
-            self._received_pushes = {k: v for k, v in self._received_pushes.items() if v >= oldest}
+            self._received_pushes = {k for k in self._received_pushes if k[0] >= oldest}
             self._refused_push_steps = {k for k in self._refused_push_steps if k >= oldest}
 
     # ------------------------------------------------------------- stepping
