@@ -136,6 +136,18 @@ class Observer(Node):
         """Steps the MPC answered, from its diagnostics (index ``since`` on)."""
         return [int(d.values["step"]) for d in self.mpc_diag[since:] if "step" in d.values]
 
+    def has_last(self, step: int) -> bool:
+        """State ``step`` and the MPC's answer to it both arrived here.
+
+        They come over different paths (simulator -> here, simulator -> MPC -> here),
+        and a reliable sample lost once is repaired only later (CI once saw the
+        answer to the last state while the state itself had not yet arrived here).
+        """
+        return step in self.answered() and self.has_state(step)
+
+    def has_state(self, step: int) -> bool:
+        return any(k == step for _, k in reversed(self.states))
+
 
 class Graph:
     """The observer on a private context plus the processes of one test."""
@@ -453,7 +465,7 @@ def test_disturbance_node_absent_nothing_waits(graph):
         "the run to finish",
         START_TIMEOUT + steps * DT,
     )
-    g.until(lambda: steps in obs.answered(), "the answer to the last state", 5.0)
+    g.until(lambda: obs.has_last(steps), "the last state and its answer", 5.0)
     assert obs.count_publishers(DISTURBANCE_TOPIC) == 0  # really absent
     g.assert_alive("mpc", "sim")
     assert_clean_exit(g, "mpc")
@@ -534,7 +546,7 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers(graph):
     )
     g.set_parameters("mpc", Parameter("qp_max_iterations", value=0))
     g.until(lambda: finished(obs) is not None, "the run to finish", 120.0)
-    g.until(lambda: steps in obs.answered(), "the answer to the last state", 10.0)
+    g.until(lambda: obs.has_last(steps), "the last state and its answer", 10.0)
     g.assert_alive("mpc", "sim")
     assert_clean_exit(g, "mpc")
     assert_clean_exit(g, "sim")
@@ -665,6 +677,7 @@ def test_disturbance_node_started_late_realtime(graph):
     g.set_parameters("simulator", Parameter("steps", value=end))
     g.until(lambda: finished(obs) is not None, "the run to finish", 30.0)
     g.until(lambda: all(k in obs.markers for k in range(end + 1)), "every marker", 5.0)
+    g.until(lambda: obs.has_state(end), "the last state", 5.0)
     g.assert_alive("mpc", "sim", "dist")
     for name in ("dist", "mpc", "sim"):
         assert_clean_exit(g, name)
@@ -741,7 +754,7 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
 
     g.start("dist", "quad2d_sim.disturbance_node", f"seed:={seed}")
     g.until(lambda: finished(obs) is not None, "the run to finish", START_TIMEOUT + 60.0)
-    g.until(lambda: steps in obs.answered(), "the answer to the last state", 10.0)
+    g.until(lambda: obs.has_last(steps), "the last state and its answer", 10.0)
     g.assert_alive("mpc", "sim", "dist")
     for name in ("dist", "mpc", "sim"):
         assert_clean_exit(g, name)
