@@ -161,10 +161,11 @@ class Run:
     commands: np.ndarray  # (M, 2) [u1, u2] in N, in the order received
     command_receive_times: np.ndarray  # (M,) bag times
     command_stamps: np.ndarray  # (M,) stamp of the state answered
-    push_stamps: np.ndarray  # (P,) stamps of the pushes (the step they apply to)
+    push_stamps: np.ndarray  # (P,) stamps of the pushes (the step they apply to), received order
     pushes: np.ndarray  # (P, 3) (dvx, dvy, domega) in m/s, m/s, rad/s
     diagnostics: list[DiagnosticRecord] = field(default_factory=list)
     duplicate_states: int = 0  # messages with an already seen stamp (re-sent states)
+    duplicate_pushes: int = 0  # a push again, same stamp and values (re-sent; applied once)
     rejected: dict[str, int] = field(default_factory=dict)  # role -> unreadable messages
 
     def infer_dt(self) -> float | None:
@@ -320,6 +321,8 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
         raw_states: list[tuple[int, float, np.ndarray]] = []
         commands, command_times, command_stamps = [], [], []
         push_stamps, pushes = [], []
+        seen_pushes: set[tuple[int, bytes]] = set()
+        duplicate_pushes = 0
         diagnostics: list[DiagnosticRecord] = []
         rejected = {"state": 0, "thrust": 0, "disturbance": 0}
         last_state_stamp = math.nan
@@ -343,8 +346,17 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
                     command_times.append(receive_s)
                     command_stamps.append(last_state_stamp)
                 elif role == "disturbance":
-                    pushes.append(msg_to_disturbance(msg))
-                    push_stamps.append(time_to_nanoseconds(msg.header.stamp) / NS_PER_S)
+                    push = msg_to_disturbance(msg)
+                    stamp_ns = time_to_nanoseconds(msg.header.stamp)
+                    # The disturbance node answers a re-sent lockstep state with
+                    # its push again; the simulator takes such a copy once.
+                    key = (stamp_ns, push.tobytes())
+                    if key in seen_pushes:
+                        duplicate_pushes += 1
+                    else:
+                        seen_pushes.add(key)
+                        pushes.append(push)
+                        push_stamps.append(stamp_ns / NS_PER_S)
                 else:
                     stamp_s = time_to_nanoseconds(msg.header.stamp) / NS_PER_S
                     for status in msg.status:
@@ -393,6 +405,7 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
         pushes=np.array(pushes, dtype=float).reshape(-1, 3),
         diagnostics=diagnostics,
         duplicate_states=len(raw_states) - len(kept),
+        duplicate_pushes=duplicate_pushes,
         rejected=rejected,
     )
 
@@ -680,6 +693,11 @@ def build_report(
         "thrust_bound_violations": metrics["thrust_bound_violations"],
         "pushes": int(run.pushes.shape[0]),
         "push_times_s": [float(s) for s in run.push_stamps],
+        "duplicate_pushes": run.duplicate_pushes,
+        # a push stamped k dt lands after the step k -> k+1: one stamped at or
+        # after the last state is not in this run's states
+        "pushes_after_last_state": int(np.sum(run.push_stamps >= t[-1] - 0.5 * dt)),
+        "pushes_applied": _counter(sim_records[-1] if sim_records else None, "disturbances_applied"),
         "mpc_ticks": int(solve.size),
         "solve_time_ms": _stats(solve),
         "sqp_iterations": _stats(ticks.sqp_iterations),
@@ -746,7 +764,10 @@ def summary_markdown(s: dict) -> str:
             f"(bounds [{s['thrust_bounds_N'][0]:g}, {s['thrust_bounds_N'][1]:g}] N)",
         ),
         ("thrust bound violations", str(s["thrust_bound_violations"])),
-        ("pushes", str(s["pushes"])),
+        (
+            "pushes (applied by the simulator; stamped at/after the last state)",
+            f"{s['pushes']} ({_fmt(s['pushes_applied'], 'd')}; {s['pushes_after_last_state']})",
+        ),
         ("MPC ticks", str(s["mpc_ticks"])),
         (
             "solve time median / p99 / max",

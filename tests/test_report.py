@@ -125,7 +125,11 @@ class Recorded:
 
 
 def simulated_run(steps: int = 250, seed: int = 0) -> Recorded:
-    """Open-loop flight of the pure simulator: climbing, rocking, two pushes."""
+    """Open-loop flight of the pure simulator: climbing, rocking, two pushes.
+
+    A third push is stamped with the last state, as the disturbance node sends
+    it at a period step: the run ends before it would land.
+    """
     params = QuadrotorParams()
     rng = np.random.default_rng(seed)
     k = np.arange(steps)
@@ -133,7 +137,11 @@ def simulated_run(steps: int = 250, seed: int = 0) -> Recorded:
     u[:, 0] = params.hover_thrust + 0.4 + 0.3 * np.sin(0.1 * k)
     u[:, 1] = params.hover_thrust + 0.4 - 0.3 * np.sin(0.1 * k)
     u[17] = [10.5, -0.25]  # two commands out of the bounds (the simulator clamps them)
-    pushes = {50: np.array([0.3, -0.2, 0.5]), 150: np.array([-0.4, 0.1, -0.3])}
+    pushes = {
+        50: np.array([0.3, -0.2, 0.5]),
+        150: np.array([-0.4, 0.1, -0.3]),
+        steps: np.array([0.2, 0.2, 0.2]),
+    }
     sim = SimulatorCore(params, np.zeros(STATE_DIM))
     x = [sim.state.copy()]
     for i in range(steps):
@@ -147,7 +155,7 @@ def simulated_run(steps: int = 250, seed: int = 0) -> Recorded:
         pushes=pushes,
         solve_ms=rng.gamma(4.0, 2.0, steps),
         iterations=rng.integers(1, 8, steps),
-        resend=(10,),
+        resend=(50,),  # a push step: the disturbance node re-sends that push too
     )
 
 
@@ -194,9 +202,13 @@ def write_bag(
                 put(f"{ns}/quad2d/state", ODOM, odometry(run.x[i], stamp), wall + 10_000)
         put("/clock", CLOCK, clock(stamp), wall + 20_000)
         if int(step) in run.pushes:
-            put(
-                f"{ns}/quad2d/disturbance", TWIST, push(run.pushes[int(step)], stamp), wall + 30_000
-            )
+            for copy in range(1 + (int(step) in run.resend)):
+                put(
+                    f"{ns}/quad2d/disturbance",
+                    TWIST,
+                    push(run.pushes[int(step)], stamp),
+                    wall + 30_000 + copy * 1_000,
+                )
         if i < run.u.shape[0]:
             put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 40_000)
             if run.solve_ms is not None:
@@ -216,6 +228,8 @@ def write_bag(
                 )
         if int(step) % 25 == 0:
             sim_values = {"mode": "lockstep", "step": int(step), "clamped_commands": 1}
+            # a push stamped j dt is applied after the step j -> j+1
+            sim_values["disturbances_applied"] = sum(j < int(step) for j in run.pushes)
             sim_values.update({f"model.{k}": v for k, v in (sim_model or {}).items()})
             put("/diagnostics", DIAG, diagnostics(sim_name, 0, sim_values, stamp), wall + 60_000)
     if own:
@@ -261,8 +275,8 @@ def test_read_run_returns_the_recorded_arrays(sim_bag) -> None:
     np.testing.assert_array_equal(r.commands, run.u)
     np.testing.assert_array_equal(r.command_stamps, run.t[:-1])  # command k answers state k
     assert np.all(np.diff(r.command_receive_times) > 0)
-    np.testing.assert_array_equal(r.push_stamps, [50 * 0.04, 150 * 0.04])
-    np.testing.assert_array_equal(r.pushes, [run.pushes[50], run.pushes[150]])
+    np.testing.assert_array_equal(r.push_stamps, [50 * 0.04, 150 * 0.04, 250 * 0.04])
+    np.testing.assert_array_equal(r.pushes, [run.pushes[50], run.pushes[150], run.pushes[250]])
     assert r.topic_counts == run.counts
     mpc = r.mpc_diagnostics()
     assert len(mpc) == run.u.shape[0]
@@ -332,7 +346,9 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
     assert s["dt_s"] == 0.04 and s["first_step"] == 0 and s["last_step"] == 250
     assert s["missing_steps"] == 0
     assert s["sim_time_span_s"] == pytest.approx(10.0, abs=1e-12)
-    assert s["pushes"] == 2 and s["push_times_s"] == [2.0, 6.0]
+    assert s["pushes"] == 3 and s["push_times_s"] == [2.0, 6.0, 10.0]
+    assert s["topic_counts"]["/quad2d/disturbance"] == 4 and s["duplicate_pushes"] == 1
+    assert s["pushes_applied"] == 2 and s["pushes_after_last_state"] == 1
     assert s["commands"] == 250
 
     md = (out / "summary.md").read_text()
