@@ -624,7 +624,8 @@ def build_report(
 
     ticks = mpc_ticks(run, dt)
     sim_records = run.simulator_diagnostics()
-    sim_mode = sim_records[-1].values.get("mode") if sim_records else None
+    sim_last = sim_records[-1] if sim_records else None
+    sim_mode = sim_last.values.get("mode") if sim_last else None
     lockstep = sim_mode == "lockstep"
     solve = ticks.solve_time_ms
     budget_last = None
@@ -697,7 +698,7 @@ def build_report(
         # a push stamped k dt lands after the step k -> k+1: one stamped at or
         # after the last state is not in this run's states
         "pushes_after_last_state": int(np.sum(run.push_stamps >= t[-1] - 0.5 * dt)),
-        "pushes_applied": _counter(sim_records[-1] if sim_records else None, "disturbances_applied"),
+        "pushes_applied": _counter(sim_last, "disturbances_applied"),
         "mpc_ticks": int(solve.size),
         "solve_time_ms": _stats(solve),
         "sqp_iterations": _stats(ticks.sqp_iterations),
@@ -707,7 +708,7 @@ def build_report(
         "not_converged": _counter(mpc_last, "not_converged"),
         "mpc_status_levels": _level_counts(run.mpc_diagnostics()),
         "simulator_mode": sim_mode,
-        "simulator_last_diagnostics": sim_records[-1].values if sim_records else None,
+        "simulator_last_diagnostics": sim_last.values if sim_last else None,
         "out_dir": str(out),
     }
     json_path, md_path = out / "summary.json", out / "summary.md"
