@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +22,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -179,6 +181,24 @@ class ParameterSet:
 
 # How long the executor waits at most before it looks at the stop flag again, s.
 STOP_POLL_PERIOD = 0.1
+# At a stop, how long (s, in all) a node waits for its readers to acknowledge
+# what it published: a reliable sample lost once is repaired only later, and
+# after destroy_node nothing can repair it (a recorder would miss the last state).
+FLUSH_TIMEOUT = 1.0
+
+
+def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
+    """Wait until every reliable publisher of ``node`` is acknowledged; False on timeout.
+
+    A reader that died without leaving the graph never acknowledges: the wait
+    is bounded by ``timeout`` seconds for all publishers together.
+    """
+    deadline = time.monotonic() + timeout
+    for publisher in node.publishers:
+        left = deadline - time.monotonic()
+        if left <= 0.0 or not publisher.wait_for_all_acked(Duration(seconds=left)):
+            return False
+    return True
 
 
 class SignalFlag:
@@ -221,6 +241,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         executor.add_node(node)
         while flag.received is None and rclpy.ok():
             executor.spin_once(timeout_sec=STOP_POLL_PERIOD)
+        if rclpy.ok() and not flush_publishers(node):
+            node.get_logger().warn(
+                f"stopping with data not acknowledged by every reader after {FLUSH_TIMEOUT} s"
+            )
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:

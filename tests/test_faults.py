@@ -28,6 +28,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from quad2d_msgs_util import (  # noqa: E402
@@ -39,23 +40,25 @@ from quad2d_msgs_util import (  # noqa: E402
     msg_to_disturbance,
     odometry_to_state,
     path_to_states,
+    state_to_odometry,
     time_to_nanoseconds,
 )
 from quad2d_msgs_util.markers import THRUST1_ID, THRUST2_ID  # noqa: E402
 from quad2d_sim.base_node import (  # noqa: E402
     CONTROL_QOS,
-    DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
     DISTURBANCE_TOPIC,
     MARKER_TOPIC,
     PLAN_TOPIC,
     STATE_TOPIC,
+    flush_publishers,
 )
 from quad2d_sim.geometry import THRUST_ARROW_SCALE  # noqa: E402
 from quad2d_sim.model import (  # noqa: E402
     OMEGA,
     PX,
     PY,
+    STATE_DIM,
     THETA,
     VX,
     VY,
@@ -96,13 +99,16 @@ class Observer(Node):
         self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
         # No thrust subscription here: the MPC holds a state until its thrust
         # publisher has matched a subscriber, meant to be the simulator.
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, DEFAULT_QOS)
+        # Deep readers: a keep-last-10 reader that falls behind fast fallback ticks
+        # overwrites what the tests count (DEFAULT_QOS writers match them).
+        deep = QoSProfile(depth=1000)
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, deep)
         # What the solver-failure and late-disturbance tests look at.
         self.state_msgs: dict[int, Odometry] = {}  # step -> its (last) state message
         self.plans: dict[int, Path] = {}  # step of the state answered -> the plan
         self.pushes: list[tuple[int, np.ndarray]] = []  # (step of the stamp, push)
         self.markers: dict[int, MarkerArray] = {}  # step -> markers published with that state
-        self.create_subscription(Path, PLAN_TOPIC, self._plan, DEFAULT_QOS)
+        self.create_subscription(Path, PLAN_TOPIC, self._plan, deep)
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._push, CONTROL_QOS)
         self.create_subscription(MarkerArray, MARKER_TOPIC, self._markers, CONTROL_QOS)
 
@@ -319,7 +325,11 @@ def test_mpc_killed_and_restarted_mid_run(graph):
         START_TIMEOUT,
     )
     ok = next(d for d in obs.sim_diag[n_err:] if d.level == LEVEL_OK)
-    g.until(lambda: len(obs.answered(n_mpc)) >= 25, "a second of the new MPC", 15.0)
+    g.until(
+        lambda: len(obs.answered(n_mpc)) >= 25 and obs.has_state(obs.answered(n_mpc)[-1]),
+        "a second of the new MPC (and the state of its last answer)",
+        15.0,
+    )
     g.assert_alive("sim", "mpc2")
     assert_clean_exit(g, "mpc2")
     assert_clean_exit(g, "sim")
@@ -416,9 +426,16 @@ def test_simulator_restarted_while_the_mpc_runs(graph):
         # what the MPC said after the jump (answers to sim1's last states may trail in)
         return [d for d in obs.mpc_diag[n_mpc_diag:] if d.values["time_jumps"] != "0"]
 
+    def second_states() -> list[int]:
+        states = [k for _, k in obs.states[n_states:]]
+        return states[states.index(0) :] if 0 in states else []
+
+    # (the state and the answer come over different paths: wait for both)
     g.until(
-        lambda: any(d.values["step"] == str(steps) for d in second_run()),
-        "the answer to the last state",
+        lambda: (
+            any(d.values["step"] == str(steps) for d in second_run()) and steps in second_states()
+        ),
+        "the last state and its answer",
         5.0,
     )
     g.assert_alive("mpc")
@@ -627,7 +644,14 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     k_ok = next(int(d.values["step"]) for d in obs.mpc_diag[n_set:] if d.level == LEVEL_OK)
     # Fly on until the reference has been up at 3 m for a while (loop steps 45-79).
     target = next(k for k in range(k_ok + 25, k_ok + 200) if 45 <= k % 100 < 80)
-    g.until(lambda: max(obs.answered()) >= target, "the climb to the loop's top", 20.0)
+    g.until(
+        lambda: (
+            max(obs.answered()) >= target
+            and set(range(k_ok, target + 1)) <= {k for _, k in obs.states}
+        ),
+        "the climb to the loop's top (answers and states)",
+        20.0,
+    )
     g.assert_alive("mpc", "sim")
     assert_clean_exit(g, "mpc")
     assert_clean_exit(g, "sim")
@@ -650,7 +674,8 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     assert not [d for d in obs.sim_diag if d.level == LEVEL_ERROR]  # commands kept coming
 
     # Recovered: after the first tick that solved, no fallback again; converged solves.
-    later = [d for d in obs.mpc_diag if int(d.values["step"]) > k_fail]
+    # (counted from the parameter service's answer: until then the bound was on)
+    later = obs.mpc_diag[n_set:]
     solved = next(i for i, d in enumerate(later) if d.level != LEVEL_ERROR)
     assert solved <= 2, "more than a stall's worth of fallbacks after the bound was lifted"
     assert all(d.level != LEVEL_ERROR for d in later[solved:])
@@ -778,3 +803,35 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
     assert sim_final["unexpected_commands"] == "0"
     mpc_final = obs.mpc_diag[-1].values
     assert mpc_final["ticks"] == str(steps + 1) and int(mpc_final["duplicate_states"]) >= 2
+
+
+def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(graph):
+    """flush_publishers, run at every node's stop: True once acknowledged, bounded if never.
+
+    A reader process stopped with SIGSTOP takes no data and acknowledges none,
+    like one that hangs; the wait gives up after the timeout instead of hanging too.
+    """
+    g = graph
+    g.start_mpc("mpc")  # a reliable reader of the states
+    probe = Node("flush_probe", context=g.obs.context)
+    try:
+        g.executor.add_node(probe)
+        pub = probe.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
+        g.until(lambda: pub.get_subscription_count() >= 2, "the MPC and the observer", 15.0)
+        pub.publish(state_to_odometry(np.zeros(STATE_DIM), 0.0))
+        assert flush_publishers(probe, timeout=10.0)
+
+        g.procs["mpc"].send_signal(signal.SIGSTOP)
+        try:
+            pub.publish(state_to_odometry(np.zeros(STATE_DIM), DT))
+            t0 = time.monotonic()
+            assert not flush_publishers(probe, timeout=0.5)
+            assert 0.45 <= time.monotonic() - t0 < 3.0
+        finally:
+            g.procs["mpc"].send_signal(signal.SIGCONT)
+        assert flush_publishers(probe, timeout=10.0)  # the reader, running again, acknowledges
+    finally:
+        g.executor.remove_node(probe)
+        probe.destroy_node()
+    g.assert_alive("mpc")
+    assert_clean_exit(g, "mpc")

@@ -116,7 +116,15 @@ def test_realtime_graph_over_dds(tmp_path):
                 lambda: any(d.get("finished") == "True" for d in observer.sim_diag),
                 timeout=STEPS * DT + 60.0,
             )
-            spin_until(executor, lambda: False, 0.5)
+            # the last state and its answer, each over its own path
+            spin_until(
+                executor,
+                lambda: (
+                    observer.state_steps[-1:] == [STEPS]
+                    and any(d.get("step") == str(STEPS) for d in observer.mpc_diag)
+                ),
+                10.0,
+            )
             for name, proc in procs.items():
                 assert proc.poll() is None, f"{name} died:\n{proc.communicate()[0]}"
         finally:
