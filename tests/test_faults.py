@@ -247,12 +247,17 @@ class Graph:
     def state_subscribers(self) -> int:
         return self.obs.count_subscribers(STATE_TOPIC)
 
-    def set_parameters(self, node: str, *params: Parameter, atomically: bool = False) -> None:
-        """Set parameters of a node over its parameter services; asserts they were accepted."""
+    def parameter_client(self, node: str) -> AsyncParameterClient:
+        """The node's parameter client, its services discovered (ahead of a timed change)."""
         client = self._clients.get(node)
         if client is None:
             client = self._clients[node] = AsyncParameterClient(self.obs, node)
         self.until(client.services_are_ready, f"{node}'s parameter services", START_TIMEOUT)
+        return client
+
+    def set_parameters(self, node: str, *params: Parameter, atomically: bool = False) -> None:
+        """Set parameters of a node over its parameter services; asserts they were accepted."""
+        client = self.parameter_client(node)
         call = client.set_parameters_atomically if atomically else client.set_parameters
         future = call(list(params))
         self.until(future.done, f"{node} to take {[p.name for p in params]}", 15.0)
@@ -492,13 +497,16 @@ def test_disturbance_node_absent_nothing_waits(graph):
     rate = rate_hz(obs.states)
     assert abs(rate - 1.0 / DT) <= RATE_TOLERANCE / DT, f"state rate {rate:.2f} Hz"
     answered = obs.answered()
-    assert answered[0] <= 2 and answered == sorted(set(answered))
-    assert len(answered) >= steps + 1 - max(2, MISS_FRACTION * (steps + 1))
+    # The first answer waits for the MPC's thrust writer to match the simulator
+    # (discovery, not the disturbance node): 10 ticks once in the restart test above.
+    start = answered[0]
+    assert start <= 12 and answered == sorted(set(answered))
+    assert len(answered) >= steps + 1 - start - max(2, MISS_FRACTION * (steps + 1))
     final = next(d for d in reversed(obs.sim_diag) if d.values.get("finished") == "True")
     assert final.level == LEVEL_OK
     assert final.values["disturbances_applied"] == "0"
     assert final.values["rejected_disturbances"] == "0"
-    assert int(final.values["stale_ticks"]) <= 0.1 * steps + 2  # the MPC kept up
+    assert int(final.values["stale_ticks"]) <= start + 0.1 * steps + 2  # the MPC kept up
     assert int(obs.mpc_diag[-1].values["fallbacks"]) <= 2
 
 
@@ -547,6 +555,7 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers(graph):
     # PIQP needs about a dozen interior-point iterations on every QP, so a limit
     # of 1 fails them all (the active-set default often settles in one).
     g.start_mpc("mpc", "lockstep:=true", "solver:=piqp-persistent")
+    g.parameter_client("mpc")  # discovered before the run: both changes land within it
     g.start(
         "sim",
         "quad2d_sim.simulator_node",
@@ -694,14 +703,18 @@ def test_disturbance_node_started_late_realtime(graph):
     g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
     g.until(lambda: obs.last_step() >= 40, "40 steps without a disturbance node", START_TIMEOUT)
     k_launch = obs.last_step()
-    assert len(obs.answered()) >= 30  # the closed loop did not wait for it
+    # the closed loop did not wait for it (answers come over their own path)
+    g.until(lambda: len(obs.answered()) >= 30, "30 answers without a disturbance node", 5.0)
     g.start("dist", "quad2d_sim.disturbance_node", f"seed:={seed}")
     g.until(lambda: len(obs.pushes) >= 3, "three pushes", START_TIMEOUT + 4 * PERIOD * DT)
     # Stop stepping 12 steps after a period step, so every push sent has time to land.
+    g.parameter_client("simulator")  # discovered before `end` is chosen
     end = (obs.last_step() // PERIOD + 2) * PERIOD + 12
     g.set_parameters("simulator", Parameter("steps", value=end))
     g.until(lambda: finished(obs) is not None, "the run to finish", 30.0)
-    g.until(lambda: all(k in obs.markers for k in range(end + 1)), "every marker", 5.0)
+    assert finished(obs).values["step"] == str(end), "the new step count came too late"
+    # (markers 1..end: the one of state 0 may go out before this reader matched)
+    g.until(lambda: all(k in obs.markers for k in range(1, end + 1)), "every marker", 5.0)
     g.until(lambda: obs.has_state(end), "the last state", 5.0)
     g.assert_alive("mpc", "sim", "dist")
     for name in ("dist", "mpc", "sim"):
