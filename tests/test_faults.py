@@ -747,8 +747,10 @@ def test_disturbance_node_started_late_realtime(graph):
         # on the first tick after it arrived: never before its stamp, before the next push
         assert j <= k < j + PERIOD, (k, j)
         np.testing.assert_allclose(velocity[k], sequence.push(j // PERIOD), rtol=0, atol=1e-8)
+    # (the node publishes once any reader matched: this observer may also see a
+    # push that came before the simulator's reader matched, so stamps[0] < first)
     stamps = [j for j, _ in obs.pushes]
-    assert stamps and stamps == list(range(stamps[0], end + 1, PERIOD)) and stamps[0] >= first
+    assert stamps and stamps == list(range(stamps[0], end + 1, PERIOD)) and stamps[0] > k_launch
     for j, push in obs.pushes:
         np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
     sim_final = finished(obs).values
@@ -804,11 +806,14 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
     np.testing.assert_allclose(np.array([x[k] for k in range(steps + 1)]), x_off, atol=1e-9, rtol=0)
     for d in obs.mpc_diag:
         np.testing.assert_allclose(command_of(d), u_off[int(d.values["step"])], atol=1e-9, rtol=0)
-    # (this observer may discover the node after its first pushes: a suffix of them)
+    # What this observer saw of the pushes: it may discover the node after its
+    # first pushes, or (the run takes about a second once push 0 is in) after
+    # all of them: a suffix, possibly empty; the states above are the real check.
     sequence = PushSequence(seed, 1.0)
     # (a push re-sent for a re-sent state appears twice; the simulator took it once)
     stamps = sorted({j for j, _ in obs.pushes})
-    assert stamps and stamps == list(range(0, steps + 1, PERIOD))[-len(stamps) :]
+    period_steps = list(range(0, steps + 1, PERIOD))
+    assert stamps == period_steps[len(period_steps) - len(stamps) :]
     for j, push in obs.pushes:
         np.testing.assert_array_equal(push, sequence.push(j // PERIOD))
     sim_final = finished(obs).values
