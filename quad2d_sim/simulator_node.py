@@ -24,6 +24,7 @@ then state 0 goes out and stepping starts.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import asdict
@@ -174,6 +175,9 @@ class SimulatorNode(Node):
         self._advance_gc = self.create_guard_condition(self._advance)
         dt = cfg["params"].dt
         self.started = False
+        self._start_wall = 0.0  # monotonic s, and the sim time then, for the real-time factor
+        self._start_sim_time = 0.0
+        self._finish_wall = 0.0
         # Diagnostics also go out at 1 Hz of wall time (the diagnostic_updater
         # convention), so a late subscriber still learns the state, e.g. finished.
         self.create_timer(1.0, self._publish_diagnostics)
@@ -281,6 +285,7 @@ class SimulatorNode(Node):
         self._publish_state()
         if self._done() and not self.finished:
             self.finished = True
+            self._finish_wall = time.monotonic()
             self.get_logger().info(f"finished: {self.core.step_index} steps, stepping stops")
             self._publish_diagnostics(force=True)
 
@@ -299,11 +304,30 @@ class SimulatorNode(Node):
     def _subscribers_ready(self) -> bool:
         return self.state_pub.get_subscription_count() >= self.cfg["wait_for_subscribers"]
 
+    def _mark_started(self) -> None:
+        self.started = True
+        self._last_command_wall = self._start_wall = time.monotonic()
+        self._start_sim_time = self.core.time
+
+    def real_time_factor(self) -> float:
+        """Sim time stepped per wall second since the start (nan before it).
+
+        1 in realtime while the wall timer keeps up; below 1 when the machine
+        is too loaded for 1/dt (rcl's timer skips periods that are already
+        past, as Gazebo runs at a factor below 1, instead of catching up).
+        In lockstep: how much faster (or slower) than real time the loop runs.
+        Frozen when the run finishes.
+        """
+        end = self._finish_wall if self.finished else time.monotonic()
+        wall = end - self._start_wall
+        if not self.started or wall <= 0.0:
+            return math.nan
+        return (self.core.time - self._start_sim_time) / wall
+
     def _realtime_tick(self) -> None:
         if not self.started:
             if self._subscribers_ready():
-                self.started = True
-                self._last_command_wall = time.monotonic()
+                self._mark_started()
                 self._publish_state()
             return
         if self.finished or self._done():
@@ -320,8 +344,8 @@ class SimulatorNode(Node):
             return
         if not self._awaiting:
             if self._subscribers_ready():
-                self._awaiting = self.started = True
-                self._last_command_wall = time.monotonic()
+                self._awaiting = True
+                self._mark_started()
                 self._publish_state()
             return
         if time.monotonic() - self._sent_at > self.cfg["lockstep_resend_period"]:
@@ -383,6 +407,7 @@ class SimulatorNode(Node):
             "mode": self.cfg["mode"],
             "step": self.core.step_index,
             "sim_time_s": self.core.time,
+            "real_time_factor": self.real_time_factor(),
             "stale_ticks": self.stale_ticks,
             "last_stale_step": self.last_stale_step,
             "clamped_commands": c.clamped_commands,

@@ -162,3 +162,6 @@ def test_realtime_graph_over_dds(tmp_path):
     # counted on the simulator's side, where its own timer also stalls
     assert int(sim_last["stale_ticks"]) <= 2 * allowance
     assert int(sim_last["rejected_commands"]) == 0
+    # its real-time factor (sim time per wall second, start to finish) is the rate seen here
+    assert sim_last["finished"] == "True"
+    assert abs(float(sim_last["real_time_factor"]) - rate * DT) < 0.01, sim_last
