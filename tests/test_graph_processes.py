@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
@@ -135,10 +136,16 @@ def test_realtime_graph_over_dds(tmp_path):
     for name, (code, out) in results.items():
         assert code == 0, f"{name} did not shut down cleanly on SIGINT ({code}):\n{out}"
 
-    # state rate within 2 % of 1/dt, measured at the observer
+    # The simulator stepped at 1/dt (its real-time factor, start to finish, within
+    # 2 %), and the states arrived here at that rate: the median gap, as a burst of
+    # late-repaired samples (a reliable reader delivers in order, so a sample lost
+    # once holds back the ones after it) shortens the first-to-last span.
     times, steps = observer.state_times, observer.state_steps
     assert steps == list(range(STEPS + 1))
-    rate = (len(times) - 1) / (times[-1] - times[0])
+    sim_last = observer.sim_diag[-1]
+    assert sim_last["finished"] == "True"
+    assert abs(float(sim_last["real_time_factor"]) - 1.0) <= 0.02, sim_last
+    rate = 1.0 / float(np.median(np.diff(times)))
     assert abs(rate - 1.0 / DT) <= 0.02 / DT, f"state rate {rate:.3f} Hz"
 
     # Every state answered once, in order, within its deadline -- up to the
@@ -157,11 +164,7 @@ def test_realtime_graph_over_dds(tmp_path):
     last = observer.mpc_diag[-1]
     assert int(last["deadline_misses"]) <= allowance
     assert int(last["fallbacks"]) == 0
-    sim_last = observer.sim_diag[-1]
     # ticks without a fresh command: the answers that came late or were superseded,
     # counted on the simulator's side, where its own timer also stalls
     assert int(sim_last["stale_ticks"]) <= 2 * allowance
     assert int(sim_last["rejected_commands"]) == 0
-    # its real-time factor (sim time per wall second, start to finish) is the rate seen here
-    assert sim_last["finished"] == "True"
-    assert abs(float(sim_last["real_time_factor"]) - rate * DT) < 0.01, sim_last
