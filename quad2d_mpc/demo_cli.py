@@ -14,6 +14,7 @@ machine, so nothing needs to leave it.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import subprocess
@@ -168,13 +169,18 @@ class Progress:
         return self.sim.get("finished") == "True"
 
     def line(self, steps: int) -> str:
+        from quad2d_mpc.reference import N_WAVE
+
         t = float(self.sim.get("sim_time_s", 0.0))
         k = int(self.sim.get("step", 0))
+        rtf = float(self.sim.get("real_time_factor", "nan"))
         recent = sorted(self.solve_ms[-25:])
         solve = f"{recent[len(recent) // 2]:.1f} ms" if recent else "-"
+        loops = -(-steps // N_WAVE)
+        rtf_text = f"x{rtf:.2f}" if math.isfinite(rtf) else "-"
         return (
-            f"  sim time {t:6.2f} s  step {k:4d}/{steps}  loop {min(k // 100 + 1, 3)}  "
-            f"MPC solve (median of last 25) {solve}"
+            f"  sim time {t:6.2f} s ({rtf_text} real time)  step {k:4d}/{steps}  "
+            f"loop {min(k // N_WAVE + 1, loops)}/{loops}  MPC solve (median of last 25) {solve}"
         )
 
     def close(self) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -48,6 +49,7 @@ def test_short_demo_records_and_reports(tmp_path):
     assert summary["thrust_bound_violations"] == 0
     assert "report" in done.stdout and "RMSE" in done.stdout
     assert "sim time" in done.stdout  # progress was shown
+    assert re.search(r"\(x\d+\.\d\d real time\)", done.stdout)  # the simulator's factor
 
 
 def test_lockstep_demo_is_reproducible(tmp_path):
