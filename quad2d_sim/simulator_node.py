@@ -283,11 +283,17 @@ class SimulatorNode(Node):
             except InvalidInputError as exc:
                 self.get_logger().warn(f"disturbance not applied: {exc}")
         self._publish_state()
-        if self._done() and not self.finished:
+        self._finish_if_done()
+
+    def _finish_if_done(self) -> bool:
+        """Stop stepping once ``steps`` are done (also when ``steps`` was lowered
+        below the current step at run time); True when finished."""
+        if not self.finished and self._done():
             self.finished = True
             self._finish_wall = time.monotonic()
             self.get_logger().info(f"finished: {self.core.step_index} steps, stepping stops")
             self._publish_diagnostics(force=True)
+        return self.finished
 
     def _publish_state(self) -> None:
         t = self.core.time
@@ -330,7 +336,7 @@ class SimulatorNode(Node):
                 self._mark_started()
                 self._publish_state()
             return
-        if self.finished or self._done():
+        if self._finish_if_done():
             return
         if not self.fresh_command:
             self.stale_ticks += 1
@@ -354,7 +360,7 @@ class SimulatorNode(Node):
         self._check_command_age()
 
     def _advance(self) -> None:
-        if not self._awaiting or self._answer is None or self.finished:
+        if not self._awaiting or self._answer is None or self._finish_if_done():
             return
         k = self.core.step_index
         period = self.cfg["lockstep_disturbance_period"]

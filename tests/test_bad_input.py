@@ -281,6 +281,45 @@ def test_realtime_simulator_keeps_the_last_valid_command(ctx):
         g.close()
 
 
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_steps_lowered_below_the_current_step_finishes_the_run(ctx, mode):
+    """`steps` set at run time below the step reached: the run finishes where it is
+    (no further step, a finished status), and its real_time_factor is frozen."""
+    sim = make_simulator(ctx, mode, command_error_timeout=30.0)
+    assert math.isnan(sim.real_time_factor())  # not started
+    g = Graph(ctx, sim)
+    t = g.tester
+    try:
+        g.until(lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
+        hover = thrust_to_msg(np.full(2, PARAMS.hover_thrust))
+        answered: set[int] = set()
+
+        def answer_and_count() -> int:
+            # lockstep steps on answers; realtime steps anyway (hover held)
+            if mode == "lockstep" and sim.core.step_index not in answered and sim.started:
+                answered.add(sim.core.step_index)
+                t.thrust_pub.publish(hover)
+            return sim.core.step_index
+
+        g.until(lambda: answer_and_count() >= 8, "eight steps")
+        k_set = sim.core.step_index  # (nothing spins during the call below)
+        assert sim.set_parameters([Parameter("steps", value=3)])[0].successful
+        t.thrust_pub.publish(hover)  # (lockstep: an answer that must not step it)
+        g.until(lambda: sim.finished, "finished")
+        k_end = sim.core.step_index
+        assert k_end == k_set  # not one step more
+        rtf = sim.real_time_factor()
+        assert 0.0 < rtf and math.isfinite(rtf)
+        spin_until(g.executor, lambda: False, 0.3)  # (no condition: time passes)
+        assert sim.core.step_index == k_end  # no further step
+        assert sim.real_time_factor() == rtf  # frozen at the finish
+        g.until(lambda: sim_diag_with(t, finished=True, step=k_end), "the finished status")
+        if mode == "realtime":  # stepping at 1/dt until then
+            assert abs(rtf - 1.0) < 0.25
+    finally:
+        g.close()
+
+
 # ------------------------------------------------------------------ simulator: pushes
 def raw_push(dv, step: int) -> TwistStamped:
     msg = TwistStamped()
