@@ -187,18 +187,24 @@ STOP_POLL_PERIOD = 0.1
 FLUSH_TIMEOUT = 1.0
 
 
-def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
-    """Wait until every reliable publisher of ``node`` is acknowledged; False on timeout.
+FLUSH_POLL = Duration(nanoseconds=10_000_000)  # per publisher and round
 
-    A reader that died without leaving the graph never acknowledges: the wait
-    is bounded by ``timeout`` seconds for all publishers together.
+
+def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> list[str]:
+    """Wait until every reliable publisher of ``node`` is acknowledged.
+
+    Returns the topics still not acknowledged after ``timeout`` seconds ([] when
+    all are).  A reader that died without leaving the graph never acknowledges;
+    the publishers are polled in turn, so one such reader (say of
+    /parameter_events) does not use up the time the others get.
     """
+    pending = list(node.publishers)
     deadline = time.monotonic() + timeout
-    for publisher in node.publishers:
-        left = deadline - time.monotonic()
-        if left <= 0.0 or not publisher.wait_for_all_acked(Duration(seconds=left)):
-            return False
-    return True
+    while pending:
+        pending = [p for p in pending if not p.wait_for_all_acked(FLUSH_POLL)]
+        if time.monotonic() >= deadline:
+            break
+    return [p.topic_name for p in pending]
 
 
 class SignalFlag:
@@ -241,10 +247,16 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         executor.add_node(node)
         while flag.received is None and rclpy.ok():
             executor.spin_once(timeout_sec=STOP_POLL_PERIOD)
-        if rclpy.ok() and not flush_publishers(node):
-            node.get_logger().warn(
-                f"stopping with data not acknowledged by every reader after {FLUSH_TIMEOUT} s"
-            )
+        if rclpy.ok():
+            try:
+                unacknowledged = flush_publishers(node)
+            except RCLError as exc:  # e.g. the context shut down meanwhile
+                unacknowledged = [f"(flush failed: {exc})"]
+            if unacknowledged:
+                node.get_logger().warn(
+                    f"stopping after {FLUSH_TIMEOUT} s with data not acknowledged by every "
+                    f"reader on {', '.join(unacknowledged)}"
+                )
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:

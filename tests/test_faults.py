@@ -48,6 +48,7 @@ from quad2d_sim.base_node import (  # noqa: E402
     CONTROL_QOS,
     DIAGNOSTICS_TOPIC,
     DISTURBANCE_TOPIC,
+    FLUSH_TIMEOUT,
     MARKER_TOPIC,
     PLAN_TOPIC,
     STATE_TOPIC,
@@ -845,32 +846,51 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
 
 
 def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(graph):
-    """flush_publishers, run at every node's stop: True once acknowledged, bounded if never.
+    """flush_publishers, run at every node's stop: [] once acknowledged, bounded if never.
 
     A reader process stopped with SIGSTOP takes no data and acknowledges none,
     like one that hangs; the wait gives up after the timeout instead of hanging too.
     """
-    g = graph
+    g, obs = graph, graph.obs
     g.start_mpc("mpc")  # a reliable reader of the states
-    probe = Node("flush_probe", context=g.obs.context)
+    mpc = g.procs["mpc"]
+    probe = Node("flush_probe", context=obs.context)
     try:
         g.executor.add_node(probe)
         pub = probe.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
         g.until(lambda: pub.get_subscription_count() >= 2, "the MPC and the observer", 15.0)
         pub.publish(state_to_odometry(np.zeros(STATE_DIM), 0.0))
-        assert flush_publishers(probe, timeout=10.0)
+        assert flush_publishers(probe, timeout=10.0) == []
 
-        g.procs["mpc"].send_signal(signal.SIGSTOP)
+        mpc.send_signal(signal.SIGSTOP)
         try:
             pub.publish(state_to_odometry(np.zeros(STATE_DIM), DT))
             t0 = time.monotonic()
-            assert not flush_publishers(probe, timeout=0.5)
+            assert flush_publishers(probe, timeout=0.5) == [pub.topic_name]
             assert 0.45 <= time.monotonic() - t0 < 3.0
         finally:
-            g.procs["mpc"].send_signal(signal.SIGCONT)
-        assert flush_publishers(probe, timeout=10.0)  # the reader, running again, acknowledges
+            mpc.send_signal(signal.SIGCONT)
+        assert flush_publishers(probe, timeout=10.0) == []  # running again, it acknowledges
     finally:
         g.executor.remove_node(probe)
         probe.destroy_node()
+
+    # The same at a real stop: a simulator whose state reader hangs still exits,
+    # cleanly, after FLUSH_TIMEOUT, and says which topic was not acknowledged.
+    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
+    g.until(lambda: obs.last_step() >= 5, "five states", START_TIMEOUT)
+    mpc.send_signal(signal.SIGSTOP)
+    try:
+        k = obs.last_step()
+        g.until(lambda: obs.last_step() >= k + 3, "states the frozen MPC does not take", 5.0)
+        t0 = time.monotonic()
+        code = g.stop("sim")
+        took = time.monotonic() - t0
+    finally:
+        mpc.send_signal(signal.SIGCONT)
+    log = g.log("sim")
+    assert code == 0 and "Traceback" not in log, log
+    assert FLUSH_TIMEOUT <= took < FLUSH_TIMEOUT + 5.0, took
+    assert "not acknowledged" in log and STATE_TOPIC in log, log
     g.assert_alive("mpc")
     assert_clean_exit(g, "mpc")
