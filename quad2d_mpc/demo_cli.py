@@ -176,11 +176,16 @@ class Progress:
         rtf = float(self.sim.get("real_time_factor", "nan"))
         recent = sorted(self.solve_ms[-25:])
         solve = f"{recent[len(recent) // 2]:.1f} ms" if recent else "-"
-        loops = -(-steps // N_WAVE)
         rtf_text = f"x{rtf:.2f}" if math.isfinite(rtf) else "-"
+        loop = k // N_WAVE + 1
+        if steps > 0:
+            loops = -(-steps // N_WAVE)
+            loop_text = f"{min(loop, loops)}/{loops}"
+        else:
+            loop_text = str(loop)
         return (
             f"  sim time {t:6.2f} s ({rtf_text} real time)  step {k:4d}/{steps}  "
-            f"loop {min(k // N_WAVE + 1, loops)}/{loops}  MPC solve (median of last 25) {solve}"
+            f"loop {loop_text}  MPC solve (median of last 25) {solve}"
         )
 
     def close(self) -> None:

@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable
 from contextlib import contextmanager
 
+import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -45,3 +46,10 @@ def spin_until(
             return True
         executor.spin_once(timeout_sec=step)
     return condition()
+
+
+def arrival_rate_hz(times) -> float:
+    """Messages per second as a subscriber sees them: 1 / the median gap of the
+    arrival times, s.  (A reliable reader delivers in order, so a sample lost once
+    holds back the ones after it; such a burst shortens a first-to-last span.)"""
+    return 1.0 / float(np.median(np.diff(np.asarray(times, dtype=float))))

@@ -67,7 +67,12 @@ from quad2d_sim.model import (  # noqa: E402
     euler_step,
 )
 from quad2d_sim.simulation import PushSequence  # noqa: E402
-from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
+from tests.ros_helpers import (  # noqa: E402
+    arrival_rate_hz,
+    fresh_domain_id,
+    ros_context,
+    spin_until,
+)
 from tests.test_graph_lockstep import offline_run  # noqa: E402
 
 DT = 0.04
@@ -287,19 +292,15 @@ def assert_clean_exit(g: Graph, name: str) -> None:
 
 
 def rate_hz(states: list[tuple[float, int]]) -> float:
-    """The arrival rate here: 1 / the median gap (a burst of late-repaired samples,
-    e.g. the first ones before this reader's side of the match, would shorten a span)."""
-    return 1.0 / float(np.median(np.diff([t for t, _ in states])))
+    return arrival_rate_hz([t for t, _ in states])
 
 
-def simulator_params(
-    steps: int, subscribers: int, error_timeout: float = ERROR_TIMEOUT
-) -> tuple[str, ...]:
+def simulator_params(steps: int, subscribers: int) -> tuple[str, ...]:
     return (
         f"steps:={steps}",
         f"wait_for_subscribers:={subscribers}",
         f"command_warn_timeout:={WARN_TIMEOUT}",
-        f"command_error_timeout:={error_timeout}",
+        f"command_error_timeout:={ERROR_TIMEOUT}",
     )
 
 
@@ -646,9 +647,7 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     every QP is infeasible from the start (no plan yet: hover); realtime."""
     g, obs = graph, graph.obs
     g.start_mpc("mpc", "altitude_constraint:=hard", "py_min:=1.0")
-    # (a long error timeout: the first command waits for the MPC's thrust writer
-    # to match, which is discovery, not what this test is about)
-    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2, error_timeout=5.0))
+    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
     g.until(
         lambda: sum(d.level == LEVEL_ERROR for d in obs.mpc_diag) >= 25,
         "a second of fallback commands",
@@ -698,7 +697,14 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     x = states_by_step(obs)
     resting = np.array([x[k] for k in sorted(x) if k <= k_fail])
     assert len(resting) >= 25 and np.abs(resting).max() < 1e-9
-    assert not [d for d in obs.sim_diag if d.level == LEVEL_ERROR]  # commands kept coming
+    # Commands kept coming: once they flow, the simulator never went ERROR.  (Before
+    # the first one it may: that waits for the MPC's thrust writer to match.)
+    flowing = next(
+        i
+        for i, d in enumerate(obs.sim_diag)
+        if int(d.values["step"]) > 0 and float(d.values["seconds_since_command"]) < WARN_TIMEOUT
+    )
+    assert not [d for d in obs.sim_diag[flowing:] if d.level == LEVEL_ERROR]
 
     # Recovered: after the first tick that solved, no fallback again; converged solves.
     # (counted from the parameter service's answer: until then the bound was on)

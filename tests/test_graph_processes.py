@@ -11,7 +11,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
@@ -30,7 +29,7 @@ from quad2d_sim.base_node import (  # noqa: E402
     STATE_TOPIC,
     THRUST_TOPIC,
 )
-from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
+from tests.ros_helpers import arrival_rate_hz, fresh_domain_id, ros_context, spin_until  # noqa: E402
 
 STEPS = 260  # 10.4 s of sim time at dt = 0.04
 DT = 0.04
@@ -145,7 +144,7 @@ def test_realtime_graph_over_dds(tmp_path):
     sim_last = observer.sim_diag[-1]
     assert sim_last["finished"] == "True"
     assert abs(float(sim_last["real_time_factor"]) - 1.0) <= 0.02, sim_last
-    rate = 1.0 / float(np.median(np.diff(times)))
+    rate = arrival_rate_hz(times)
     assert abs(rate - 1.0 / DT) <= 0.02 / DT, f"state rate {rate:.3f} Hz"
 
     # Every state answered once, in order, within its deadline -- up to the
