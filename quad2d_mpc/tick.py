@@ -15,6 +15,7 @@ import numpy as np
 
 from quad2d_mpc.mpc import MPCController, MPCOutput
 from quad2d_sim.model import OMEGA, THETA
+from quad2d_sim.simulation import step_of_stamp
 
 # Beyond this many steps without a state, theta is unwrapped against the reference.
 MAX_UNWRAP_GAP = 25
@@ -59,13 +60,9 @@ class MPCTicker:
     _last_theta: float | None = None
     _last_omega: float = 0.0
 
-    @property
-    def dt_ns(self) -> int:
-        return int(round(self.controller.params.dt * 1e9))
-
     def step_of(self, stamp_ns: int) -> int:
         """Reference step of a state stamped ``stamp_ns`` (sim time)."""
-        return int(round(stamp_ns / self.dt_ns))
+        return step_of_stamp(stamp_ns, self.controller.params.dt)
 
     def theta_hint(self, step: int) -> float:
         """Where to unwrap a received angle (the quaternion only carries it modulo 2 pi).

@@ -185,8 +185,6 @@ STOP_POLL_PERIOD = 0.1
 # what it published: a reliable sample lost once is repaired only later, and
 # after destroy_node nothing can repair it (a recorder would miss the last state).
 FLUSH_TIMEOUT = 1.0
-
-
 FLUSH_POLL = Duration(nanoseconds=10_000_000)  # per publisher and round
 
 

@@ -27,7 +27,7 @@ from quad2d_sim.base_node import (
     run_node,
 )
 from quad2d_sim.errors import InvalidParameterError
-from quad2d_sim.simulation import PushSequence
+from quad2d_sim.simulation import PushSequence, step_of_stamp
 
 
 def disturbance_param_specs() -> list[ParamSpec]:
@@ -81,7 +81,7 @@ class DisturbanceNode(Node):
     def _on_state(self, msg: Odometry) -> None:
         cfg = self._params.config
         stamp_ns = time_to_nanoseconds(msg.header.stamp)
-        step = int(round(stamp_ns / (cfg["dt"] * 1e9)))
+        step = step_of_stamp(stamp_ns, cfg["dt"])
         if self._last_step is not None and step < self._last_step:
             self._sequence = self._new_sequence()  # the simulator restarted
         elif step == self._last_step and self._unsent:

@@ -17,6 +17,11 @@ from quad2d_sim.model import CONTROL_DIM, OMEGA, STATE_DIM, VX, VY, QuadrotorPar
 DISTURBED_STATES = (VX, VY, OMEGA)
 
 
+def step_of_stamp(stamp_ns: int, dt: float) -> int:
+    """Step index k of a sim-time stamp (integer ns) taken at ``k * dt`` seconds."""
+    return int(round(stamp_ns / (dt * 1e9)))
+
+
 def validate_command(u) -> np.ndarray:
     """A thrust command as a (2,) float array; raises InvalidInputError if malformed."""
     try:

@@ -69,7 +69,7 @@ from quad2d_sim.base_node import (
 )
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import STATE_DIM
-from quad2d_sim.simulation import SimulatorCore, validate_disturbance
+from quad2d_sim.simulation import SimulatorCore, step_of_stamp, validate_disturbance
 
 # A push stamped further ahead of the state than this (sim time) is refused:
 # nothing waits that long, and a wall-clock stamp would never come due.
@@ -217,7 +217,7 @@ class SimulatorNode(Node):
         self.fresh_command = True
 
     def _on_disturbance(self, msg: TwistStamped) -> None:
-        step = int(round(time_to_nanoseconds(msg.header.stamp) / (self.core.params.dt * 1e9)))
+        step = step_of_stamp(time_to_nanoseconds(msg.header.stamp), self.core.params.dt)
         try:
             push = validate_disturbance(msg_to_disturbance(msg), self.cfg["max_push"])
             lead = step - self.core.step_index

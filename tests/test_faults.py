@@ -475,7 +475,7 @@ def test_simulator_restarted_while_the_mpc_runs(graph):
     assert all(d.values["time_jumps"] == "1" for d in new)
     assert answered == sorted(set(answered)) and answered[-1] == steps
     # Few skipped, or one stall: the MPC was seen to stop answering for ~0.35 s
-    # once, 1-2 s into the new run, in 3 of ~30 runs here, solve times <= 15 ms
+    # once, 1-2 s into the new run, in 4 of ~32 runs here, solve times <= 15 ms
     # (cause not found; the suspect is Fast DDS matching the new simulator).
     gaps = [b - a - 1 for a, b in zip(answered, answered[1:]) if b - a > 1]
     few = sum(gaps) <= max(2, MISS_FRACTION * (steps + 1))
