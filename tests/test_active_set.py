@@ -13,30 +13,7 @@ from quad2d_mpc.qp_backend import PiqpBackend, make_backend
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
-
-
-def kkt_residuals(qp, d, m):
-    """Largest violation of each KKT condition of ``qp`` at (d, m), computed from QPData alone."""
-    r = qp.P @ d + qp.g + qp.A.T @ m.eq + m.box
-    g_viol = 0.0
-    comp = 0.0
-    if qp.G is not None:
-        r += qp.G.T @ m.ineq
-        gd = qp.G @ d - qp.h
-        g_viol = max(0.0, float(gd.max()))
-        comp = float(np.max(np.abs(m.ineq * gd)))
-        assert np.all(m.ineq >= 0.0)
-    lower, upper = m.box < 0.0, m.box > 0.0
-    # a negative box multiplier only at the lower bound, a positive one at the upper
-    comp = max(comp, float(np.max(np.abs(m.box[lower] * (d - qp.lb)[lower]), initial=0.0)))
-    comp = max(comp, float(np.max(np.abs(m.box[upper] * (qp.ub - d)[upper]), initial=0.0)))
-    return {
-        "stationarity": float(np.abs(r).max()),
-        "equality": float(np.abs(qp.A @ d - qp.b).max()),
-        "bounds": max(0.0, float(np.max(qp.lb - d)), float(np.max(d - qp.ub))),
-        "inequality": g_viol,
-        "complementarity": comp,
-    }
+from tests.qp_checks import assert_objective_not_above, kkt_residuals
 
 
 def assert_kkt(qp, res, tol=1e-8):
@@ -89,9 +66,9 @@ def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
         assert_kkt(qp, a)
         # PIQP stops at its own tolerance; the QPs are strictly convex, so one solution
         np.testing.assert_allclose(a.step, b.step, atol=2e-3)
-        obj_a = 0.5 * a.step @ (qp.P @ a.step) + qp.g @ a.step
-        obj_b = 0.5 * b.step @ (qp.P @ b.step) + qp.g @ b.step
-        assert obj_a <= obj_b + 1e-9 * (1.0 + abs(obj_b))
+        # PIQP's answer is feasible only to its tolerance, so its objective may be lower
+        # by what it violates: bound ours through the Lagrangian, not at 1e-9 relative
+        assert_objective_not_above(qp, a, b.step)
         if not a.extras["fallback"]:
             own += 1
             seen_states.update(np.unique(active_set._altitude_state).tolist())
@@ -124,9 +101,7 @@ def test_hard_altitude_plan_qp_matches_piqp():
     assert not a.extras["fallback"]
     # PIQP's answer is only complementary to ~1e-6, which moves its step by ~1e-3 here
     np.testing.assert_allclose(a.step, b.step, atol=2e-3)
-    obj_a = 0.5 * a.step @ (qp.P @ a.step) + qp.g @ a.step
-    obj_b = 0.5 * b.step @ (qp.P @ b.step) + qp.g @ b.step
-    assert obj_a <= obj_b + 1e-9 * abs(obj_b)
+    assert_objective_not_above(qp, a, b.step)
 
 
 def test_warm_start_from_own_multipliers_takes_one_solve(qps):
