@@ -10,16 +10,13 @@ from quad2d_mpc.qp_backend import QpsolversBackend, make_backend, solver_choices
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import QuadrotorParams
+from tests.qp_checks import objective
 
 # A tight reference through qpsolvers.  The QPs are nearly flat along some
 # directions (objective changes of 1e-9 for step changes of 4e-4), so the
 # optimal objective is compared tightly and the steps loosely.
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 400000}
 TOLERANCE = {"osqp": 2e-3, "osqp-persistent": 2e-3, "piqp-persistent": 1e-3}
-
-
-def objective(qp, d):
-    return 0.5 * d @ (qp.P @ d) + qp.g @ d
 
 
 def assert_feasible(qp, d, tol=1e-6):
