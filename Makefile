@@ -14,12 +14,15 @@ export ROS_HOME ?= $(CURDIR)/.ros
 export ROS_LOG_DIR ?= $(CURDIR)/.ros/log
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test lint bench plan clean
+.PHONY: demo test test-latest lint bench plan clean constraints
 
-$(STAMP): setup.cfg setup.py package.xml
+# constraints.txt pins every package to the versions CI last tested; setup.cfg
+# holds the ranges a user's `pip install .` may resolve (see docs/dependencies.md).
+$(STAMP): setup.cfg setup.py package.xml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[ros,test,crosscheck]"
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[ros,test,crosscheck]"
+	$(PY) tools/install_ros_layout.py --prefix $(VENV) > /dev/null
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -31,6 +34,26 @@ plan: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
+# The newest releases setup.cfg allows (LATEST_FLAGS=--unbounded: newer than our
+# upper bounds too), in a venv of their own, through the same tests.
+LATEST_VENV  ?= .venv-latest
+LATEST_FLAGS ?=
+test-latest:
+	rm -rf $(LATEST_VENV)
+	$(PYTHON) -m venv $(LATEST_VENV)
+	$(LATEST_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(PYTHON) tools/requirements.py $(LATEST_FLAGS) > $(LATEST_VENV)/requirements.txt
+	$(LATEST_VENV)/bin/python -m pip install --quiet --upgrade -r $(LATEST_VENV)/requirements.txt
+	$(LATEST_VENV)/bin/python -m pip install --quiet --no-deps -e .
+	$(LATEST_VENV)/bin/python tools/install_ros_layout.py --prefix $(LATEST_VENV) > /dev/null
+	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/tested.txt
+	$(LATEST_VENV)/bin/python -m pytest -q tests
+	@echo "test-latest passed with the versions in $(LATEST_VENV)/tested.txt"
+
+# Refresh the pins from the current .venv (after `make test-latest` passed, say).
+constraints: $(STAMP)
+	$(PY) -m pip freeze --exclude-editable > constraints.txt
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
@@ -38,4 +61,4 @@ bench: $(STAMP)
 	$(PY) bench/bench_plan.py --repeats 10
 
 clean:
-	rm -rf $(VENV) .ros build install log runs plan *.egg-info
+	rm -rf $(VENV) $(LATEST_VENV) .ros build install log runs plan *.egg-info

@@ -69,24 +69,33 @@ def test_visualization_configs_are_installed(colcon_install):
     assert shown == {"quad2d/markers", "quad2d/plan", "quad2d/reference"}
 
 
-@pytest.mark.parametrize("exe", EXECUTABLES)
-def test_executables_in_lib_quad2d(colcon_install, exe):
-    path = colcon_install / "lib" / "quad2d" / exe
+def ros2_run(prefix: Path, exe: str, env: dict[str, str], interpreter: list[str]) -> None:
+    """Find ``exe`` as ``ros2 run quad2d <exe>`` does (the package's prefix from the ament
+    index on AMENT_PREFIX_PATH, then an executable file lib/quad2d/<exe> under it), run it
+    and check that it starts: a tool prints its usage, a node refuses a bad parameter."""
+    env = {**env, "AMENT_PREFIX_PATH": str(prefix)}
+    found = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from ament_index_python.packages import get_package_prefix; "
+            "print(get_package_prefix('quad2d'))",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert found.returncode == 0, found.stderr
+    path = Path(found.stdout.strip()) / "lib" / "quad2d" / exe
     assert path.is_file() and os.access(path, os.X_OK)
-    site = next((colcon_install / "lib").glob("python3*/site-packages"))
-    env = {
-        **os.environ,
-        "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
-        "AMENT_PREFIX_PATH": str(colcon_install),
-    }
-    # What `ros2 run quad2d <exe>` does: find lib/<pkg>/<exe> under the prefix, run it.
     if exe in ("plan", "record", "report", "demo"):
         args = ["--help"]
     else:  # a node: it starts, reads its parameters and refuses a bad one by name
         bad = "period_steps:=0" if exe == "disturbance" else "dt:=-1.0"
         args = ["--ros-args", "-p", bad]
     done = subprocess.run(
-        [sys.executable, str(path), *args],
+        [*interpreter, str(path), *args],
         env=env,
         capture_output=True,
         text=True,
@@ -99,12 +108,59 @@ def test_executables_in_lib_quad2d(colcon_install, exe):
     else:
         assert done.returncode == 2, done.stderr
         assert args[-1].split(":=")[0] in done.stderr
+
+
+@pytest.mark.parametrize("exe", EXECUTABLES)
+def test_executables_in_lib_quad2d(colcon_install, exe):
+    site = next((colcon_install / "lib").glob("python3*/site-packages"))
+    env = {
+        **os.environ,
+        "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+    }
+    ros2_run(colcon_install, exe, env, [sys.executable])
     imported = subprocess.run(
         [sys.executable, "-c", "import quad2d_mpc, sys; print(quad2d_mpc.__file__)"],
-        env=env,
+        env={**env, "AMENT_PREFIX_PATH": str(colcon_install)},
         capture_output=True,
         text=True,
         cwd="/",
         timeout=60,
     )
     assert str(site) in imported.stdout  # the installed copy, not the checkout
+
+
+@pytest.fixture(scope="module")
+def editable_prefix(tmp_path_factory):
+    """What `make` adds to its editable venv: the data files, wrappers on this Python."""
+    prefix = tmp_path_factory.mktemp("venv-prefix")
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tools" / "install_ros_layout.py"),
+            "--prefix",
+            str(prefix),
+            "--python",
+            sys.executable,
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    return prefix
+
+
+@pytest.mark.parametrize("exe", EXECUTABLES)
+def test_ros2_run_finds_the_editable_install(editable_prefix, exe):
+    # run as ros2 run does: exec the file itself, so its #! line picks the interpreter
+    ros2_run(editable_prefix, exe, dict(os.environ), [])
+
+
+def test_make_venv_has_what_ros2_run_needs():
+    if Path(sys.prefix).resolve() != (ROOT / ".venv").resolve():
+        pytest.skip("not running in the Makefile's .venv")
+    prefix = Path(sys.prefix)
+    assert (prefix / "share/ament_index/resource_index/packages/quad2d").is_file()
+    for exe in EXECUTABLES:
+        wrapper = prefix / "lib" / "quad2d" / exe
+        assert os.access(wrapper, os.X_OK)
+        assert wrapper.read_text().splitlines()[0] == f"#!{prefix / 'bin' / 'python'}"
