@@ -93,7 +93,7 @@ def _prepare_path(path: str | Path) -> Path:
     return out
 
 
-def _draw_events(ax: plt.Axes, events: Sequence[float] | None) -> None:
+def draw_events(ax: plt.Axes, events: Sequence[float] | None) -> None:
     """Thin vertical lines at the disturbance instants, one legend entry."""
     if events is None:
         return
@@ -177,7 +177,7 @@ def plot_states(
         ax.plot(t, states[:, k], color="tab:blue", label="actual")
         if ref is not None:
             ax.plot(t, ref[:, k], "--", color="tab:orange", label="reference")
-        _draw_events(ax, events)
+        draw_events(ax, events)
         ax.set_xlabel("time [s]")
         ax.set_ylabel(f"{name} [{unit}]")
         label = _STATE_LABELS.get(name, name)
@@ -222,7 +222,7 @@ def plot_controls(
     ax.step(t, thrust[:, 1], where="post", color="tab:green", label="$u_2$")
     ax.axhline(thrust_min, linestyle="--", color="gray", linewidth=1.0, label="bounds")
     ax.axhline(thrust_max, linestyle="--", color="gray", linewidth=1.0)
-    _draw_events(ax, events)
+    draw_events(ax, events)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("thrust [N]")
     ax.set_title(title or "rotor thrusts")

@@ -54,6 +54,7 @@ from quad2d_sim.base_node import (
     model_param_specs,
     params_from,
     run_node,
+    wait_for_subscribers_spec,
 )
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 
@@ -168,6 +169,7 @@ def mpc_param_specs() -> list[ParamSpec]:
             "workspace or a qpsolvers solver name",
             choices=("auto", *solver_choices()),
         ),
+        wait_for_subscribers_spec(THRUST_TOPIC, "answer states"),
     ]
 
 
@@ -297,7 +299,8 @@ class MpcNode(Node):
             self._solve_gc.trigger()
 
     def _solve_pending(self) -> None:
-        if self._pending is None or self.thrust_pub.get_subscription_count() == 0:
+        wanted = max(1, self._params.values["wait_for_subscribers"])
+        if self._pending is None or self.thrust_pub.get_subscription_count() < wanted:
             return
         msg, self._pending = self._pending, None
         ticker = self.ticker

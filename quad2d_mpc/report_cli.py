@@ -9,8 +9,11 @@ topics were recorded, and writes a report folder:
   ``path.png``; ``solve_time.png`` (per tick, against the budget),
   ``solve_time_hist.png`` and ``sqp_iterations.png`` when the MPC's
   diagnostics were recorded; ``animation.gif`` (and ``.mp4`` with ffmpeg);
+* ``cost.png`` -- the MPC's horizon cost per tick with the push instants;
 * ``summary.json`` and ``summary.md`` -- tracking errors, thrust range, solve
-  times, counters, message counts.
+  times, counters, message counts, and whether the run is complete
+  (:mod:`quad2d_mpc.completeness`: every state, command and push the nodes
+  sent is in the bag; ``--require-complete`` exits 1 when not).
 
 Only files are read: no rclpy, no ROS graph.  Messages are deserialized by
 rosbags into its own dataclasses, whose field names are those of the ROS
@@ -51,6 +54,7 @@ import numpy as np
 
 from quad2d_mpc import figures  # selects the non-interactive Agg backend
 from quad2d_mpc.closed_loop import loop_metrics
+from quad2d_mpc.completeness import check_run, step_ranges
 from quad2d_mpc.reference import N_WAVE, ReferenceMode, loop_reference, parse_reference_mode
 from quad2d_msgs_util import (
     NS_PER_S,
@@ -61,6 +65,19 @@ from quad2d_msgs_util import (
     odometry_to_state,
     time_to_nanoseconds,
     unwrap_to_hint,
+)
+from quad2d_msgs_util.topics import (
+    CLOCK_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    DIAGNOSTICS_TYPE,
+    DISTURBANCE_TOPIC,
+    DISTURBANCE_TYPE,
+    ODOMETRY_TYPE,
+    PLAN_TOPIC,
+    REFERENCE_TOPIC,
+    STATE_TOPIC,
+    THRUST_TOPIC,
+    THRUST_TYPE,
 )
 from quad2d_sim.errors import InvalidInputError, Quad2dError
 from quad2d_sim.model import THETA, QuadrotorParams
@@ -80,21 +97,6 @@ __all__ = [
     "read_run",
     "summary_markdown",
 ]
-
-# The graph's topic names (as in quad2d_sim.base_node, which imports rclpy, so
-# they are repeated here rather than imported).
-STATE_SUFFIX = "quad2d/state"
-THRUST_SUFFIX = "quad2d/thrust"
-DISTURBANCE_SUFFIX = "quad2d/disturbance"
-PLAN_SUFFIX = "quad2d/plan"
-REFERENCE_SUFFIX = "quad2d/reference"
-DIAGNOSTICS_TOPIC = "/diagnostics"
-CLOCK_TOPIC = "/clock"
-
-ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
-THRUST_TYPE = "std_msgs/msg/Float64MultiArray"
-DISTURBANCE_TYPE = "geometry_msgs/msg/TwistStamped"
-DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 
 MPC_STATUS_SUFFIX = "mpc"
 SIMULATOR_STATUS_SUFFIX = "simulator"
@@ -165,6 +167,7 @@ class Run:
     pushes: np.ndarray  # (P, 3) (dvx, dvy, domega) in m/s, m/s, rad/s
     diagnostics: list[DiagnosticRecord] = field(default_factory=list)
     duplicate_states: int = 0  # messages with an already seen stamp (re-sent states)
+    conflicting_states: int = 0  # of those, copies that differ from the first one
     duplicate_pushes: int = 0  # a push again, same stamp and values (re-sent; applied once)
     rejected: dict[str, int] = field(default_factory=dict)  # role -> unreadable messages
 
@@ -229,30 +232,30 @@ def _resolve_topics(
     names = {_normalize_topic(t): t for t in topic_types}
     if namespace is not None:
         namespace = namespace.strip("/")
-        wanted = _in_namespace(namespace, STATE_SUFFIX)
+        wanted = _in_namespace(namespace, STATE_TOPIC)
         if wanted not in names:
-            found = sorted(t for t in names if t.endswith("/" + STATE_SUFFIX))
+            found = sorted(t for t in names if t.endswith("/" + STATE_TOPIC))
             raise ReportError(
                 f"the bag has no {wanted} topic"
                 + (f" (state topics found: {', '.join(found)})" if found else "")
             )
     else:
-        found = sorted(t for t in names if t.endswith("/" + STATE_SUFFIX))
+        found = sorted(t for t in names if t.endswith("/" + STATE_TOPIC))
         if not found:
             listed = ", ".join(sorted(names)) or "none"
-            raise ReportError(f"the bag has no {STATE_SUFFIX} topic (topics: {listed})")
+            raise ReportError(f"the bag has no {STATE_TOPIC} topic (topics: {listed})")
         if len(found) > 1:
             raise ReportError(
                 f"the bag has several state topics ({', '.join(found)}); "
                 "choose one with --namespace"
             )
-        namespace = _namespace_of(found[0], "/" + STATE_SUFFIX)
+        namespace = _namespace_of(found[0], "/" + STATE_TOPIC)
     roles = {
-        "state": _in_namespace(namespace, STATE_SUFFIX),
-        "thrust": _in_namespace(namespace, THRUST_SUFFIX),
-        "disturbance": _in_namespace(namespace, DISTURBANCE_SUFFIX),
-        "plan": _in_namespace(namespace, PLAN_SUFFIX),
-        "reference": _in_namespace(namespace, REFERENCE_SUFFIX),
+        "state": _in_namespace(namespace, STATE_TOPIC),
+        "thrust": _in_namespace(namespace, THRUST_TOPIC),
+        "disturbance": _in_namespace(namespace, DISTURBANCE_TOPIC),
+        "plan": _in_namespace(namespace, PLAN_TOPIC),
+        "reference": _in_namespace(namespace, REFERENCE_TOPIC),
         "clock": CLOCK_TOPIC,
     }
     local_diag = _in_namespace(namespace, "diagnostics")
@@ -380,9 +383,12 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
     # Stable sort by stamp; keep the first copy of a re-sent state.
     raw_states.sort(key=lambda item: item[0])
     kept = [raw_states[0]]
+    conflicting = 0
     for item in raw_states[1:]:
         if item[0] != kept[-1][0]:
             kept.append(item)
+        elif not np.array_equal(item[2], kept[-1][2]):
+            conflicting += 1
     stamps_ns = np.array([stamp for stamp, _, _ in kept], dtype=np.int64)
     states = np.array([s for _, _, s in kept])
     for i in range(1, states.shape[0]):
@@ -405,6 +411,7 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
         pushes=np.array(pushes, dtype=float).reshape(-1, 3),
         diagnostics=diagnostics,
         duplicate_states=len(raw_states) - len(kept),
+        conflicting_states=conflicting,
         duplicate_pushes=duplicate_pushes,
         rejected=rejected,
     )
@@ -418,6 +425,7 @@ class MpcTicks:
     step: np.ndarray
     solve_time_ms: np.ndarray
     sqp_iterations: np.ndarray
+    cost: np.ndarray  # the SQP's converged (or last) cost of the horizon problem
     budget_ms: np.ndarray
     last: DiagnosticRecord | None  # the last MPC status with counters
 
@@ -434,6 +442,7 @@ def mpc_ticks(run: Run, dt: float) -> MpcTicks:
         step=step,
         solve_time_ms=np.array([r.number("solve_time_ms") for r in records]),
         sqp_iterations=np.array([r.number("sqp_iterations") for r in records]),
+        cost=np.array([r.number("cost") for r in records]),
         budget_ms=np.array([r.number("budget_ms") for r in records]),
         last=with_counters[-1] if with_counters else None,
     )
@@ -496,6 +505,25 @@ def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -
     ax.set_title("SQP iterations per tick")
     ax.set_ylim(bottom=0.0)
     ax.grid(True, alpha=0.4)
+    fig.tight_layout()
+    return figures.save_figure(fig, out_path, dpi=100)
+
+
+def plot_costs(
+    t: np.ndarray, cost: np.ndarray, out_path: Path, events: np.ndarray | None = None
+) -> Path:
+    """The MPC's horizon cost per tick (log scale when all positive), with the push instants."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, cost, color="tab:blue", linewidth=1.0, label="horizon cost")
+    finite = cost[np.isfinite(cost)]
+    if finite.size and np.all(finite > 0.0):
+        ax.set_yscale("log")
+    figures.draw_events(ax, events)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("cost")
+    ax.set_title("MPC cost per tick (the SQP's objective over the horizon)")
+    ax.grid(True, alpha=0.4)
+    ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
     return figures.save_figure(fig, out_path, dpi=100)
 
@@ -623,6 +651,7 @@ def build_report(
     written.append(figures.plot_path(x, x_ref, out / "path.png", title="path"))
 
     ticks = mpc_ticks(run, dt)
+    check = check_run(run, dt)
     sim_records = run.simulator_diagnostics()
     sim_last = sim_records[-1] if sim_records else None
     sim_mode = sim_last.values.get("mode") if sim_last else None
@@ -641,6 +670,7 @@ def build_report(
         written.append(
             plot_sqp_iterations(ticks.time_s, ticks.sqp_iterations, out / "sqp_iterations.png")
         )
+        written.append(plot_costs(ticks.time_s, ticks.cost, out / "cost.png", events))
     if animation:
         written += figures.animate(
             x,
@@ -709,6 +739,9 @@ def build_report(
         "mpc_status_levels": _level_counts(run.mpc_diagnostics()),
         "simulator_mode": sim_mode,
         "simulator_last_diagnostics": sim_last.values if sim_last else None,
+        "stale_ticks": _counter(sim_last, "stale_ticks"),
+        "completeness": asdict(check),
+        "complete": check.complete,
         "out_dir": str(out),
     }
     json_path, md_path = out / "summary.json", out / "summary.md"
@@ -732,6 +765,13 @@ def _fmt(value, spec: str = ".4f", unit: str = "") -> str:
     if value is None:
         return "n/a"
     return f"{value:{spec}}{' ' + unit if unit else ''}"
+
+
+def _skipped_text(c: dict) -> str:
+    skipped = c["skipped_ticks"]
+    if c["commands_published"] is None:
+        return "n/a (no MPC diagnostics)"
+    return f"{len(skipped)}" + (f" (steps {step_ranges(skipped)})" if skipped else "")
 
 
 def summary_markdown(s: dict) -> str:
@@ -781,6 +821,12 @@ def summary_markdown(s: dict) -> str:
         ("deadline misses", _fmt(s["deadline_misses"], "d")),
         ("fallbacks", _fmt(s["fallbacks"], "d")),
         ("not converged", _fmt(s["not_converged"], "d")),
+        ("stale ticks (simulator stepped without a fresh command)", _fmt(s["stale_ticks"], "d")),
+        ("skipped ticks (states the MPC did not answer)", _skipped_text(s["completeness"])),
+        (
+            "complete",
+            "yes" if s["complete"] else "**NO**: " + "; ".join(s["completeness"]["problems"]),
+        ),
     ]
     lines = [
         "# quad2d run report",
@@ -836,6 +882,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--max-frames", type=int, default=150, help="most animation frames (default 150)"
     )
+    parser.add_argument(
+        "--require-complete",
+        action="store_true",
+        help="exit 1 when the bag misses states, commands or pushes (see summary.md)",
+    )
     return parser
 
 
@@ -866,7 +917,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(summary_markdown(summary))
     print(f"report: {summary['out_dir']}")
-    return 0
+    for problem in summary["completeness"]["problems"]:
+        print(f"quad2d-report: incomplete: {problem}", file=sys.stderr)
+    return 1 if args.require_complete and not summary["complete"] else 0
 
 
 if __name__ == "__main__":

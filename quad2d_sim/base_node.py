@@ -28,17 +28,17 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from quad2d_msgs_util.topics import (  # noqa: F401 - the nodes take the names from here
+    CLOCK_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    DISTURBANCE_TOPIC,
+    MARKER_TOPIC,
+    PLAN_TOPIC,
+    REFERENCE_TOPIC,
+    STATE_TOPIC,
+    THRUST_TOPIC,
+)
 from quad2d_sim.errors import InvalidParameterError
-
-# Relative names, so `--ros-args -r __ns:=/robot1` moves them all.
-STATE_TOPIC = "quad2d/state"
-THRUST_TOPIC = "quad2d/thrust"
-DISTURBANCE_TOPIC = "quad2d/disturbance"
-PLAN_TOPIC = "quad2d/plan"
-REFERENCE_TOPIC = "quad2d/reference"
-MARKER_TOPIC = "quad2d/markers"
-CLOCK_TOPIC = "/clock"
-DIAGNOSTICS_TOPIC = "/diagnostics"
 
 # State, thrust and disturbance: reliable and deep enough that a lockstep
 # hand-shake never loses a message and a recorder keeps up; volatile, since a
@@ -291,6 +291,19 @@ def params_from(values: dict[str, Any]):
         dt=values["dt"],
         thrust_min=values["thrust_min"],
         thrust_max=values["thrust_max"],
+    )
+
+
+def wait_for_subscribers_spec(topic: str, what: str, read_only: bool = True) -> ParamSpec:
+    """``wait_for_subscribers``: publish on ``topic`` only once it has this many matched
+    subscribers (the writer's side of the match: a sample written then reaches them)."""
+    return ParamSpec(
+        "wait_for_subscribers",
+        1,
+        f"{what} only once {topic} has this many matched subscribers",
+        0,
+        1000,
+        read_only=read_only,
     )
 
 

@@ -25,6 +25,7 @@ from quad2d_sim.base_node import (
     ParameterSet,
     ParamSpec,
     run_node,
+    wait_for_subscribers_spec,
 )
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.simulation import PushSequence, step_of_stamp
@@ -39,6 +40,7 @@ def disturbance_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec("seed", 0, "random seed (reproducible sequence)", 0, 2**31 - 1),
         ParamSpec("enabled", True, "publish pushes at all"),
+        wait_for_subscribers_spec(DISTURBANCE_TOPIC, "publish pushes"),
     ]
 
 
@@ -64,7 +66,8 @@ class DisturbanceNode(Node):
         self.create_timer(0.02, self._flush)
 
     def _flush(self) -> None:
-        if self._unsent and self.pub.get_subscription_count() > 0:
+        wanted = max(1, self._params.config["wait_for_subscribers"])
+        if self._unsent and self.pub.get_subscription_count() >= wanted:
             for msg in self._unsent:
                 self.pub.publish(msg)
             self.published += len(self._unsent)

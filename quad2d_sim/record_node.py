@@ -15,12 +15,21 @@ Choices, and why:
   node's namespace and remappings, so ``quad2d/state`` with
   ``--ros-args -r __ns:=/robot1`` is ``/robot1/quad2d/state``).  Without
   names: every topic under the node's namespace whose name contains
-  ``quad2d/``, plus ``/clock`` and ``/diagnostics``.  The graph is re-checked
-  every 0.5 s (wall clock), so topics that appear later are picked up.
-- **Types.** Taken from the graph: a topic is subscribed once it has a
-  publisher, with the type that publisher announces
+  ``quad2d/``, plus ``/clock`` and ``/diagnostics``.
+- **When.** The stack's own topics (``quad2d_msgs_util.topics``) are
+  subscribed at start, with their known types and the QoS their publishers
+  use, so the recorder listens before the first message is published: a
+  publisher that starts later matches a reader that is already there.  Other
+  topics are subscribed once the graph shows a publisher (re-checked every
+  0.5 s of wall clock), with the type that publisher announces
   (``get_publishers_info_by_topic``).  Subscriptions are ``raw=True``: the
   serialized CDR bytes go into the bag as received, never deserialized.
+- **Status.** Every second, and whenever a count of matched publishers
+  changes, the recorder publishes its status on ``/diagnostics`` (name
+  ``quad2d_recorder``): ``publishers <topic>`` (matched publishers of its
+  subscription, the reader's side of the match) and ``messages <topic>`` for
+  every recorded topic.  ``quad2d-demo`` starts the simulator only once the
+  recorder has matched the other nodes' writers.
 - **Message definition and type hash** (what ``ros2 bag`` needs to play a
   topic) come from rosbags' Jazzy typestore
   (``get_typestore(Stores.ROS2_JAZZY)``: ``generate_msgdef`` gives the
@@ -34,7 +43,8 @@ Choices, and why:
   simulator's topics are), best-effort as soon as one is best-effort (a
   reliable subscription would not match it); transient-local when every
   publisher is transient-local, volatile otherwise.  The publishers' profiles
-  are stored as the topic's ``offered_qos_profiles``, as ``ros2 bag`` does.  A
+  are stored as the topic's ``offered_qos_profiles``, as ``ros2 bag`` does (for a
+  topic subscribed at start: the profile our nodes publish it with).  A
   publisher that appears later with an incompatible profile is logged.
 - **Timestamps.** Each message is stamped with its receive time, in ns, on the
   node's ROS clock: wall time, or sim time with ``-p use_sim_time:=true``.
@@ -51,6 +61,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -60,6 +71,7 @@ from typing import Any
 
 import rclpy
 import rclpy.exceptions
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -86,11 +98,21 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
-from quad2d_sim.base_node import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, SignalFlag
+from quad2d_msgs_util import LEVEL_OK, diagnostic_array, diagnostic_status
+from quad2d_msgs_util.topics import CONTROL_TOPICS, TOPIC_TYPES, our_topic
+from quad2d_sim.base_node import (
+    CLOCK_TOPIC,
+    CONTROL_QOS,
+    DEFAULT_QOS,
+    DIAGNOSTICS_TOPIC,
+    SignalFlag,
+)
 from quad2d_sim.errors import InvalidParameterError
 
 RECORD_DEPTH = 1000
 DISCOVERY_PERIOD = 0.5  # s, wall clock
+STATUS_CHECK_PERIOD = 0.1  # s, wall clock: how soon a new match is reported
+STATUS_PERIOD = 1.0  # s, wall clock: the status also goes out this often
 QUAD2D_MARK = "quad2d/"
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 
@@ -184,6 +206,7 @@ class RecorderNode(Node):
         depth: int = RECORD_DEPTH,
         discovery_period: float = DISCOVERY_PERIOD,
         node_name: str = "quad2d_recorder",
+        publish_status: bool = True,
         **kwargs: Any,
     ):
         if storage not in STORAGES:
@@ -214,9 +237,18 @@ class RecorderNode(Node):
         )
         self._writer.open()
         self._started = time.monotonic()
-        self._discovery_timer = self.create_timer(
-            discovery_period, self.discover, clock=Clock(clock_type=ClockType.STEADY_TIME)
-        )
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._discovery_timer = self.create_timer(discovery_period, self.discover, clock=steady)
+        self._status_sent: tuple[dict[str, int], float] = ({}, -math.inf)
+        self._status_timer = None
+        if publish_status:
+            self._status_pub = self.create_publisher(
+                DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS
+            )
+            self._status_timer = self.create_timer(
+                STATUS_CHECK_PERIOD, self._publish_status, clock=steady
+            )
+        self._subscribe_known()
         self.discover()
 
     # --- state ---------------------------------------------------------------
@@ -248,6 +280,38 @@ class RecorderNode(Node):
             self._warned.add((topic, what))
             self.get_logger().warning(text)
 
+    def _subscribe_known(self) -> None:
+        """Subscribe at once to the wanted topics of ours, with their known types."""
+        if self._explicit is not None:
+            names = self._explicit
+        else:
+            names = [self.resolve_topic_name(t) for t in TOPIC_TYPES]
+        for name in names:
+            ours = our_topic(name)
+            if ours is not None and self.wanted(name) and name not in self._subscriptions_by_topic:
+                qos = CONTROL_QOS if ours in CONTROL_TOPICS else DEFAULT_QOS
+                self._subscribe(name, TOPIC_TYPES[ours], [qos])
+
+    def matched_publishers(self) -> dict[str, int]:
+        """Per recorded topic, the publishers its subscription has matched."""
+        return {n: s.get_publisher_count() for n, s in self._subscriptions_by_topic.items()}
+
+    def _publish_status(self) -> None:
+        if self.done:
+            return
+        matched = self.matched_publishers()
+        last, sent_at = self._status_sent
+        now = time.monotonic()
+        if matched == last and now - sent_at < STATUS_PERIOD:
+            return
+        self._status_sent = (matched, now)
+        values: dict[str, Any] = {f"publishers {n}": c for n, c in sorted(matched.items())}
+        values.update({f"messages {n}": c for n, c in sorted(self.message_counts.items())})
+        name = f"{self.get_namespace().rstrip('/')}/{self.get_name()}".lstrip("/")
+        status = diagnostic_status(name, LEVEL_OK, "recording", values, hardware_id="quad2d")
+        stamp = self.get_clock().now().nanoseconds * 1e-9
+        self._status_pub.publish(diagnostic_array([status], stamp))
+
     def discover(self) -> None:
         """Subscribe to every wanted topic that has a publisher and is not recorded yet."""
         if self.done:
@@ -259,9 +323,9 @@ class RecorderNode(Node):
             if name in self._subscriptions_by_topic:
                 self._check_late_publishers(name, publishers)
             elif publishers:
-                self._subscribe(name, publishers)
+                self._subscribe_discovered(name, publishers)
 
-    def _subscribe(self, name: str, publishers: Sequence[Any]) -> None:
+    def _subscribe_discovered(self, name: str, publishers: Sequence[Any]) -> None:
         msgtype = publishers[0].topic_type
         others = sorted({p.topic_type for p in publishers} - {msgtype})
         if others:
@@ -269,6 +333,13 @@ class RecorderNode(Node):
                 name, "types", f"{name}: several types published, recording {msgtype} only"
             )
         publishers = [p for p in publishers if p.topic_type == msgtype]
+        self._subscribe(name, msgtype, [p.qos_profile for p in publishers])
+
+    def _subscribe(self, name: str, msgtype: str, offered: Sequence[QoSProfile]) -> None:
+        """Record ``name`` as ``msgtype``, matching the ``offered`` publisher profiles.
+
+        The bag gets the topic with its first message (a topic never published
+        stays out of it, as with ``ros2 bag record``)."""
         store = typestore()
         if msgtype not in store.types:
             self._warn_once(name, "unknown", f"{name}: type {msgtype} unknown, not recorded")
@@ -278,31 +349,11 @@ class RecorderNode(Node):
         except (ImportError, AttributeError):
             self._warn_once(name, "import", f"{name}: cannot import {msgtype}, not recorded")
             return
-        msgdef, _ = store.generate_msgdef(msgtype, ros_version=2)
-        rihs01 = store.hash_rihs01(msgtype)
-        announced = {str(p.topic_type_hash) for p in publishers} - {""}
-        if announced and announced != {rihs01}:
-            self._warn_once(
-                name,
-                "hash",
-                f"{name}: publisher type hash {sorted(announced)} differs from the "
-                f"typestore's {rihs01} for {msgtype}; the bag's definition may not match",
-            )
-        offered = [p.qos_profile for p in publishers]
         qos = subscription_qos(offered, self.depth)
-        assert self._writer is not None
-        connection = self._writer.add_connection(
-            name,
-            msgtype,
-            msgdef=msgdef,
-            rihs01=rihs01,
-            offered_qos_profiles=[bag_qos(q) for q in offered],
-        )
-        self.message_counts[name] = 0
         self.topic_types[name] = msgtype
         self._sub_qos[name] = qos
         self._subscriptions_by_topic[name] = self.create_subscription(
-            cls, name, self._callback(name, connection), qos, raw=True
+            cls, name, self._callback(name, offered), qos, raw=True
         )
         self.get_logger().info(
             f"recording {name} ({msgtype}, {ReliabilityPolicy(qos.reliability).name.lower()}, "
@@ -321,11 +372,43 @@ class RecorderNode(Node):
                     name, "qos", f"{name}: a publisher's QoS does not match ours: {reason}"
                 )
 
-    def _callback(self, name: str, connection: Any):
+    def _add_connection(self, name: str, assumed: Sequence[QoSProfile]) -> Any:
+        """The bag's connection for ``name``, with the definition, hash and the profiles
+        its publishers offer now (``assumed`` if the graph shows none of them)."""
+        msgtype = self.topic_types[name]
+        store = typestore()
+        msgdef, _ = store.generate_msgdef(msgtype, ros_version=2)
+        rihs01 = store.hash_rihs01(msgtype)
+        publishers = [p for p in self.get_publishers_info_by_topic(name) if p.topic_type == msgtype]
+        announced = {str(p.topic_type_hash) for p in publishers} - {""}
+        if announced and announced != {rihs01}:
+            self._warn_once(
+                name,
+                "hash",
+                f"{name}: publisher type hash {sorted(announced)} differs from the "
+                f"typestore's {rihs01} for {msgtype}; the bag's definition may not match",
+            )
+        offered = [p.qos_profile for p in publishers] or list(assumed)
+        assert self._writer is not None
+        return self._writer.add_connection(
+            name,
+            msgtype,
+            msgdef=msgdef,
+            rihs01=rihs01,
+            offered_qos_profiles=[bag_qos(q) for q in offered],
+        )
+
+    def _callback(self, name: str, offered: Sequence[QoSProfile]):
+        connection = None
+
         def on_message(data: bytes) -> None:
+            nonlocal connection
             if self.done:
                 return
             stamp = self.get_clock().now().nanoseconds
+            if connection is None:
+                connection = self._add_connection(name, offered)
+                self.message_counts[name] = 0
             self._writer.write(connection, stamp, data)
             self.message_counts[name] += 1
             self.total += 1
@@ -349,6 +432,8 @@ class RecorderNode(Node):
                 self.destroy_subscription(sub)
             self._subscriptions_by_topic.clear()
             self.destroy_timer(self._discovery_timer)
+            if self._status_timer is not None:
+                self.destroy_timer(self._status_timer)
         finally:
             writer.close()
 
@@ -402,6 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", choices=sorted(STORAGES), default="mcap")
     p.add_argument("--duration", type=_positive(float), metavar="S", help="stop after S s")
     p.add_argument("--max-messages", type=_positive(int), metavar="N", help="stop after N messages")
+    p.add_argument("--no-status", action="store_true", help="publish no status on /diagnostics")
     p.add_argument(
         "topics",
         nargs="*",
@@ -428,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
             storage=opts.storage,
             duration=opts.duration,
             max_messages=opts.max_messages,
+            publish_status=not opts.no_status,
         )
         executor = SingleThreadedExecutor()
         executor.add_node(node)

@@ -18,8 +18,15 @@ k + 1; one that arrives later is applied after the next step and counted
 (``late_disturbances``), one stamped ahead waits for its step.
 
 In both modes nothing happens until the state topic has
-``wait_for_subscribers`` matched subscribers (default 1, 0 = start at once):
-then state 0 goes out and stepping starts.
+``wait_for_subscribers`` matched subscribers (default 1, 0 = start at once)
+and, with ``wait_for_controller`` (default off, so a bare simulator runs on
+its own), until a thrust publisher has matched the simulator's thrust
+subscription: then state 0 goes out.  Matching is asymmetric in DDS (the
+simulator can see the MPC's reader before the MPC sees the simulator's
+writer), so with ``wait_for_controller`` a realtime simulator also re-sends
+state 0 every ``start_resend_period`` s and steps only once the first valid
+command has arrived (lockstep waits for it anyway): no discovery order
+loses the start of a run.
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ from quad2d_sim.base_node import (
     model_param_specs,
     params_from,
     run_node,
+    wait_for_subscribers_spec,
 )
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import STATE_DIM
@@ -121,12 +129,20 @@ def simulator_param_specs() -> list[ParamSpec]:
             1e-3,
             3600.0,
         ),
+        wait_for_subscribers_spec(STATE_TOPIC, "publish state 0 and start", read_only=False),
         ParamSpec(
-            "wait_for_subscribers",
-            1,
-            "publish state 0 and start once the state topic has this many matched subscribers",
-            0,
-            1000,
+            "wait_for_controller",
+            False,
+            "publish state 0 only once a thrust publisher has matched, and (realtime) "
+            "step only once its first command has arrived",
+            read_only=True,
+        ),
+        ParamSpec(
+            "start_resend_period",
+            0.1,
+            "wait_for_controller: re-send state 0 until the first command, every, s",
+            1e-3,
+            3600.0,
         ),
         ParamSpec("publish_markers", True, "publish quad2d/markers (body, rotors, thrusts)"),
         ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
@@ -154,6 +170,7 @@ class SimulatorNode(Node):
         self.stale_ticks = 0
         self.last_stale_step = -1
         self.unexpected_commands = 0
+        self.resent_states = 0
         self.finished = False
         self._last_command_wall = time.monotonic()
         self._pushes: dict[int, np.ndarray] = {}  # stamped step -> push (summed), not yet applied
@@ -170,11 +187,14 @@ class SimulatorNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, MARKER_TOPIC, DEFAULT_QOS)
         self._applied = np.full(2, cfg["params"].hover_thrust)  # the last command stepped with
-        self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._on_thrust, CONTROL_QOS)
+        self.thrust_sub = self.create_subscription(
+            Float64MultiArray, THRUST_TOPIC, self._on_thrust, CONTROL_QOS
+        )
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
         self._advance_gc = self.create_guard_condition(self._advance)
         dt = cfg["params"].dt
-        self.started = False
+        self.started = False  # state 0 is out
+        self.commanded = False  # a valid command has arrived since the start
         self._start_wall = 0.0  # monotonic s, and the sim time then, for the real-time factor
         self._start_sim_time = 0.0
         self._finish_wall = 0.0
@@ -206,6 +226,10 @@ class SimulatorNode(Node):
             self.get_logger().warn(f"thrust command rejected, last valid one kept: {exc}")
             return
         self._last_command_wall = time.monotonic()
+        if self.started and not self.commanded:
+            self.commanded = True
+            if self.cfg["wait_for_controller"]:
+                self._start_wall = self._last_command_wall  # stepping starts now
         if self.lockstep:
             if self._awaiting and self._answer is None:
                 self._answer = u
@@ -308,7 +332,14 @@ class SimulatorNode(Node):
             self._publish_diagnostics()
 
     def _subscribers_ready(self) -> bool:
-        return self.state_pub.get_subscription_count() >= self.cfg["wait_for_subscribers"]
+        """State 0 may go out: its readers (and, if asked for, a controller) are matched."""
+        if self.state_pub.get_subscription_count() < self.cfg["wait_for_subscribers"]:
+            return False
+        return not self.cfg["wait_for_controller"] or self.thrust_sub.get_publisher_count() > 0
+
+    def _waiting_for_first_command(self) -> bool:
+        """Realtime with wait_for_controller: state 0 is out, no command has answered it."""
+        return self.cfg["wait_for_controller"] and not self.commanded
 
     def _mark_started(self) -> None:
         self.started = True
@@ -338,6 +369,10 @@ class SimulatorNode(Node):
             return
         if self._finish_if_done():
             return
+        if self._waiting_for_first_command():
+            if time.monotonic() - self._sent_at >= self.cfg["start_resend_period"]:
+                self._resend_state()
+            return
         if not self.fresh_command:
             self.stale_ticks += 1
             self.last_stale_step = self.core.step_index
@@ -355,9 +390,15 @@ class SimulatorNode(Node):
                 self._publish_state()
             return
         if time.monotonic() - self._sent_at > self.cfg["lockstep_resend_period"]:
-            self.state_pub.publish(state_to_odometry(self.core.state, self.core.time))
-            self._sent_at = time.monotonic()
+            self._resend_state()
         self._check_command_age()
+
+    def _resend_state(self) -> None:
+        """The unanswered state again (the MPC answers a stamp once; a reader that
+        matched late gets it now instead of at the writer's next heartbeat)."""
+        self.state_pub.publish(state_to_odometry(self.core.state, self.core.time))
+        self._sent_at = time.monotonic()
+        self.resent_states += 1
 
     def _advance(self) -> None:
         if not self._awaiting or self._answer is None or self._finish_if_done():
@@ -382,6 +423,12 @@ class SimulatorNode(Node):
         """Level and message: by the seconds since the last valid command, or the push awaited."""
         if self.finished:
             return LEVEL_OK, f"finished after {self.core.step_index} steps"
+        if not self.started:
+            return LEVEL_OK, "waiting for subscribers" + (
+                " and a controller" if self.cfg["wait_for_controller"] else ""
+            )
+        if not self.lockstep and self._waiting_for_first_command():
+            return LEVEL_OK, f"state 0 out, waiting for the first command ({age:.2f} s)"
         push_step = self._awaited_push()
         if push_step is not None:
             # The hand-shake waits for the disturbance node by design: WARN, naming it.
@@ -419,6 +466,8 @@ class SimulatorNode(Node):
             "clamped_commands": c.clamped_commands,
             "rejected_commands": c.rejected_commands,
             "unexpected_commands": self.unexpected_commands,
+            "resent_states": self.resent_states,
+            "started": self.started,
             "disturbances_applied": c.disturbances_applied,
             "rejected_disturbances": c.rejected_disturbances,
             "late_disturbances": self.late_disturbances,

@@ -94,6 +94,7 @@ def record_in_process(bag: Path, storage: str, topics=None, max_messages=None):
             topics=topics,
             max_messages=max_messages,
             discovery_period=0.1,
+            publish_status=False,
             namespace=NS,
             context=ctx,
         )
@@ -346,3 +347,69 @@ def test_record_process_duration_and_bad_options(tmp_path):
         timeout=30,
     )
     assert bad.returncode == 2
+
+
+def test_own_topics_are_subscribed_at_start_others_when_they_appear(tmp_path):
+    """The stack's topics have readers before any publisher exists (a publisher that
+    starts later finds them matched); another quad2d/ topic is found on the graph.  The
+    status on /diagnostics counts the matched publishers as the recorder's reader sees
+    them, and a topic never published stays out of the bag."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_msgs.msg import String
+
+    from quad2d_msgs_util import diagnostic_values
+    from quad2d_sim.base_node import DIAGNOSTICS_TOPIC
+
+    bag = tmp_path / "bag"
+    extra = f"{NS}/quad2d/extra"
+    with ros_context() as ctx:
+        recorder = RecorderNode(bag, discovery_period=0.1, namespace=NS, context=ctx)
+        state_topic = f"{NS}/{STATE_TOPIC}"
+        assert state_topic in recorder.matched_publishers()  # before any publisher
+        assert extra not in recorder.matched_publishers()
+        talker = Node("talker", namespace=NS, context=ctx)
+        statuses = []
+        talker.create_subscription(
+            DiagnosticArray,
+            DIAGNOSTICS_TOPIC,
+            lambda m: statuses.extend(s for s in m.status if s.name.endswith("quad2d_recorder")),
+            DEFAULT_QOS,
+        )
+        state_pub = talker.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
+        extra_pub = talker.create_publisher(String, "quad2d/extra", CONTROL_QOS)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(recorder)
+        executor.add_node(talker)
+        try:
+
+            def reported(topic):
+                values = diagnostic_values(statuses[-1]) if statuses else {}
+                return int(values.get(f"publishers {topic}", 0)) >= 1
+
+            assert spin_until(
+                executor,
+                lambda: reported(state_topic) and extra in recorder.matched_publishers(),
+                20.0,
+            ), statuses[-1:]
+            assert spin_until(executor, lambda: extra_pub.get_subscription_count() >= 1, 20.0)
+            assert spin_until(executor, lambda: state_pub.get_subscription_count() >= 1, 20.0)
+            for i in range(5):
+                state_pub.publish(odometry(i))
+                extra_pub.publish(String(data=f"m{i}"))
+            assert spin_until(
+                executor,
+                lambda: recorder.message_counts.get(state_topic) == 5
+                and recorder.message_counts.get(extra) == 5,
+                20.0,
+            ), recorder.message_counts
+        finally:
+            recorder.close()
+            executor.shutdown()
+            recorder.destroy_node()
+            talker.destroy_node()
+    conns, messages = read_any(bag)
+    assert [m.data for m in messages[extra]] == [f"m{i}" for i in range(5)]
+    for i, msg in enumerate(messages[state_topic]):
+        check_odometry(msg, i)
+    assert f"{NS}/{THRUST_TOPIC}" not in conns  # subscribed, never published
+    assert conns[state_topic].msgtype == "nav_msgs/msg/Odometry"

@@ -170,14 +170,17 @@ def write_bag(
     conns: dict | None = None,
     offset_ns: int = 0,
     sim_model: dict | None = None,
+    drop: dict[str, set[int]] | None = None,
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
     Per step k: state k (again if re-sent), /clock, the push stamped k dt, the
     command answering state k, the MPC's diagnostics for it, and every 25 steps
     the simulator's.  ``writer`` (with its ``conns``, topic -> connection) adds
-    to an open bag, for several robots in one bag.
+    to an open bag, for several robots in one bag.  ``drop`` leaves out what a
+    recorder would have missed: role ("state", "thrust", "push", "mpc") -> steps.
     """
+    drop = drop or {}
     ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
     own = writer is None
     if own:
@@ -196,12 +199,12 @@ def write_bag(
     for i, step in enumerate(run.steps):
         stamp = int(step) * DT_NS
         wall = WALL0_NS + offset_ns + i * DT_NS  # 10 us slots within the step
-        if with_state:
+        if with_state and int(step) not in drop.get("state", ()):
             put(f"{ns}/quad2d/state", ODOM, odometry(run.x[i], stamp), wall)
             if int(step) in run.resend:
                 put(f"{ns}/quad2d/state", ODOM, odometry(run.x[i], stamp), wall + 10_000)
         put("/clock", CLOCK, clock(stamp), wall + 20_000)
-        if int(step) in run.pushes:
+        if int(step) in run.pushes and int(step) not in drop.get("push", ()):
             for copy in range(1 + (int(step) in run.resend)):
                 put(
                     f"{ns}/quad2d/disturbance",
@@ -210,8 +213,9 @@ def write_bag(
                     wall + 30_000 + copy * 1_000,
                 )
         if i < run.u.shape[0]:
-            put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 40_000)
-            if run.solve_ms is not None:
+            if int(step) not in drop.get("thrust", ()):
+                put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 40_000)
+            if run.solve_ms is not None and int(step) not in drop.get("mpc", ()):
                 values = {
                     "step": int(step),
                     "state_stamp_ns": stamp,
@@ -221,6 +225,8 @@ def write_bag(
                     "deadline_misses": int(run.deadline_misses()[i]),
                     "fallbacks": 0,
                     "not_converged": 1,
+                    "cost": repr(100.0 + i),
+                    "ticks": i + 1,  # the MPC's count of commands published
                 }
                 level = 1 if run.solve_ms[i] > run.budget_ms else 0
                 put(
@@ -296,6 +302,7 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
         "solve_time.png",
         "solve_time_hist.png",
         "sqp_iterations.png",
+        "cost.png",
         "summary.json",
         "summary.md",
     }
@@ -350,6 +357,15 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
     assert s["topic_counts"]["/quad2d/disturbance"] == 4 and s["duplicate_pushes"] == 1
     assert s["pushes_applied"] == 2 and s["pushes_after_last_state"] == 1
     assert s["commands"] == 250
+
+    # Completeness: everything is there but the answer to the last state (a lockstep
+    # MPC answers every state, the last one too).
+    c = s["completeness"]
+    assert c["missing_state_steps"] == [] and c["conflicting_states"] == 0
+    assert c["commands_recorded"] == c["commands_published"] == 250
+    assert c["skipped_ticks"] == [250] and c["pushes_recorded"] == c["pushes_applied"] == 2
+    assert not s["complete"]
+    assert c["problems"] == ["/quad2d/thrust: lockstep states not answered by the MPC (steps 250)"]
 
     md = (out / "summary.md").read_text()
     assert f"{s['rmse_m']:.4f} m" in md
@@ -528,3 +544,49 @@ def test_invalid_options_exit_2(tmp_path) -> None:
     with pytest.raises(SystemExit) as exc:
         report_cli.main([str(tmp_path), "--thrust-bounds", "5", "1"])
     assert exc.value.code == 2
+
+
+def test_completeness_names_each_missing_message(tmp_path, sim_run):
+    """What a recorder that missed messages leaves: each gap named by topic and steps."""
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    path = tmp_path / "bag"
+    drop = {"state": {30, 31, 32, 200}, "thrust": {40, 41}, "push": {150}, "mpc": {60}}
+    write_bag(path, run, drop=drop)
+    summary = report_cli.build_report(path, tmp_path / "report", animation=False)
+    c = summary["completeness"]
+    assert c["missing_state_steps"] == [30, 31, 32, 200]
+    assert c["commands_recorded"] == 248 and c["commands_published"] == 250
+    assert c["skipped_ticks"] == [60, 250]
+    assert c["problems"] == [
+        "/quad2d/state: 4 of 251 states missing (steps 30-32, 200)",
+        "/quad2d/thrust: 248 commands recorded, the MPC published 250 (2 missing)",
+        "/diagnostics: 249 of the MPC's 250 tick statuses recorded",
+        "/quad2d/thrust: lockstep states not answered by the MPC (steps 60, 250)",
+        "/quad2d/disturbance: 1 pushes recorded before the last state, the simulator took 2",
+    ]
+    md = (tmp_path / "report" / "summary.md").read_text()
+    assert "**NO**: /quad2d/state: 4 of 251 states missing" in md
+    assert report_cli.main([str(path), "--out", str(tmp_path / "r2"), "--no-animation"]) == 0
+    code = report_cli.main(
+        [str(path), "--out", str(tmp_path / "r3"), "--no-animation", "--require-complete"]
+    )
+    assert code == 1
+
+
+def test_a_resent_state_that_differs_is_a_conflict(tmp_path, sim_run):
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    path = tmp_path / "bag"
+    write_bag(path, run)
+    clean = report_cli.read_run(path)
+    assert clean.duplicate_states == 1 and clean.conflicting_states == 0
+    # the same stamp again, with another state: a second simulator on the topic, say
+    writer = Writer(tmp_path / "bag2", version=9)
+    writer.open()
+    conns: dict = {}
+    write_bag(tmp_path / "bag2", run, writer=writer, conns=conns)
+    conn = conns["/quad2d/state"]
+    other = run.x[10] + 1.0
+    writer.write(conn, WALL0_NS + 10**12, TS.serialize_cdr(odometry(other, 10 * DT_NS), ODOM))
+    writer.close()
+    mixed = report_cli.read_run(tmp_path / "bag2")
+    assert mixed.conflicting_states == 1

@@ -1,0 +1,145 @@
+"""Is a recorded run complete?  States, commands and pushes checked against the nodes' counts.
+
+Pure: works on what :func:`quad2d_mpc.report_cli.read_run` read from a bag (no
+rclpy, no ROS graph).  What "complete" means:
+
+* **States**: every step from 0 to the simulator's last step is in the bag
+  (the simulator always starts at step 0; its last diagnostics say where it
+  stopped), each stamp with one state (a re-sent state must equal the first
+  copy).
+* **Commands**: the bag holds as many thrust commands as the MPC says it
+  published (its ``ticks`` counter), and one MPC status per tick.
+* **Answers**: in lockstep every state is answered; in realtime a state the
+  MPC did not answer (it was busy and a newer one superseded it) is a
+  *skipped tick*: counted and shown, not an error.
+* **Pushes**: the pushes recorded before the last state (those stamped at
+  or after it never land) are the ones the simulator applied or refused.
+
+A missing recorded message is a problem in both modes; the problems name the
+topic and the gap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from quad2d_msgs_util.topics import DIAGNOSTICS_TOPIC, DISTURBANCE_TOPIC, STATE_TOPIC, THRUST_TOPIC
+
+if TYPE_CHECKING:
+    from quad2d_mpc.report_cli import Run
+
+
+@dataclass
+class Completeness:
+    """What a run's bag holds against what the nodes say they sent."""
+
+    lockstep: bool
+    last_step: int  # the simulator's last step (states 0..last_step expected)
+    missing_state_steps: list[int]
+    conflicting_states: int  # stamps recorded twice with different states
+    resent_states: int  # extra identical copies of a state (re-sends)
+    commands_recorded: int
+    commands_published: int | None  # the MPC's ticks counter; None without its diagnostics
+    tick_statuses_recorded: int
+    skipped_ticks: list[int]  # steps the MPC did not answer
+    pushes_recorded: int  # distinct pushes stamped before the last state
+    pushes_applied: int | None  # the simulator's applied + refused; None without its diagnostics
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        return not self.problems
+
+
+def step_ranges(steps: list[int]) -> str:
+    """``[3, 4, 5, 9]`` -> ``"3-5, 9"``."""
+    runs: list[list[int]] = []
+    for s in sorted(steps):
+        if runs and s == runs[-1][1] + 1:
+            runs[-1][1] = s
+        else:
+            runs.append([s, s])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
+def _count(record, key: str) -> int | None:
+    if record is None:
+        return None
+    value = record.number(key)
+    return int(value) if np.isfinite(value) else None
+
+
+def check_run(run: Run, dt: float) -> Completeness:
+    """The completeness of ``run`` (states stepped ``dt`` s apart)."""
+    sim = run.simulator_diagnostics()
+    sim_last = sim[-1] if sim else None
+    lockstep = sim_last is not None and sim_last.values.get("mode") == "lockstep"
+    steps = run.steps(dt)
+    recorded = set(steps.tolist())
+    last_step = _count(sim_last, "step")
+    if last_step is None:
+        last_step = int(steps.max())
+    expected = range(0, last_step + 1)
+    missing = [k for k in expected if k not in recorded]
+
+    mpc = [r for r in run.mpc_diagnostics() if "solve_time_ms" in r.values]
+    published = _count(mpc[-1], "ticks") if mpc else None
+    answered = {int(s) for s in (r.number("step") for r in mpc) if np.isfinite(s)}
+    skipped = [k for k in expected if k not in answered] if mpc else []
+
+    last_stamp = float(run.stamps[-1])
+    landable = int(np.sum(run.push_stamps < last_stamp - 0.5 * dt))
+    applied = _count(sim_last, "disturbances_applied")
+    if applied is not None:
+        applied += _count(sim_last, "rejected_disturbances") or 0
+
+    c = Completeness(
+        lockstep=lockstep,
+        last_step=last_step,
+        missing_state_steps=missing,
+        conflicting_states=run.conflicting_states,
+        resent_states=run.duplicate_states,
+        commands_recorded=int(run.commands.shape[0]),
+        commands_published=published,
+        tick_statuses_recorded=len(mpc),
+        skipped_ticks=skipped,
+        pushes_recorded=landable,
+        pushes_applied=applied,
+    )
+    total = last_step + 1
+    state_topic = run.topics.get("state", STATE_TOPIC)
+    thrust_topic = run.topics.get("thrust", THRUST_TOPIC)
+    push_topic = run.topics.get("disturbance", DISTURBANCE_TOPIC)
+    if missing:
+        c.problems.append(
+            f"{state_topic}: {len(missing)} of {total} states missing "
+            f"(steps {step_ranges(missing)})"
+        )
+    if run.conflicting_states:
+        c.problems.append(
+            f"{state_topic}: {run.conflicting_states} stamps recorded with different states"
+        )
+    if published is not None:
+        if c.commands_recorded < published:
+            c.problems.append(
+                f"{thrust_topic}: {c.commands_recorded} commands recorded, the MPC published "
+                f"{published} ({published - c.commands_recorded} missing)"
+            )
+        if len(mpc) < published:
+            c.problems.append(
+                f"{DIAGNOSTICS_TOPIC}: {len(mpc)} of the MPC's {published} tick statuses recorded"
+            )
+    if lockstep and skipped:
+        c.problems.append(
+            f"{thrust_topic}: lockstep states not answered by the MPC (steps "
+            f"{step_ranges(skipped)})"
+        )
+    if applied is not None and applied != landable:
+        c.problems.append(
+            f"{push_topic}: {landable} pushes recorded before the last state, "
+            f"the simulator took {applied}"
+        )
+    return c
