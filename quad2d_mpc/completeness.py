@@ -11,7 +11,8 @@ rclpy, no ROS graph).  What "complete" means:
   published (its ``ticks`` counter), and one MPC status per tick.
 * **Answers**: in lockstep every state is answered; in realtime a state the
   MPC did not answer (it was busy and a newer one superseded it) is a
-  *skipped tick*: counted and shown, not an error.
+  *skipped tick*: counted and shown, not an error, unless the MPC answered
+  none of ``MAX_SKIPPED_RUN`` states in a row (an outage, e.g. a dead MPC).
 * **Pushes**: the pushes recorded before the last state (those stamped at
   or after it never land) are the ones the simulator applied or refused.
 
@@ -30,6 +31,10 @@ from quad2d_msgs_util.topics import DIAGNOSTICS_TOPIC, DISTURBANCE_TOPIC, STATE_
 
 if TYPE_CHECKING:
     from quad2d_mpc.report_cli import Run
+
+# Realtime: this many states in a row without an answer is an outage, not jitter
+# (1 s at the default dt, the simulator's default command_error_timeout).
+MAX_SKIPPED_RUN = 25
 
 
 @dataclass
@@ -54,15 +59,20 @@ class Completeness:
         return not self.problems
 
 
-def step_ranges(steps: list[int]) -> str:
-    """``[3, 4, 5, 9]`` -> ``"3-5, 9"``."""
+def consecutive_runs(steps: list[int]) -> list[tuple[int, int]]:
+    """``[3, 4, 5, 9]`` -> ``[(3, 5), (9, 9)]``."""
     runs: list[list[int]] = []
     for s in sorted(steps):
         if runs and s == runs[-1][1] + 1:
             runs[-1][1] = s
         else:
             runs.append([s, s])
-    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+    return [(a, b) for a, b in runs]
+
+
+def step_ranges(steps: list[int]) -> str:
+    """``[3, 4, 5, 9]`` -> ``"3-5, 9"``."""
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in consecutive_runs(steps))
 
 
 def _count(record, key: str) -> int | None:
@@ -137,6 +147,10 @@ def check_run(run: Run, dt: float) -> Completeness:
             f"{thrust_topic}: lockstep states not answered by the MPC (steps "
             f"{step_ranges(skipped)})"
         )
+    outages = [(a, b) for a, b in consecutive_runs(skipped) if b - a + 1 >= MAX_SKIPPED_RUN]
+    if not lockstep and outages:
+        gaps = ", ".join(f"{a}-{b}" for a, b in outages)
+        c.problems.append(f"{thrust_topic}: the MPC answered none of steps {gaps}")
     if applied is not None and applied != landable:
         c.problems.append(
             f"{push_topic}: {landable} pushes recorded before the last state, "

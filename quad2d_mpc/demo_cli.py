@@ -5,6 +5,18 @@ OS processes talking over DDS, runs the report's scenario (x0 = 0, 300 steps,
 a push every 25 steps), stops them with SIGINT, and writes the bag and the
 report into ``--out`` (default ``runs/<timestamp>/``).
 
+The start is a hand-shake that no discovery order can break: every writer
+waits for its readers (``wait_for_subscribers``: the MPC's thrust and the
+pushes for the simulator and the recorder, the state for the MPC, the
+disturbance node and the recorder), the recorder subscribes at start and the
+simulator is started only once the recorder reports (on /diagnostics) that
+it has matched the MPC's and the disturbance node's writers; the simulator
+waits for the MPC's thrust writer and, in realtime, for the first command
+before it steps (``wait_for_controller``).  At the end the demo waits until
+the MPC has answered the last state and the recorder holds what was sent,
+then checks the bag (:mod:`quad2d_mpc.completeness`) and exits 1 naming the
+topic and the gap when something is missing.
+
 The demo's processes use their own DDS domain (``--domain-id``, default one
 derived from the PID) and, unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set in
 the environment already, ``LOCALHOST`` discovery: everything runs on this
@@ -30,6 +42,9 @@ NODES = {
     "simulator": "quad2d_sim.simulator_node",
 }
 STOP_ORDER = ("simulator", "disturbance", "mpc", "recorder")
+START_TIMEOUT = 30.0  # s for the recorder to match the MPC's and the disturbance node's writers
+DRAIN_TIMEOUT = 10.0  # s for the last answer and the recorder to catch up after the finish
+BREAKS = ("late-recorder", "kill-mpc")  # deliberately broken runs, to see the check fail
 
 
 class DemoError(RuntimeError):
@@ -57,6 +72,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="give up after this many seconds of running (default: generous)",
     )
+    p.add_argument(
+        "--break",
+        dest="break_run",
+        choices=BREAKS,
+        default=None,
+        help="break the run on purpose (start the recorder, or kill the MPC, a third of the way in) "
+        "to see the completeness check fail",
+    )
     return p
 
 
@@ -72,10 +95,18 @@ def demo_env(out: Path, domain_id: int) -> dict[str, str]:
 
 def node_args(name: str, args, out: Path) -> list[str]:
     lockstep = "true" if args.lockstep else "false"
+    recorder = 0 if args.break_run == "late-recorder" else 1  # readers the recorder adds
     if name == "recorder":
         return ["-o", str(out / "bag"), "--storage", args.storage]
     if name == "mpc":
-        return ["--ros-args", "-p", f"lockstep:={lockstep}"]
+        # commands go to the simulator and the recorder
+        return [
+            "--ros-args",
+            "-p",
+            f"lockstep:={lockstep}",
+            "-p",
+            f"wait_for_subscribers:={1 + recorder}",
+        ]
     if name == "disturbance":
         enabled = "false" if args.no_disturbance else "true"
         return [
@@ -86,6 +117,8 @@ def node_args(name: str, args, out: Path) -> list[str]:
             f"amplitude:={args.amplitude}",
             "-p",
             f"enabled:={enabled}",
+            "-p",
+            f"wait_for_subscribers:={1 + recorder}",  # pushes: to the simulator and recorder
         ]
     period = 0 if (args.no_disturbance or not args.lockstep) else 25
     return [
@@ -96,9 +129,12 @@ def node_args(name: str, args, out: Path) -> list[str]:
         f"mode:={'lockstep' if args.lockstep else 'realtime'}",
         "-p",
         f"lockstep_disturbance_period:={period}",
-        # mpc, disturbance and recorder must listen before state 0 goes out
+        # mpc, disturbance and recorder must listen before state 0 goes out, and the
+        # MPC's thrust writer must be there (realtime: its first command, too)
         "-p",
-        "wait_for_subscribers:=3",
+        f"wait_for_subscribers:={2 + recorder}",
+        "-p",
+        "wait_for_controller:=true",
     ]
 
 
@@ -115,8 +151,6 @@ def stop(procs: dict[str, subprocess.Popen], timeout: float = 15.0) -> dict[str,
         if proc is None:
             continue
         if proc.poll() is None:
-            if name == "recorder":
-                time.sleep(0.3)  # let the last messages reach the bag
             proc.send_signal(signal.SIGINT)
         try:
             codes[name] = proc.wait(timeout=timeout)
@@ -127,7 +161,7 @@ def stop(procs: dict[str, subprocess.Popen], timeout: float = 15.0) -> dict[str,
 
 
 class Progress:
-    """Follows /diagnostics in the demo process: sim time, loop, solve time, finished."""
+    """Follows /diagnostics in the demo process: the simulator, the MPC, the recorder."""
 
     def __init__(self, domain_id: int):
         import rclpy
@@ -144,6 +178,9 @@ class Progress:
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self.sim: dict[str, str] = {}
+        self.mpc: dict[str, str] = {}  # the MPC's last tick status
+        self.recorder: dict[str, str] = {}
+        self.answered: set[int] = set()  # steps the MPC answered
         self.solve_ms: list[float] = []
         self.node.create_subscription(
             DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag, DEFAULT_QOS
@@ -157,16 +194,40 @@ class Progress:
             if status.name.endswith("simulator"):
                 self.sim = values
             elif status.name.endswith("mpc") and "solve_time_ms" in values:
+                self.mpc = values
+                self.answered.add(int(values["step"]))
                 self.solve_ms.append(float(values["solve_time_ms"]))
+            elif status.name.endswith("quad2d_recorder"):
+                self.recorder = values
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=min(0.05, max(end - time.monotonic(), 0.0)))
 
+    def recorder_count(self, kind: str, topic: str) -> int:
+        """The recorder's ``publishers`` or ``messages`` count of a topic (0 if unknown)."""
+        return int(self.recorder.get(f"{kind} /{topic.lstrip('/')}", 0))
+
+    def unmatched_by_recorder(self, topics: list[str]) -> list[str]:
+        return [t for t in topics if self.recorder_count("publishers", t) < 1]
+
     @property
     def finished(self) -> bool:
         return self.sim.get("finished") == "True"
+
+    def drained(self) -> bool:
+        """The MPC answered the last state, and the recorder holds every state and command."""
+        from quad2d_msgs_util.topics import STATE_TOPIC, THRUST_TOPIC
+
+        last = int(self.sim.get("step", -1))
+        states = last + 1 + int(self.sim.get("resent_states", 0))
+        commands = int(self.mpc.get("ticks", 0))
+        return (
+            last in self.answered
+            and self.recorder_count("messages", STATE_TOPIC) >= states
+            and self.recorder_count("messages", THRUST_TOPIC) >= commands
+        )
 
     def line(self, steps: int) -> str:
         from quad2d_mpc.reference import N_WAVE
@@ -194,6 +255,38 @@ class Progress:
         self._rclpy.try_shutdown(context=self.ctx)
 
 
+def _died(procs: dict[str, subprocess.Popen], out: Path, expected: set[str]) -> str | None:
+    """The first process that exited unexpectedly, described with its log's tail."""
+    for name, proc in procs.items():
+        if name not in expected and proc.poll() is not None:
+            log = (out / f"{name}.log").read_text()[-2000:]
+            return f"the {name} process died (exit {proc.returncode}):\n{log}"
+    return None
+
+
+def _wait_for_recorder(progress: Progress, args, procs, out: Path) -> None:
+    """Until the recorder's reader has matched the MPC's and the disturbance node's writers."""
+    from quad2d_msgs_util.topics import (
+        DISTURBANCE_TOPIC,
+        PLAN_TOPIC,
+        REFERENCE_TOPIC,
+        THRUST_TOPIC,
+    )
+
+    topics = [THRUST_TOPIC, PLAN_TOPIC, REFERENCE_TOPIC, DISTURBANCE_TOPIC]
+    deadline = time.monotonic() + START_TIMEOUT
+    while progress.unmatched_by_recorder(topics):
+        progress.spin(0.05)
+        died = _died(procs, out, set())
+        if died:
+            raise DemoError(died)
+        if time.monotonic() > deadline:
+            missing = ", ".join(progress.unmatched_by_recorder(topics))
+            raise DemoError(
+                f"the recorder matched no publisher of {missing} in {START_TIMEOUT:.0f} s"
+            )
+
+
 def run_demo(args) -> Path:
     out = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
@@ -212,16 +305,27 @@ def run_demo(args) -> Path:
     progress = Progress(domain_id)
     procs: dict[str, subprocess.Popen] = {}
     timeout = args.timeout or (args.steps * 0.04 * (20 if args.lockstep else 1) + 120)
+    late_recorder = args.break_run == "late-recorder"
+    killed: set[str] = set()
+    failure = None
     try:
-        for name in ("recorder", "mpc", "disturbance", "simulator"):
+        for name in ("mpc", "disturbance") if late_recorder else ("recorder", "mpc", "disturbance"):
             procs[name] = start(name, args, out, env)
+        if not late_recorder:
+            _wait_for_recorder(progress, args, procs, out)
+        procs["simulator"] = start("simulator", args, out, env)
         start_time, last_print = time.monotonic(), 0.0
         while not progress.finished:
             progress.spin(0.1)
-            for name, proc in procs.items():
-                if proc.poll() is not None:
-                    log = (out / f"{name}.log").read_text()[-2000:]
-                    raise DemoError(f"the {name} process died (exit {proc.returncode}):\n{log}")
+            step = int(progress.sim.get("step", 0))
+            if late_recorder and "recorder" not in procs and step >= args.steps // 3:
+                procs["recorder"] = start("recorder", args, out, env)
+            if args.break_run == "kill-mpc" and not killed and step >= args.steps // 3:
+                procs["mpc"].kill()
+                killed.add("mpc")
+            failure = _died(procs, out, killed)
+            if failure:
+                break
             now = time.monotonic()
             if now - last_print > 1.0:
                 print(progress.line(args.steps), flush=True)
@@ -229,17 +333,40 @@ def run_demo(args) -> Path:
             if now - start_time > timeout:
                 raise DemoError(f"no finish after {timeout:.0f} s; simulator said {progress.sim}")
         print(progress.line(args.steps), flush=True)
-        progress.spin(0.5)  # the last answers and diagnostics
+        if not failure:
+            # the last answer, its diagnostics and the recorder's copies of everything sent
+            deadline = time.monotonic() + DRAIN_TIMEOUT
+            while not progress.drained() and time.monotonic() < deadline and not killed:
+                progress.spin(0.05)
     finally:
         codes = stop(procs)
         progress.close()
-    bad = {n: c for n, c in codes.items() if c != 0}
-    if bad:
-        raise DemoError(f"processes did not stop cleanly: {bad} (logs in {out}/)")
-    from quad2d_mpc.report_cli import build_report
-
-    build_report(out / "bag", out / "report", animation=not args.no_animation)
+    bad = {n: c for n, c in codes.items() if c != 0 and n not in killed}
+    if bad and not failure:
+        failure = f"processes did not stop cleanly: {bad} (logs in {out}/)"
+    problems = _report(args, out)
+    if failure or problems:
+        lines = ([failure] if failure else []) + [f"incomplete run: {p}" for p in problems]
+        raise DemoError("\n".join(lines))
     return out
+
+
+def _report(args, out: Path) -> list[str]:
+    """Write the report of the bag (if there is one); the completeness problems found."""
+    from quad2d_mpc.report_cli import ReportError, build_report
+
+    bag = out / "bag"
+    if not bag.exists():
+        return [f"no bag was written in {bag}"]
+    try:
+        summary = build_report(bag, out / "report", animation=not args.no_animation)
+    except ReportError as exc:
+        return [f"the bag cannot be reported on: {exc}"]
+    c = summary["completeness"]
+    problems = list(c["problems"])
+    if c["commands_published"] is None:
+        problems.append("the bag holds no MPC tick status (/diagnostics)")
+    return problems
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,9 +43,12 @@ def test_short_demo_records_and_reports(tmp_path):
     run = tmp_path / "run"
     summary = json.loads((run / "report" / "summary.json").read_text())
     assert (run / "bag" / "metadata.yaml").is_file()
-    counts = summary["topic_counts"] if "topic_counts" in summary else summary["message_counts"]
-    state_topic = next(t for t in counts if t.endswith("quad2d/state"))
-    assert counts[state_topic] == 61  # states 0..60: none lost between simulator and bag
+    # states 0..60 each once, one command per state: none lost to discovery at the start
+    c = summary["completeness"]
+    assert summary["complete"], c["problems"]
+    assert summary["states"] == 61 and c["missing_state_steps"] == []
+    assert c["commands_recorded"] == c["commands_published"] == 61
+    assert c["skipped_ticks"] == [] or len(c["skipped_ticks"]) <= 2, c["skipped_ticks"]
     assert summary["thrust_bound_violations"] == 0
     assert "report" in done.stdout and "RMSE" in done.stdout
     assert "sim time" in done.stdout  # progress was shown
@@ -65,3 +68,18 @@ def test_demo_names_the_process_that_died(tmp_path):
     done = run_demo(tmp_path, "--steps", "-5", "--no-animation", timeout=120)
     assert done.returncode == 1
     assert "simulator" in done.stderr and "died" in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("broken", "named"),
+    [
+        # what a late reader gets of a volatile writer's history varies; the start is gone
+        ("late-recorder", r"quad2d/(state: \d+ of 151 states|thrust: .*) missing"),
+        ("kill-mpc", r"quad2d/thrust: the MPC answered none of steps \d+-150"),
+    ],
+)
+def test_a_broken_run_fails_naming_what_is_missing(tmp_path, broken, named):
+    # long enough that the recorder starts (or the MPC dies) a third of the way in
+    done = run_demo(tmp_path, "--steps", "150", "--no-animation", "--break", broken)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert re.search(named, done.stderr), done.stderr
