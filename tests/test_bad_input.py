@@ -320,6 +320,43 @@ def test_steps_lowered_below_the_current_step_finishes_the_run(ctx, mode):
         g.close()
 
 
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_wait_for_controller_holds_state_0_until_a_thrust_writer_and_its_command(ctx, mode):
+    """No state before a thrust publisher has matched; then state 0, re-sent (realtime)
+    until the first command, and the first step uses that command: the MPC's view of the
+    match may lag the simulator's, and nothing of the run is lost to it."""
+    sim = make_simulator(
+        ctx, mode, wait_for_controller=True, start_resend_period=0.05, lockstep_resend_period=0.05
+    )
+    listener = Node("listener", context=ctx)
+    states: list[Odometry] = []
+    listener.create_subscription(Odometry, STATE_TOPIC, states.append, CONTROL_QOS)
+    executor = SingleThreadedExecutor(context=ctx)
+    for node in (sim, listener):
+        executor.add_node(node)
+    try:
+        assert spin_until(executor, lambda: sim.state_pub.get_subscription_count() >= 1, 15.0)
+        spin_until(executor, lambda: False, 0.5)  # state readers are matched: still nothing
+        assert not sim.started and states == []
+        thrust_pub = listener.create_publisher(Float64MultiArray, THRUST_TOPIC, CONTROL_QOS)
+        assert spin_until(executor, lambda: len(states) >= 3, 15.0)  # state 0, re-sent
+        assert {time_to_nanoseconds(m.header.stamp) for m in states} == {0}
+        assert sim.core.step_index == 0 and sim.stale_ticks == 0 and sim.resent_states >= 2
+        u = np.array([3.0, 2.0])
+        thrust_pub.publish(thrust_to_msg(u))
+        assert spin_until(
+            executor, lambda: any(time_to_nanoseconds(m.header.stamp) > 0 for m in states), 15.0
+        )
+        first = next(m for m in states if time_to_nanoseconds(m.header.stamp) > 0)
+        assert time_to_nanoseconds(first.header.stamp) == DT_NS
+        expected = euler_step(hover_state(), u, PARAMS)  # from x0 = 0
+        np.testing.assert_allclose(odometry_to_state(first), expected, atol=1e-12)
+    finally:
+        executor.shutdown()
+        sim.destroy_node()
+        listener.destroy_node()
+
+
 # ------------------------------------------------------------------ simulator: pushes
 def raw_push(dv, step: int) -> TwistStamped:
     msg = TwistStamped()
