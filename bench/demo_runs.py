@@ -26,12 +26,14 @@ from bench.common import (
     DOMAIN_COUNT,
     DOMAIN_FIRST,
     REPO,
+    fmt,
     header_lines,
     output_dir,
     private_ros_env,
     table,
     write_outputs,
 )
+from quad2d_mpc.completeness import step_ranges
 
 
 def _spin_forever() -> None:
@@ -69,6 +71,7 @@ def one_run(env: dict, domain: int, steps: int, lockstep: bool, out: Path) -> di
             thrusts=counts.get("/quad2d/thrust", 0),
             commands_published=c["commands_published"],
             skipped_ticks=len(c["skipped_ticks"]),
+            skipped_steps=step_ranges(c["skipped_ticks"]),
             complete=s["complete"],
             problems=c["problems"],
             real_time_factor=(s["simulator_last_diagnostics"] or {}).get("real_time_factor"),
@@ -108,7 +111,17 @@ def main() -> int:
         if busy is not None:
             busy.terminate()
     mode = "lockstep" if args.lockstep else "realtime"
-    header = ["run", "exit", "states", "thrusts", "MPC sent", "skipped", "complete", "RTF", "s"]
+    header = [
+        "run",
+        "exit",
+        "states",
+        "thrusts",
+        "MPC sent",
+        "skipped (steps)",
+        "complete",
+        "RTF",
+        "s",
+    ]
     cells = [
         [
             i,
@@ -116,9 +129,9 @@ def main() -> int:
             r.get("states"),
             r.get("thrusts"),
             r.get("commands_published"),
-            r.get("skipped_ticks"),
+            f"{r.get('skipped_ticks')} ({r.get('skipped_steps') or '-'})",
             r.get("complete"),
-            r.get("real_time_factor"),
+            fmt(float(r["real_time_factor"]), 3) if r.get("real_time_factor") else None,
             f"{r['wall_s']:.1f}",
         ]
         for i, r in enumerate(rows)
