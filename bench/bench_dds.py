@@ -1,8 +1,8 @@
 """End to end over DDS: simulator and MPC as separate OS processes (issue 6).
 
 For each MPC mode (``rti``, ``sqp``) the benchmark starts
-``python -m quad2d_mpc.mpc_node --ros-args -p mode:=<mode>`` and then
-``python -m quad2d_sim.simulator_node --ros-args -p mode:=realtime -p steps:=N
+``python -m quad2d_mpc.ros.mpc_node --ros-args -p mode:=<mode>`` and then
+``python -m quad2d_sim.ros.simulator_node --ros-args -p mode:=realtime -p steps:=N
 -p wait_for_subscribers:=2``; an observer node in this process subscribes to
 the state, the thrust and ``/diagnostics``.  For each state it measures the
 time from the state's arrival at the observer to the arrival of the thrust
@@ -106,7 +106,7 @@ def echo_child_main() -> int:
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
-    from quad2d_sim.base_node import CONTROL_QOS
+    from quad2d_sim.ros.common import CONTROL_QOS
 
     base = int(sys.argv[sys.argv.index("--base-ns") + 1])
     rclpy.init()
@@ -142,7 +142,7 @@ def make_ros(domain: int):
     from std_msgs.msg import Float64MultiArray
 
     from quad2d_msgs_util import diagnostic_values, time_to_nanoseconds
-    from quad2d_sim.base_node import CONTROL_QOS, DIAGNOSTICS_TOPIC, STATE_TOPIC, THRUST_TOPIC
+    from quad2d_sim.ros.common import CONTROL_QOS, DIAGNOSTICS_TOPIC, STATE_TOPIC, THRUST_TOPIC
 
     class Observer(Node):
         """Records arrivals of states, thrusts and MPC / simulator diagnostics."""
@@ -311,7 +311,7 @@ def closed_loop(ros, env, out: Path, mode: str, steps: int, extra: list[str]) ->
     exits = {}
     try:
         procs["mpc"] = start_child(
-            ["-m", "quad2d_mpc.mpc_node", "--ros-args", "-p", f"mode:={mode}", *extra],
+            ["-m", "quad2d_mpc.ros.mpc_node", "--ros-args", "-p", f"mode:={mode}", *extra],
             env,
             out / f"mpc_{mode}.log",
         )
@@ -327,7 +327,7 @@ def closed_loop(ros, env, out: Path, mode: str, steps: int, extra: list[str]) ->
         procs["simulator"] = start_child(
             [
                 "-m",
-                "quad2d_sim.simulator_node",
+                "quad2d_sim.ros.simulator_node",
                 "--ros-args",
                 "-p",
                 "mode:=realtime",

@@ -45,7 +45,7 @@ def one_run(env: dict, domain: int, steps: int, lockstep: bool, out: Path) -> di
     cmd = [
         sys.executable,
         "-m",
-        "quad2d_mpc.demo_cli",
+        "quad2d_mpc.cli.demo",
         "--steps",
         str(steps),
         "--no-animation",

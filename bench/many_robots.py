@@ -194,7 +194,7 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
     try:
         for ns in names:
             procs[f"{ns}/mpc"] = start_child(
-                ["-m", "quad2d_mpc.mpc_node", "--ros-args", "-r", f"__ns:=/{ns}"]
+                ["-m", "quad2d_mpc.ros.mpc_node", "--ros-args", "-r", f"__ns:=/{ns}"]
                 + ["-p", f"mode:={mode}"],
                 env,
                 logs / f"{ns}_mpc.log",
@@ -207,7 +207,7 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
             raise RuntimeError(f"K={k}: not every MPC came up; logs in {logs}")
         for ns in names:
             procs[f"{ns}/simulator"] = start_child(
-                ["-m", "quad2d_sim.simulator_node", "--ros-args", "-r", f"__ns:=/{ns}"]
+                ["-m", "quad2d_sim.ros.simulator_node", "--ros-args", "-r", f"__ns:=/{ns}"]
                 + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"]
                 + ["-p", f"diagnostics_period:={SIM_DIAG_PERIOD}"],
                 env,

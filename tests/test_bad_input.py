@@ -28,7 +28,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
-from quad2d_mpc.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
+from quad2d_mpc.ros.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
 from quad2d_msgs_util import (  # noqa: E402
     LEVEL_ERROR,
     LEVEL_OK,
@@ -43,7 +43,8 @@ from quad2d_msgs_util import (  # noqa: E402
     thrust_to_msg,
     time_to_nanoseconds,
 )
-from quad2d_sim.base_node import (  # noqa: E402
+from quad2d_sim.model import OMEGA, VX, VY, QuadrotorParams, euler_step, hover_state  # noqa: E402
+from quad2d_sim.ros.common import (  # noqa: E402
     CONTROL_QOS,
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
@@ -51,8 +52,7 @@ from quad2d_sim.base_node import (  # noqa: E402
     STATE_TOPIC,
     THRUST_TOPIC,
 )
-from quad2d_sim.model import OMEGA, VX, VY, QuadrotorParams, euler_step, hover_state  # noqa: E402
-from quad2d_sim.simulator_node import SimulatorNode  # noqa: E402
+from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
 from tests.ros_helpers import ros_context, spin_until  # noqa: E402
 
 PARAMS = QuadrotorParams()

@@ -44,16 +44,6 @@ from quad2d_msgs_util import (  # noqa: E402
     time_to_nanoseconds,
 )
 from quad2d_msgs_util.markers import THRUST1_ID, THRUST2_ID  # noqa: E402
-from quad2d_sim.base_node import (  # noqa: E402
-    CONTROL_QOS,
-    DIAGNOSTICS_TOPIC,
-    DISTURBANCE_TOPIC,
-    FLUSH_TIMEOUT,
-    MARKER_TOPIC,
-    PLAN_TOPIC,
-    STATE_TOPIC,
-    flush_publishers,
-)
 from quad2d_sim.geometry import THRUST_ARROW_SCALE  # noqa: E402
 from quad2d_sim.model import (  # noqa: E402
     OMEGA,
@@ -65,6 +55,16 @@ from quad2d_sim.model import (  # noqa: E402
     VY,
     QuadrotorParams,
     euler_step,
+)
+from quad2d_sim.ros.common import (  # noqa: E402
+    CONTROL_QOS,
+    DIAGNOSTICS_TOPIC,
+    DISTURBANCE_TOPIC,
+    FLUSH_TIMEOUT,
+    MARKER_TOPIC,
+    PLAN_TOPIC,
+    STATE_TOPIC,
+    flush_publishers,
 )
 from quad2d_sim.simulation import PushSequence  # noqa: E402
 from tests.ros_helpers import (  # noqa: E402
@@ -244,7 +244,7 @@ class Graph:
 
     def start_mpc(self, name: str, *params: str) -> subprocess.Popen:
         """Start an MPC and wait until it listens to the states (with the observer: 2)."""
-        proc = self.start(name, "quad2d_mpc.mpc_node", *params)
+        proc = self.start(name, "quad2d_mpc.ros.mpc_node", *params)
         self.until(
             lambda: self.state_subscribers() >= 2, "the MPC's state subscription", START_TIMEOUT
         )
@@ -309,7 +309,7 @@ def test_mpc_killed_and_restarted_mid_run(graph):
     g, obs = graph, graph.obs
     g.start_mpc("mpc1")
     # observer + MPC listening: the simulator starts at once (it stops itself at 600 steps)
-    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(600, 2))
+    g.start("sim", "quad2d_sim.ros.simulator_node", *simulator_params(600, 2))
     g.until(lambda: len(obs.answered()) >= 25, "a second of closed loop", START_TIMEOUT)
     assert obs.sim_diag and obs.sim_diag[-1].level == LEVEL_OK
 
@@ -328,7 +328,7 @@ def test_mpc_killed_and_restarted_mid_run(graph):
     # (published on the tick after the first valid command).  The takeover is
     # timed at the simulator: this observer may discover the new MPC later.
     n_mpc = len(obs.mpc_diag)
-    g.start("mpc2", "quad2d_mpc.mpc_node")
+    g.start("mpc2", "quad2d_mpc.ros.mpc_node")
     n_err = len(obs.sim_diag)
     g.until(
         lambda: any(d.level == LEVEL_OK for d in obs.sim_diag[n_err:]),
@@ -421,7 +421,7 @@ def test_mpc_killed_and_restarted_mid_run(graph):
 def test_simulator_restarted_while_the_mpc_runs(graph):
     g, obs = graph, graph.obs
     g.start_mpc("mpc")
-    g.start("sim1", "quad2d_sim.simulator_node", *simulator_params(600, 2))
+    g.start("sim1", "quad2d_sim.ros.simulator_node", *simulator_params(600, 2))
     # the first run goes further than the whole second one: every new stamp is earlier
     steps = 40
     g.until(lambda: len(obs.answered()) >= steps + 20, "the first run", START_TIMEOUT)
@@ -429,7 +429,7 @@ def test_simulator_restarted_while_the_mpc_runs(graph):
     n_mpc_diag, n_states = len(obs.mpc_diag), len(obs.states)
     assert obs.mpc_diag[-1].values["time_jumps"] == "0"
 
-    g.start("sim2", "quad2d_sim.simulator_node", *simulator_params(steps, 2))
+    g.start("sim2", "quad2d_sim.ros.simulator_node", *simulator_params(steps, 2))
     g.until(
         lambda: any(d.values.get("finished") == "True" for d in obs.sim_diag),
         "the second run to finish",
@@ -497,7 +497,7 @@ def test_disturbance_node_absent_nothing_waits(graph):
     g, obs = graph, graph.obs
     g.start_mpc("mpc")
     steps = 75
-    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(steps, 2))
+    g.start("sim", "quad2d_sim.ros.simulator_node", *simulator_params(steps, 2))
     g.until(
         lambda: any(d.values.get("finished") == "True" for d in obs.sim_diag),
         "the run to finish",
@@ -575,7 +575,7 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers(graph):
     g.parameter_client("mpc")  # discovered before the run: both changes land within it
     g.start(
         "sim",
-        "quad2d_sim.simulator_node",
+        "quad2d_sim.ros.simulator_node",
         "mode:=lockstep",
         f"steps:={steps}",
         "wait_for_subscribers:=2",
@@ -647,7 +647,7 @@ def test_unreachable_altitude_bound_falls_back_to_hover_and_recovers(graph):
     every QP is infeasible from the start (no plan yet: hover); realtime."""
     g, obs = graph, graph.obs
     g.start_mpc("mpc", "altitude_constraint:=hard", "py_min:=1.0")
-    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
+    g.start("sim", "quad2d_sim.ros.simulator_node", *simulator_params(0, 2))
     g.until(
         lambda: sum(d.level == LEVEL_ERROR for d in obs.mpc_diag) >= 25,
         "a second of fallback commands",
@@ -724,12 +724,12 @@ def test_disturbance_node_started_late_realtime(graph):
     g, obs = graph, graph.obs
     seed = 5
     g.start_mpc("mpc")
-    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
+    g.start("sim", "quad2d_sim.ros.simulator_node", *simulator_params(0, 2))
     g.until(lambda: obs.last_step() >= 40, "40 steps without a disturbance node", START_TIMEOUT)
     k_launch = obs.last_step()
     # the closed loop did not wait for it (answers come over their own path)
     g.until(lambda: len(obs.answered()) >= 30, "30 answers without a disturbance node", 5.0)
-    g.start("dist", "quad2d_sim.disturbance_node", f"seed:={seed}")
+    g.start("dist", "quad2d_sim.ros.disturbance_node", f"seed:={seed}")
     g.until(lambda: len(obs.pushes) >= 3, "three pushes", START_TIMEOUT + 4 * PERIOD * DT)
     # Stop stepping 12 steps after a period step, so every push sent has time to land.
     g.parameter_client("simulator")  # discovered before `end` is chosen
@@ -790,7 +790,7 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
     g.start_mpc("mpc", "lockstep:=true")
     g.start(
         "sim",
-        "quad2d_sim.simulator_node",
+        "quad2d_sim.ros.simulator_node",
         "mode:=lockstep",
         f"steps:={steps}",
         "wait_for_subscribers:=2",
@@ -820,7 +820,7 @@ def test_disturbance_node_started_late_lockstep_hand_shake(graph):
     )
     assert not [d for d in obs.sim_diag[waiting_since:] if d.level == LEVEL_ERROR]
 
-    g.start("dist", "quad2d_sim.disturbance_node", f"seed:={seed}")
+    g.start("dist", "quad2d_sim.ros.disturbance_node", f"seed:={seed}")
     g.until(lambda: finished(obs) is not None, "the run to finish", START_TIMEOUT + 60.0)
     g.until(lambda: obs.has_last(steps), "the last state and its answer", 10.0)
     g.assert_alive("mpc", "sim", "dist")
@@ -883,7 +883,7 @@ def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(gr
 
     # The same at a real stop: a simulator whose state reader hangs still exits,
     # cleanly, after FLUSH_TIMEOUT, and says which topic was not acknowledged.
-    g.start("sim", "quad2d_sim.simulator_node", *simulator_params(0, 2))
+    g.start("sim", "quad2d_sim.ros.simulator_node", *simulator_params(0, 2))
     g.until(lambda: obs.last_step() >= 5, "five states", START_TIMEOUT)
     mpc.send_signal(signal.SIGSTOP)
     try:

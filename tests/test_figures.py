@@ -1,4 +1,4 @@
-"""Tests for quad2d_mpc.figures (rendering to tmp_path, no display)."""
+"""Tests for quad2d_mpc.report.figures (rendering to tmp_path, no display)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from quad2d_mpc import figures
+from quad2d_mpc.report import figures
 from quad2d_sim.model import PX, PY, STATE_DIM, STATE_NAMES, THETA, QuadrotorParams
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

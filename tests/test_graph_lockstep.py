@@ -21,8 +21,8 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from quad2d_mpc.closed_loop import tracking_rmse  # noqa: E402
-from quad2d_mpc.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
 from quad2d_mpc.reference import loop_reference  # noqa: E402
+from quad2d_mpc.ros.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
 from quad2d_msgs_util import (  # noqa: E402
     msg_to_disturbance,
     msg_to_thrust,
@@ -30,17 +30,17 @@ from quad2d_msgs_util import (  # noqa: E402
     state_to_odometry,
     time_to_nanoseconds,
 )
-from quad2d_sim.base_node import (  # noqa: E402
+from quad2d_sim.model import PY, THETA  # noqa: E402
+from quad2d_sim.ros.common import (  # noqa: E402
     CONTROL_QOS,
     DISTURBANCE_TOPIC,
     MARKER_TOPIC,
     STATE_TOPIC,
     THRUST_TOPIC,
 )
-from quad2d_sim.disturbance_node import DisturbanceNode  # noqa: E402
-from quad2d_sim.model import PY, THETA  # noqa: E402
+from quad2d_sim.ros.disturbance_node import DisturbanceNode  # noqa: E402
+from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule  # noqa: E402
-from quad2d_sim.simulator_node import SimulatorNode  # noqa: E402
 from tests.ros_helpers import ros_context, spin_until  # noqa: E402
 
 STEPS = 300

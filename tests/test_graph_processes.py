@@ -22,7 +22,7 @@ from rclpy.node import Node  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from quad2d_msgs_util import diagnostic_values, time_to_nanoseconds  # noqa: E402
-from quad2d_sim.base_node import (  # noqa: E402
+from quad2d_sim.ros.common import (  # noqa: E402
     CONTROL_QOS,
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
@@ -97,14 +97,14 @@ def test_realtime_graph_over_dds(tmp_path):
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(observer)
         try:
-            procs["mpc"] = start("quad2d_mpc.mpc_node", env)
-            procs["disturbance"] = start("quad2d_sim.disturbance_node", env)
+            procs["mpc"] = start("quad2d_mpc.ros.mpc_node", env)
+            procs["disturbance"] = start("quad2d_sim.ros.disturbance_node", env)
             assert spin_until(
                 executor, lambda: observer.count_subscribers(STATE_TOPIC) >= 3, 60.0
             ), "mpc and disturbance did not come up"
             # the simulator starts stepping once mpc, disturbance and observer listen
             procs["simulator"] = start(
-                "quad2d_sim.simulator_node",
+                "quad2d_sim.ros.simulator_node",
                 env,
                 "-p",
                 f"steps:={STEPS}",

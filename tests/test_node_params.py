@@ -13,10 +13,10 @@ pytest.importorskip("rclpy")
 import rclpy.exceptions  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from quad2d_mpc.mpc_node import MpcNode  # noqa: E402
-from quad2d_sim.disturbance_node import DisturbanceNode  # noqa: E402
+from quad2d_mpc.ros.mpc_node import MpcNode  # noqa: E402
 from quad2d_sim.errors import InvalidParameterError  # noqa: E402
-from quad2d_sim.simulator_node import SimulatorNode  # noqa: E402
+from quad2d_sim.ros.disturbance_node import DisturbanceNode  # noqa: E402
+from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
 from tests.ros_helpers import ros_context  # noqa: E402
 
 START_ERRORS = (
@@ -112,7 +112,7 @@ def test_run_time_change_rebuilds_the_controller():
 
 
 def test_qp_iteration_limit_replaces_the_solver_and_keeps_the_warm_start():
-    from quad2d_mpc.mpc_node import qp_backend
+    from quad2d_mpc.ros.mpc_node import qp_backend
 
     with ros_context() as ctx:
         # PIQP needs about a dozen iterations per QP, so a limit of 1 fails every QP
@@ -191,9 +191,9 @@ def bad_values(spec) -> list:
 
 
 def _sweep():
-    from quad2d_mpc.mpc_node import mpc_param_specs
-    from quad2d_sim.disturbance_node import disturbance_param_specs
-    from quad2d_sim.simulator_node import simulator_param_specs
+    from quad2d_mpc.ros.mpc_node import mpc_param_specs
+    from quad2d_sim.ros.disturbance_node import disturbance_param_specs
+    from quad2d_sim.ros.simulator_node import simulator_param_specs
 
     for node_cls, specs in (
         (SimulatorNode, simulator_param_specs()),

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from quad2d_mpc.plan_cli import main
+from quad2d_mpc.cli.plan import main
 
 
 def test_quad2d_plan_writes_every_output(tmp_path, capsys):

@@ -28,14 +28,14 @@ from rosbags.rosbag2 import Reader  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
-from quad2d_sim.base_node import (  # noqa: E402
+from quad2d_sim.ros.common import (  # noqa: E402
     CLOCK_TOPIC,
     CONTROL_QOS,
     DEFAULT_QOS,
     STATE_TOPIC,
     THRUST_TOPIC,
 )
-from quad2d_sim.record_node import RecorderNode  # noqa: E402
+from quad2d_sim.ros.record_node import RecorderNode  # noqa: E402
 from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -261,7 +261,7 @@ def test_record_process_stops_cleanly_on_signal(tmp_path, sig):
     domain = fresh_domain_id()
     bag = tmp_path / "bag"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "quad2d_sim.record_node", "-o", str(bag), STATE_TOPIC],
+        [sys.executable, "-m", "quad2d_sim.ros.record_node", "-o", str(bag), STATE_TOPIC],
         env=_env(tmp_path, domain),
         cwd=REPO,
         stdout=subprocess.PIPE,
@@ -317,7 +317,7 @@ def test_record_process_duration_and_bad_options(tmp_path):
     domain = fresh_domain_id()
     env = _env(tmp_path, domain)
     bag = tmp_path / "bag"
-    cmd = [sys.executable, "-m", "quad2d_sim.record_node", "-o", str(bag)]
+    cmd = [sys.executable, "-m", "quad2d_sim.ros.record_node", "-o", str(bag)]
     start = time.monotonic()
     done = subprocess.run(
         [*cmd, "--duration", "1", "quad2d/state"],
@@ -358,7 +358,7 @@ def test_own_topics_are_subscribed_at_start_others_when_they_appear(tmp_path):
     from std_msgs.msg import String
 
     from quad2d_msgs_util import diagnostic_values
-    from quad2d_sim.base_node import DIAGNOSTICS_TOPIC
+    from quad2d_sim.ros.common import DIAGNOSTICS_TOPIC
 
     bag = tmp_path / "bag"
     extra = f"{NS}/quad2d/extra"

@@ -1,4 +1,4 @@
-"""Tests for quad2d_mpc.report_cli: bags written here with rosbags, reports checked against them.
+"""quad2d_mpc.report and quad2d-report: bags written here with rosbags, reports checked on them.
 
 The bags are built from arrays computed in the test (the pure simulator driven
 open loop, or states made up directly), with messages built field by field
@@ -19,9 +19,10 @@ from PIL import Image
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from quad2d_mpc import report_cli
+from quad2d_mpc.cli import report as report_main
 from quad2d_mpc.closed_loop import loop_metrics, tracking_rmse
 from quad2d_mpc.reference import loop_reference
+from quad2d_mpc.report import bag_report as report_cli
 from quad2d_sim.model import PX, PY, STATE_DIM, STATE_NAMES, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore
 
@@ -458,13 +459,13 @@ def test_a_recording_started_mid_run_is_put_on_the_reference_turn(tmp_path) -> N
 def test_a_bag_without_the_state_topic_exits_2(tmp_path, capsys) -> None:
     bag = tmp_path / "no_state"
     write_bag(bag, Recorded(x=np.zeros((5, STATE_DIM)), u=np.full((4, 2), 2.45)), with_state=False)
-    assert report_cli.main([str(bag), "--no-animation"]) == 2
+    assert report_main.main([str(bag), "--no-animation"]) == 2
     err = capsys.readouterr().err
     assert "quad2d-report:" in err and "no quad2d/state topic" in err
     assert "/quad2d/thrust" in err  # lists what the bag has
     assert not (bag / "report").exists()
 
-    assert report_cli.main([str(tmp_path / "missing"), "--no-animation"]) == 2
+    assert report_main.main([str(tmp_path / "missing"), "--no-animation"]) == 2
     assert "no such bag" in capsys.readouterr().err
 
 
@@ -486,7 +487,7 @@ def test_namespaces_are_matched_by_suffix(tmp_path, capsys) -> None:
         )
     writer.close()
 
-    assert report_cli.main([str(bag), "--no-animation"]) == 2
+    assert report_main.main([str(bag), "--no-animation"]) == 2
     assert "several state topics" in capsys.readouterr().err
 
     r = report_cli.read_run(bag, namespace="/robot2")
@@ -496,7 +497,9 @@ def test_namespaces_are_matched_by_suffix(tmp_path, capsys) -> None:
     assert {m.name for m in r.simulator_diagnostics()} == {"robot2/simulator"}
 
     out = tmp_path / "robot2_report"
-    code = report_cli.main([str(bag), "--namespace", "robot2", "--out", str(out), "--no-animation"])
+    code = report_main.main(
+        [str(bag), "--namespace", "robot2", "--out", str(out), "--no-animation"]
+    )
     assert code == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["min_py_m"] == 2.0 and s["thrust_min_N"] == 3.0
@@ -525,7 +528,7 @@ def test_main_writes_the_animation_and_prints_the_table(tmp_path, capsys) -> Non
     bag = tmp_path / "short"
     write_bag(bag, run)
     out = tmp_path / "short_report"
-    code = report_cli.main(
+    code = report_main.main(
         [str(bag), "--out", str(out), "--max-frames", "4", "--thrust-bounds", "0", "12"]
     )
     assert code == 0
@@ -542,7 +545,7 @@ def test_main_writes_the_animation_and_prints_the_table(tmp_path, capsys) -> Non
 
 def test_invalid_options_exit_2(tmp_path) -> None:
     with pytest.raises(SystemExit) as exc:
-        report_cli.main([str(tmp_path), "--thrust-bounds", "5", "1"])
+        report_main.main([str(tmp_path), "--thrust-bounds", "5", "1"])
     assert exc.value.code == 2
 
 
@@ -566,8 +569,8 @@ def test_completeness_names_each_missing_message(tmp_path, sim_run):
     ]
     md = (tmp_path / "report" / "summary.md").read_text()
     assert "**NO**: /quad2d/state: 4 of 251 states missing" in md
-    assert report_cli.main([str(path), "--out", str(tmp_path / "r2"), "--no-animation"]) == 0
-    code = report_cli.main(
+    assert report_main.main([str(path), "--out", str(tmp_path / "r2"), "--no-animation"]) == 0
+    code = report_main.main(
         [str(path), "--out", str(tmp_path / "r3"), "--no-animation", "--require-complete"]
     )
     assert code == 1

@@ -18,7 +18,8 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 
 from quad2d_msgs_util import disturbance_to_msg, time_to_nanoseconds
-from quad2d_sim.base_node import (
+from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.ros.common import (
     CONTROL_QOS,
     DISTURBANCE_TOPIC,
     STATE_TOPIC,
@@ -27,7 +28,6 @@ from quad2d_sim.base_node import (
     run_node,
     wait_for_subscribers_spec,
 )
-from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.simulation import PushSequence, step_of_stamp
 
 

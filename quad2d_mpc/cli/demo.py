@@ -36,10 +36,10 @@ from datetime import datetime
 from pathlib import Path
 
 NODES = {
-    "recorder": "quad2d_sim.record_node",
-    "mpc": "quad2d_mpc.mpc_node",
-    "disturbance": "quad2d_sim.disturbance_node",
-    "simulator": "quad2d_sim.simulator_node",
+    "recorder": "quad2d_sim.ros.record_node",
+    "mpc": "quad2d_mpc.ros.mpc_node",
+    "disturbance": "quad2d_sim.ros.disturbance_node",
+    "simulator": "quad2d_sim.ros.simulator_node",
 }
 STOP_ORDER = ("simulator", "disturbance", "mpc", "recorder")
 START_TIMEOUT = 30.0  # s for the recorder to match the MPC's and the disturbance node's writers
@@ -77,8 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
         dest="break_run",
         choices=BREAKS,
         default=None,
-        help="break the run on purpose (start the recorder, or kill the MPC, a third of the way in) "
-        "to see the completeness check fail",
+        help="break the run on purpose (start the recorder, or kill the MPC, a third of the "
+        "way in) to see the completeness check fail",
     )
     return p
 
@@ -169,7 +169,7 @@ class Progress:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
-        from quad2d_sim.base_node import DEFAULT_QOS, DIAGNOSTICS_TOPIC
+        from quad2d_sim.ros.common import DEFAULT_QOS, DIAGNOSTICS_TOPIC
 
         self._rclpy = rclpy
         self.ctx = Context()
@@ -353,7 +353,7 @@ def run_demo(args) -> Path:
 
 def _report(args, out: Path) -> list[str]:
     """Write the report of the bag (if there is one); the completeness problems found."""
-    from quad2d_mpc.report_cli import ReportError, build_report
+    from quad2d_mpc.report.bag_report import ReportError, build_report
 
     bag = out / "bag"
     if not bag.exists():

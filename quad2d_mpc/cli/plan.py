@@ -100,7 +100,7 @@ def summary_dict(result: PlanResult) -> dict:
 
 
 def write_outputs(result: PlanResult, out: Path, animation: bool = True) -> list[Path]:
-    from quad2d_mpc import figures
+    from quad2d_mpc.report import figures
 
     out.mkdir(parents=True, exist_ok=True)
     written = write_trajectory(result, out)

@@ -41,7 +41,8 @@ from quad2d_msgs_util import (
     thrust_to_msg,
     time_to_nanoseconds,
 )
-from quad2d_sim.base_node import (
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.ros.common import (
     CONTROL_QOS,
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
@@ -56,7 +57,6 @@ from quad2d_sim.base_node import (
     run_node,
     wait_for_subscribers_spec,
 )
-from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 
 # The state topic's QoS (CONTROL_QOS) with a reader queue of one: the MPC answers
 # the newest state.  States queued while the node was busy or still connecting

@@ -59,7 +59,9 @@ from quad2d_msgs_util import (
     state_to_odometry,
     time_to_nanoseconds,
 )
-from quad2d_sim.base_node import (
+from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.model import STATE_DIM
+from quad2d_sim.ros.common import (
     CLOCK_TOPIC,
     CONTROL_QOS,
     DEFAULT_QOS,
@@ -75,8 +77,6 @@ from quad2d_sim.base_node import (
     run_node,
     wait_for_subscribers_spec,
 )
-from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import STATE_DIM
 from quad2d_sim.simulation import SimulatorCore, step_of_stamp, validate_disturbance
 
 # A push stamped further ahead of the state than this (sim time) is refused:

@@ -100,14 +100,14 @@ from rosbags.typesys import Stores, get_typestore
 
 from quad2d_msgs_util import LEVEL_OK, diagnostic_array, diagnostic_status
 from quad2d_msgs_util.topics import CONTROL_TOPICS, TOPIC_TYPES, our_topic
-from quad2d_sim.base_node import (
+from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.ros.common import (
     CLOCK_TOPIC,
     CONTROL_QOS,
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
     SignalFlag,
 )
-from quad2d_sim.errors import InvalidParameterError
 
 RECORD_DEPTH = 1000
 DISCOVERY_PERIOD = 0.5  # s, wall clock

@@ -1,0 +1,1 @@
+"""Command-line tools: ``quad2d-plan``, ``quad2d-report``, ``quad2d-demo``."""
