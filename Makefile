@@ -14,7 +14,7 @@ export ROS_HOME ?= $(CURDIR)/.ros
 export ROS_LOG_DIR ?= $(CURDIR)/.ros/log
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test test-latest lint bench plan clean constraints
+.PHONY: demo test test-fast test-latest lint bench plan clean constraints
 
 # constraints.txt pins every package to the versions CI last tested; setup.cfg
 # holds the ranges a user's `pip install .` may resolve (see docs/dependencies.md).
@@ -33,6 +33,10 @@ plan: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+# The pure tests only (no DDS, no processes): seconds, not minutes.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not dds" tests
 
 # The newest releases setup.cfg allows (LATEST_FLAGS=--unbounded: newer than our
 # upper bounds too), in a venv of their own, through the same tests.

@@ -17,6 +17,8 @@ from dataclasses import asdict
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
+
 pytest.importorskip("rclpy")
 
 from builtin_interfaces.msg import Time  # noqa: E402

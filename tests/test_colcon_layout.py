@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
+
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ["plan", "simulator", "mpc", "disturbance", "record", "report", "demo"]
 

@@ -10,6 +10,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
+
 pytest.importorskip("rclpy")
 
 from tests.ros_helpers import fresh_domain_id  # noqa: E402

@@ -13,6 +13,8 @@ import time
 
 import pytest
 
+pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
+
 pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402

@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
+
 pytest.importorskip("rclpy")
 
 import rclpy.exceptions  # noqa: E402
