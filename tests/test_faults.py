@@ -9,10 +9,7 @@ published, and their counters.
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 
@@ -68,6 +65,7 @@ from quad2d_sim.ros.common import (  # noqa: E402
     STATE_TOPIC,
     flush_publishers,
 )
+from quad2d_sim.ros.processes import NodeProcess, ProcessGroup, ros_env  # noqa: E402
 from quad2d_sim.simulation import PushSequence  # noqa: E402
 from tests.ros_helpers import (  # noqa: E402
     arrival_rate_hz,
@@ -167,36 +165,20 @@ class Graph:
     """The observer on a private context plus the processes of one test."""
 
     def __init__(self, ctx, tmp_path, domain: int):
-        self.env = {
-            **os.environ,
-            "ROS_DOMAIN_ID": str(domain),
-            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-            "ROS_HOME": str(tmp_path),
-            "ROS_LOG_DIR": str(tmp_path / "log"),
-            "PYTHONUNBUFFERED": "1",
-        }
+        self.env = ros_env(domain, tmp_path)
         self.tmp_path = tmp_path
         self.obs = Observer(context=ctx)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.obs)
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs: dict[str, str] = {}
+        self.procs = ProcessGroup(self.env, tmp_path)
         self._clients: dict[str, AsyncParameterClient] = {}
 
-    def start(self, name: str, module: str, *params: str) -> subprocess.Popen:
+    def start(self, name: str, module: str, *params: str) -> NodeProcess:
         ros_args = [arg for p in params for arg in ("-p", p)]
-        with open(self.tmp_path / f"{name}.log", "w") as log:  # the child keeps its own fd
-            proc = subprocess.Popen(
-                [sys.executable, "-m", module, "--ros-args", *ros_args],
-                env=self.env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        self.procs[name] = proc
-        return proc
+        return self.procs.start(name, module, "--ros-args", *ros_args)
 
     def log(self, name: str) -> str:
-        return (self.tmp_path / f"{name}.log").read_text()
+        return self.procs[name].log()
 
     def until(self, condition, what: str, timeout: float) -> None:
         if not spin_until(self.executor, condition, timeout, step=0.01):
@@ -212,39 +194,27 @@ class Graph:
 
     def alive_report(self) -> str:
         return "; ".join(
-            f"{n}: {'running' if p.poll() is None else f'exit {p.returncode}'}"
-            for n, p in self.procs.items()
+            f"{n}: {'running' if p.running else f'exit {p.returncode}'}"
+            for n, p in self.procs.children.items()
         )
 
     def assert_alive(self, *names: str) -> None:
         for name in names:
-            assert self.procs[name].poll() is None, f"{name} died:\n{self.log(name)}"
+            assert self.procs[name].running, f"{name} died:\n{self.log(name)}"
 
     def kill(self, name: str) -> None:
-        proc = self.procs[name]
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10.0)
+        self.procs[name].kill()
 
     def stop(self, name: str, timeout: float = 15.0) -> int:
-        """SIGINT, then the exit status (-999 if it had to be killed)."""
-        proc = self.procs[name]
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            return proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            return -999
+        """SIGINT, then the exit status (KILLED if it had to be killed)."""
+        return self.procs[name].stop(timeout)
 
     def close(self) -> None:
-        for name, proc in self.procs.items():
-            if proc.poll() is None:
-                self.stop(name)
+        self.procs.stop_all()
         self.executor.shutdown()
         self.obs.destroy_node()
 
-    def start_mpc(self, name: str, *params: str) -> subprocess.Popen:
+    def start_mpc(self, name: str, *params: str) -> NodeProcess:
         """Start an MPC and wait until it listens to the states (with the observer: 2)."""
         proc = self.start(name, "quad2d_mpc.ros.mpc_node", *params)
         self.until(
@@ -870,14 +840,14 @@ def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(gr
         pub.publish(state_to_odometry(np.zeros(STATE_DIM), 0.0))
         assert flush_publishers(probe, timeout=10.0) == []
 
-        mpc.send_signal(signal.SIGSTOP)
+        mpc.send(signal.SIGSTOP)
         try:
             pub.publish(state_to_odometry(np.zeros(STATE_DIM), DT))
             t0 = time.monotonic()
             assert flush_publishers(probe, timeout=0.5) == [pub.topic_name]
             assert 0.45 <= time.monotonic() - t0 < 3.0
         finally:
-            mpc.send_signal(signal.SIGCONT)
+            mpc.send(signal.SIGCONT)
         assert flush_publishers(probe, timeout=10.0) == []  # running again, it acknowledges
     finally:
         g.executor.remove_node(probe)
@@ -887,7 +857,7 @@ def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(gr
     # cleanly, after FLUSH_TIMEOUT, and says which topic was not acknowledged.
     g.start("sim", "quad2d_sim.ros.simulator_node", *simulator_params(0, 2))
     g.until(lambda: obs.last_step() >= 5, "five states", START_TIMEOUT)
-    mpc.send_signal(signal.SIGSTOP)
+    mpc.send(signal.SIGSTOP)
     try:
         k = obs.last_step()
         g.until(lambda: obs.last_step() >= k + 3, "states the frozen MPC does not take", 5.0)
@@ -895,7 +865,7 @@ def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(gr
         code = g.stop("sim")
         took = time.monotonic() - t0
     finally:
-        mpc.send_signal(signal.SIGCONT)
+        mpc.send(signal.SIGCONT)
     log = g.log("sim")
     assert code == 0 and "Traceback" not in log, log
     assert FLUSH_TIMEOUT <= took < FLUSH_TIMEOUT + 5.0, took

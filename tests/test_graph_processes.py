@@ -5,10 +5,6 @@ Isolated domain, localhost discovery only; the test's own node observes.
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
 
 import pytest
@@ -31,6 +27,7 @@ from quad2d_sim.ros.common import (  # noqa: E402
     STATE_TOPIC,
     THRUST_TOPIC,
 )
+from quad2d_sim.ros.processes import ProcessGroup, ros_env  # noqa: E402
 from tests.ros_helpers import arrival_rate_hz, fresh_domain_id, ros_context, spin_until  # noqa: E402
 
 STEPS = 260  # 10.4 s of sim time at dt = 0.04
@@ -62,52 +59,24 @@ class Observer(Node):
             target.append(diagnostic_values(status))
 
 
-def start(module: str, env: dict, *ros_args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", module, "--ros-args", *ros_args],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-
-
-def stop(proc: subprocess.Popen, timeout: float = 15.0) -> tuple[int, str]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-        return -999, out
-    return proc.returncode, out
-
-
 def test_realtime_graph_over_dds(tmp_path):
     domain = fresh_domain_id()
-    env = {
-        **os.environ,
-        "ROS_DOMAIN_ID": str(domain),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "ROS_LOG_DIR": str(tmp_path / "log"),
-        "ROS_HOME": str(tmp_path),
-    }
-    procs = {}
+    procs = ProcessGroup(ros_env(domain, tmp_path), tmp_path)
     with ros_context(domain) as ctx:
         observer = Observer(context=ctx)
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(observer)
         try:
-            procs["mpc"] = start("quad2d_mpc.ros.mpc_node", env)
-            procs["disturbance"] = start("quad2d_sim.ros.disturbance_node", env)
+            procs.start("mpc", "quad2d_mpc.ros.mpc_node")
+            procs.start("disturbance", "quad2d_sim.ros.disturbance_node")
             assert spin_until(
                 executor, lambda: observer.count_subscribers(STATE_TOPIC) >= 3, 60.0
             ), "mpc and disturbance did not come up"
             # the simulator starts stepping once mpc, disturbance and observer listen
-            procs["simulator"] = start(
+            procs.start(
+                "simulator",
                 "quad2d_sim.ros.simulator_node",
-                env,
+                "--ros-args",
                 "-p",
                 f"steps:={STEPS}",
                 "-p",
@@ -127,15 +96,16 @@ def test_realtime_graph_over_dds(tmp_path):
                 ),
                 10.0,
             )
-            for name, proc in procs.items():
-                assert proc.poll() is None, f"{name} died:\n{proc.communicate()[0]}"
+            died = procs.died()
+            assert died is None, f"{died.name} died:\n{died.log()}"
         finally:
-            results = {name: stop(proc) for name, proc in procs.items()}
+            codes = procs.stop_all()
             executor.shutdown()
             observer.destroy_node()
     assert finished, "the simulator never reported finishing"
-    for name, (code, out) in results.items():
-        assert code == 0, f"{name} did not shut down cleanly on SIGINT ({code}):\n{out}"
+    for name, code in codes.items():
+        log = procs[name].log()
+        assert code == 0, f"{name} did not shut down cleanly on SIGINT ({code}):\n{log}"
 
     # The simulator stepped at 1/dt (its real-time factor, start to finish, within
     # 2 %), and the states arrived here at that rate: the median gap, as a burst of

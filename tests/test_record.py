@@ -5,7 +5,6 @@ Isolated domains, localhost discovery only; no mocks.
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
@@ -37,6 +36,7 @@ from quad2d_sim.ros.common import (  # noqa: E402
     STATE_TOPIC,
     THRUST_TOPIC,
 )
+from quad2d_sim.ros.processes import ros_env  # noqa: E402
 from quad2d_sim.ros.record_node import RecorderNode  # noqa: E402
 from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
 
@@ -248,14 +248,7 @@ def test_max_messages_stops_and_writes_exactly_that_many(tmp_path):
 
 
 def _env(tmp_path: Path, domain: int) -> dict:
-    return {
-        **os.environ,
-        "ROS_DOMAIN_ID": str(domain),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "ROS_HOME": str(tmp_path),
-        "ROS_LOG_DIR": str(tmp_path / "log"),
-        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
-    }
+    return ros_env(domain, tmp_path, python_path=[REPO])
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

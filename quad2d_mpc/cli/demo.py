@@ -28,12 +28,12 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
-import subprocess
 import sys
 import time
 from datetime import datetime
 from pathlib import Path
+
+from quad2d_sim.ros.processes import ProcessGroup, ros_env
 
 NODES = {
     "recorder": "quad2d_sim.ros.record_node",
@@ -83,16 +83,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def demo_env(out: Path, domain_id: int) -> dict[str, str]:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain_id)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env["ROS_HOME"] = str(out / "ros")
-    env["ROS_LOG_DIR"] = str(out / "ros" / "log")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
 def node_args(name: str, args, out: Path) -> list[str]:
     lockstep = "true" if args.lockstep else "false"
     recorder = 0 if args.break_run == "late-recorder" else 1  # readers the recorder adds
@@ -138,26 +128,8 @@ def node_args(name: str, args, out: Path) -> list[str]:
     ]
 
 
-def start(name: str, args, out: Path, env: dict[str, str]) -> subprocess.Popen:
-    log = open(out / f"{name}.log", "w")  # noqa: SIM115 - closed by the caller via proc
-    cmd = [sys.executable, "-m", NODES[name], *node_args(name, args, out)]
-    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-
-
-def stop(procs: dict[str, subprocess.Popen], timeout: float = 15.0) -> dict[str, int]:
-    codes = {}
-    for name in STOP_ORDER:
-        proc = procs.get(name)
-        if proc is None:
-            continue
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            codes[name] = proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            codes[name] = proc.wait()
-    return codes
+def start(procs: ProcessGroup, name: str, args, out: Path) -> None:
+    procs.start(name, NODES[name], *node_args(name, args, out))
 
 
 class Progress:
@@ -255,16 +227,15 @@ class Progress:
         self._rclpy.try_shutdown(context=self.ctx)
 
 
-def _died(procs: dict[str, subprocess.Popen], out: Path, expected: set[str]) -> str | None:
+def _died(procs: ProcessGroup, expected: set[str]) -> str | None:
     """The first process that exited unexpectedly, described with its log's tail."""
-    for name, proc in procs.items():
-        if name not in expected and proc.poll() is not None:
-            log = (out / f"{name}.log").read_text()[-2000:]
-            return f"the {name} process died (exit {proc.returncode}):\n{log}"
-    return None
+    child = procs.died(expected)
+    if child is None:
+        return None
+    return f"the {child.name} process died (exit {child.returncode}):\n{child.log(tail=2000)}"
 
 
-def _wait_for_recorder(progress: Progress, args, procs, out: Path) -> None:
+def _wait_for_recorder(progress: Progress, procs: ProcessGroup) -> None:
     """Until the recorder's reader has matched the MPC's and the disturbance node's writers."""
     from quad2d_msgs_util.topics import (
         DISTURBANCE_TOPIC,
@@ -277,7 +248,7 @@ def _wait_for_recorder(progress: Progress, args, procs, out: Path) -> None:
     deadline = time.monotonic() + START_TIMEOUT
     while progress.unmatched_by_recorder(topics):
         progress.spin(0.05)
-        died = _died(procs, out, set())
+        died = _died(procs, set())
         if died:
             raise DemoError(died)
         if time.monotonic() > deadline:
@@ -291,7 +262,7 @@ def run_demo(args) -> Path:
     out = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     domain_id = args.domain_id if args.domain_id is not None else 30 + os.getpid() % 70
-    env = demo_env(out, domain_id)
+    env = ros_env(domain_id, out / "ros")
     os.environ.update(
         {
             k: env[k]
@@ -303,27 +274,27 @@ def run_demo(args) -> Path:
         f"domain {domain_id}, output {out}/"
     )
     progress = Progress(domain_id)
-    procs: dict[str, subprocess.Popen] = {}
+    procs = ProcessGroup(env, out)
     timeout = args.timeout or (args.steps * 0.04 * (20 if args.lockstep else 1) + 120)
     late_recorder = args.break_run == "late-recorder"
     killed: set[str] = set()
     failure = None
     try:
         for name in ("mpc", "disturbance") if late_recorder else ("recorder", "mpc", "disturbance"):
-            procs[name] = start(name, args, out, env)
+            start(procs, name, args, out)
         if not late_recorder:
-            _wait_for_recorder(progress, args, procs, out)
-        procs["simulator"] = start("simulator", args, out, env)
+            _wait_for_recorder(progress, procs)
+        start(procs, "simulator", args, out)
         start_time, last_print = time.monotonic(), 0.0
         while not progress.finished:
             progress.spin(0.1)
             step = int(progress.sim.get("step", 0))
             if late_recorder and "recorder" not in procs and step >= args.steps // 3:
-                procs["recorder"] = start("recorder", args, out, env)
+                start(procs, "recorder", args, out)
             if args.break_run == "kill-mpc" and not killed and step >= args.steps // 3:
                 procs["mpc"].kill()
                 killed.add("mpc")
-            failure = _died(procs, out, killed)
+            failure = _died(procs, killed)
             if failure:
                 break
             now = time.monotonic()
@@ -339,7 +310,7 @@ def run_demo(args) -> Path:
             while not progress.drained() and time.monotonic() < deadline and not killed:
                 progress.spin(0.05)
     finally:
-        codes = stop(procs)
+        codes = procs.stop_all(STOP_ORDER)
         progress.close()
     bad = {n: c for n, c in codes.items() if c != 0 and n not in killed}
     if bad and not failure:
