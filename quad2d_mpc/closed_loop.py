@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from quad2d_mpc.mpc import MPCController
+from quad2d_sim.ground import CrashedError, GroundConfig
 from quad2d_sim.model import CONTROL_DIM, PX, PY, STATE_DIM
-from quad2d_sim.simulation import SimulatorCore
+from quad2d_sim.simulation import GroundState, SimulatorCore, SimulatorCounters
 
 
 @dataclass
@@ -21,14 +22,34 @@ class ClosedLoopRun:
     converged: np.ndarray  # (steps,) bool
     fallbacks: int
     pushes: dict
+    # the simulator's counters (touchdowns, crashes) and ground bookkeeping at the end
+    counters: SimulatorCounters = field(default_factory=SimulatorCounters)
+    ground_state: GroundState = field(default_factory=GroundState)
+
+    @property
+    def steps(self) -> int:
+        """Steps taken: fewer than asked when a crash stopped the simulator."""
+        return self.u.shape[0]
 
 
 def run_closed_loop(
-    controller: MPCController, x0, steps: int, pushes: dict | None = None
+    controller: MPCController,
+    x0,
+    steps: int,
+    pushes: dict | None = None,
+    ground: GroundConfig | None = None,
 ) -> ClosedLoopRun:
-    """``steps`` ticks: command from state k, Euler step, then the push of step k if any."""
+    """``steps`` ticks: command from state k, Euler step, then the push of step k if any.
+
+    ``ground``: the simulator's ground model (default off, the plain Euler
+    step).  A crash with ``after_crash="stop"`` ends the run at the state
+    that crashed (its push is refused, as the simulator node does), so the
+    arrays are shorter than ``steps``.
+    """
     pushes = pushes or {}
-    sim = SimulatorCore(controller.params, np.asarray(x0, dtype=float))
+    sim = SimulatorCore(
+        controller.params, np.asarray(x0, dtype=float), ground=ground or GroundConfig()
+    )
     xs = np.zeros((steps + 1, STATE_DIM))
     us = np.zeros((steps, CONTROL_DIM))
     times = np.zeros(steps)
@@ -45,10 +66,19 @@ def run_closed_loop(
         fallbacks += int(out.fallback)
         sim.step(out.command)
         if k in pushes:
-            sim.apply_disturbance(pushes[k])
+            try:
+                sim.apply_disturbance(pushes[k])
+            except CrashedError:
+                pass  # counted by the core as refused, as in the node
         xs[k + 1] = sim.state
-    x_ref = controller.reference(0, steps + 1)
-    return ClosedLoopRun(xs, us, x_ref, times, iters, conv, fallbacks, pushes)
+        if sim.stopped:
+            n = k + 1
+            xs, us, times, iters, conv = xs[: n + 1], us[:n], times[:n], iters[:n], conv[:n]
+            break
+    x_ref = controller.reference(0, xs.shape[0])
+    return ClosedLoopRun(
+        xs, us, x_ref, times, iters, conv, fallbacks, pushes, sim.counters, sim.ground_state
+    )
 
 
 def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> float:

@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import CONTROL_DIM, OMEGA, STATE_DIM, VX, VY, QuadrotorParams, euler_step
+from quad2d_sim.ground import CrashedError, GroundConfig, resolve_contact
+from quad2d_sim.model import CONTROL_DIM, OMEGA, PY, STATE_DIM, VX, VY, QuadrotorParams, euler_step
 
 # Disturbances act on these state entries (velocities and angular rate).
 DISTURBED_STATES = (VX, VY, OMEGA)
@@ -55,6 +56,32 @@ class SimulatorCounters:
     rejected_commands: int = 0
     disturbances_applied: int = 0
     rejected_disturbances: int = 0
+    touchdowns: int = 0
+    crashes: int = 0
+
+
+@dataclass
+class GroundState:
+    """Where the body stands with respect to the ground (all zero/None with it off).
+
+    Attributes:
+        touching: the last step touched the ground (or the run started on it).
+        crashed: a crash happened in this run.
+        crash_step: step index of the state that crashed first (-1: none).
+        crash_reason: why it crashed first ("" if not).
+        last_crash_reason: why it crashed last ("" if not).
+        last_touchdown_speed: m/s, of the last touchdown (0 before any).
+        max_touchdown_speed: m/s, of all touchdowns (0 before any).
+    """
+
+    touching: bool = False
+    crashed: bool = False
+    crash_step: int = -1
+    crash_reason: str = ""
+    last_crash_reason: str = ""
+    last_touchdown_speed: float = 0.0
+    max_touchdown_speed: float = 0.0
+    crashed_this_stay: bool = False  # a crash counts once per stay on the ground
 
 
 @dataclass
@@ -65,17 +92,43 @@ class SimulatorCore:
         params: model parameters (dt, thrust bounds).
         state: current state (6,), theta unwrapped.
         step_index: k, the state's time is ``k * dt``.
+        ground: the ground model (:mod:`quad2d_sim.ground`), off by default:
+            then every step is the plain Euler step, bit for bit.
+        ground_state: contact and crash bookkeeping.
     """
 
     params: QuadrotorParams
     state: np.ndarray = field(default_factory=lambda: np.zeros(STATE_DIM))
     step_index: int = 0
     counters: SimulatorCounters = field(default_factory=SimulatorCounters)
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    ground_state: GroundState = field(default_factory=GroundState)
 
     def __post_init__(self) -> None:
         self.state = np.asarray(self.state, dtype=float).reshape(-1).copy()
         if self.state.shape != (STATE_DIM,) or not np.all(np.isfinite(self.state)):
             raise InvalidParameterError("initial_state", "must be 6 finite numbers")
+        if self.ground.enabled:
+            if self.state[PY] < self.ground.ground_height:
+                raise InvalidParameterError(
+                    "initial_state",
+                    f"py {self.state[PY]!r} is below ground_height {self.ground.ground_height!r}",
+                )
+            # Starting on the ground is a stay on it, not a touchdown.
+            self.ground_state.touching = bool(self.state[PY] == self.ground.ground_height)
+
+    @property
+    def stopped(self) -> bool:
+        """Crashed with ``after_crash="stop"``: no more steps or pushes."""
+        return self.ground_state.crashed and self.ground.after_crash == "stop"
+
+    def _refuse_if_stopped(self, what: str) -> None:
+        if self.stopped:
+            g = self.ground_state
+            raise CrashedError(
+                f"{what} refused: crashed at step {g.crash_step} ({g.crash_reason}); "
+                "after_crash is 'stop'"
+            )
 
     @property
     def time(self) -> float:
@@ -87,7 +140,13 @@ class SimulatorCore:
         return clipped, bool(np.any(clipped != u))
 
     def step(self, u) -> np.ndarray:
-        """Advance one Euler step under command ``u``; a malformed one raises, state unchanged."""
+        """Advance one Euler step under command ``u``; a malformed one raises, state unchanged.
+
+        With the ground on, the step is then put on the ground (see
+        :mod:`quad2d_sim.ground`); after a crash with ``after_crash="stop"``
+        every call raises :class:`CrashedError`, state unchanged.
+        """
+        self._refuse_if_stopped("step")
         try:
             command = validate_command(u)
         except InvalidInputError:
@@ -99,17 +158,48 @@ class SimulatorCore:
             self.counters.rejected_commands += 1
             raise InvalidInputError("the step produced a non-finite state; state kept")
         self.counters.clamped_commands += int(clipped)  # a refused step is not counted here
+        if self.ground.enabled:
+            nxt = self._ground_step(nxt)
         self.state = nxt
         self.step_index += 1
         self.counters.steps += 1
         return self.state.copy()
 
+    def _ground_step(self, nxt: np.ndarray) -> np.ndarray:
+        g = self.ground_state
+        nxt, contact = resolve_contact(
+            self.state, nxt, self.ground, self.params, g.touching, g.crashed_this_stay
+        )
+        g.touching = contact is not None
+        if contact is None:
+            g.crashed_this_stay = False  # airborne again
+            return nxt
+        if contact.touchdown:
+            self.counters.touchdowns += 1
+            g.last_touchdown_speed = contact.speed
+            g.max_touchdown_speed = max(g.max_touchdown_speed, contact.speed)
+        if contact.crash_reason is not None:
+            self.counters.crashes += 1
+            g.crashed_this_stay = True
+            g.last_crash_reason = contact.crash_reason
+            if not g.crashed:
+                g.crashed, g.crash_reason = True, contact.crash_reason
+                g.crash_step = self.step_index + 1  # the state this step makes
+        return nxt
+
     def apply_disturbance(self, dv, max_push: float = np.inf) -> None:
         """Add (dvx, dvy, domega) to the velocities; positions and angle untouched.
 
         A malformed push, or one that would make the state non-finite, raises
-        InvalidInputError and leaves the state unchanged.
+        InvalidInputError and leaves the state unchanged; after a crash with
+        ``after_crash="stop"`` every push raises :class:`CrashedError` (both
+        counted as rejected disturbances).
         """
+        try:
+            self._refuse_if_stopped("push")
+        except CrashedError:
+            self.counters.rejected_disturbances += 1
+            raise
         try:
             push = validate_disturbance(dv, max_push)
         except InvalidInputError:

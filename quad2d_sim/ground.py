@@ -1,0 +1,166 @@
+"""A ground under the quadrotor: contact, friction, touchdowns and crashes (pure, no rclpy).
+
+Contact model (applied by :class:`quad2d_sim.simulation.SimulatorCore` after
+each Euler step, only when :attr:`GroundConfig.enabled`):
+
+* The step *touches* the ground when it ends below ``ground_height``, or on
+  it with a downward velocity.  Then the state is put on the ground:
+  ``py = ground_height`` and ``vy = max(vy, 0)`` (inelastic in y, no bounce).
+* The ground's normal impulse per unit mass is ``dvy = max(-vy, 0)`` (the
+  downward velocity it removed).  Coulomb friction with coefficient
+  ``friction`` takes at most ``friction * dvy`` off ``|vx|`` and, acting at
+  the rotor arm's end, at most ``friction * dvy * m r / I`` off ``|omega|``;
+  it stops a slide or a spin but never reverses it.  While the thrust cannot
+  lift the body, every step touches again and removes the gravity's share of
+  ``vy``: the body *rests*, and friction then is ``friction * (m g - T cos
+  theta) * dt`` per step as for a body pressed on the ground.
+* px, theta and the step's other entries follow the Euler step unchanged.
+
+A *touchdown* is a touching step after one that did not touch (airborne ->
+ground); a state that starts on the ground counts as touching already.  Its
+speed is the downward velocity at the instant the step's straight-line
+position crosses the ground (``vy`` interpolated linearly along the step).
+A touchdown faster than ``crash_speed``, or any touching step while
+``|theta|`` (wrapped to (-pi, pi]) exceeds ``crash_tilt``, is a *crash*,
+counted once per stay on the ground.  After a crash the core either stops
+(``after_crash="stop"``: :class:`CrashedError` on every later step or push)
+or goes on (``"continue"``).
+
+The defaults and the measurements behind ``crash_speed`` and ``crash_tilt``
+are in docs/ground.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from quad2d_sim.errors import InvalidParameterError, Quad2dError
+from quad2d_sim.model import OMEGA, PY, THETA, VX, VY, QuadrotorParams
+
+AFTER_CRASH = ("stop", "continue")
+
+
+class CrashedError(Quad2dError, RuntimeError):
+    """The simulator crashed and ``after_crash`` is ``stop``: it takes no more steps or pushes."""
+
+
+def wrap_angle(theta: float) -> float:
+    """theta wrapped to (-pi, pi]."""
+    wrapped = math.remainder(theta, math.tau)
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """The ground model's settings, validated on construction.
+
+    Attributes:
+        enabled: a ground at all; off by default (SPEC §4's closed loop goes
+            below 0 and reports how far; the plain Euler model is the reference).
+        ground_height: m, the level the body cannot go below.
+        crash_speed: m/s, > 0: a touchdown faster than this is a crash.
+        crash_tilt: rad, in (0, pi]: touching the ground tilted past it is a crash.
+        friction: Coulomb coefficient, >= 0, of the contact on vx and omega.
+        after_crash: ``stop`` (no more steps) or ``continue``.
+    """
+
+    enabled: bool = False
+    ground_height: float = 0.0
+    crash_speed: float = 2.5  # m/s: above a push alone at amplitude 2 (docs/ground.md)
+    crash_tilt: float = math.pi / 2  # on its side: a rotor hits first
+    friction: float = 0.5
+    after_crash: str = "stop"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise InvalidParameterError("enabled", f"expected a bool, got {self.enabled!r}")
+        for name in ("ground_height", "crash_speed", "crash_tilt", "friction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise InvalidParameterError(name, f"expected a number, got {value!r}")
+            if not math.isfinite(value):
+                raise InvalidParameterError(name, f"must be finite, got {value!r}")
+        if self.crash_speed <= 0.0:
+            raise InvalidParameterError("crash_speed", f"must be > 0, got {self.crash_speed!r}")
+        if not 0.0 < self.crash_tilt <= math.pi:
+            raise InvalidParameterError(
+                "crash_tilt", f"must be in (0, pi], got {self.crash_tilt!r}"
+            )
+        if self.friction < 0.0:
+            raise InvalidParameterError("friction", f"must be >= 0, got {self.friction!r}")
+        if self.after_crash not in AFTER_CRASH:
+            raise InvalidParameterError(
+                "after_crash", f"{self.after_crash!r} is not one of {', '.join(AFTER_CRASH)}"
+            )
+
+
+@dataclass(frozen=True)
+class Contact:
+    """What the ground did to one step.
+
+    Attributes:
+        touchdown: airborne before this step, on the ground after it.
+        speed: downward speed at the crossing, m/s (touchdowns; else 0).
+        tilt: |theta| wrapped to (-pi, pi] at the end of the step, rad.
+        crash_reason: why this step is a crash, or None.
+    """
+
+    touchdown: bool
+    speed: float
+    tilt: float
+    crash_reason: str | None
+
+
+def touches(state: np.ndarray, ground: GroundConfig) -> bool:
+    """The state is on (or in) the ground: below it, or on it moving down."""
+    return bool(
+        state[PY] < ground.ground_height or (state[PY] == ground.ground_height and state[VY] < 0.0)
+    )
+
+
+def crossing_speed(before: np.ndarray, after: np.ndarray, ground_height: float) -> float:
+    """Downward speed where the Euler step's straight-line py crosses ``ground_height``, m/s."""
+    drop = before[PY] - after[PY]
+    fraction = (before[PY] - ground_height) / drop if drop > 0.0 else 0.0
+    fraction = min(max(fraction, 0.0), 1.0)
+    vy = before[VY] + fraction * (after[VY] - before[VY])
+    return max(-float(vy), 0.0)
+
+
+def resolve_contact(
+    before: np.ndarray,
+    after: np.ndarray,
+    ground: GroundConfig,
+    params: QuadrotorParams,
+    was_touching: bool,
+    crashed_this_stay: bool,
+) -> tuple[np.ndarray, Contact | None]:
+    """The Euler step ``before -> after`` with the ground applied; None when it did not touch.
+
+    ``was_touching``: the previous step touched (or the run started on the
+    ground); ``crashed_this_stay``: a crash was already counted since the last
+    lift-off (a crash counts once per stay on the ground).
+    """
+    if not touches(after, ground):
+        return after, None
+    x = after.copy()
+    normal = max(-float(x[VY]), 0.0)  # the normal impulse per unit mass
+    x[PY] = ground.ground_height
+    x[VY] = max(float(x[VY]), 0.0)
+    slide = ground.friction * normal
+    spin = slide * params.mass * params.arm_length / params.inertia
+    x[VX] = math.copysign(max(abs(float(x[VX])) - slide, 0.0), x[VX])
+    x[OMEGA] = math.copysign(max(abs(float(x[OMEGA])) - spin, 0.0), x[OMEGA])
+    touchdown = not was_touching
+    speed = crossing_speed(before, after, ground.ground_height) if touchdown else 0.0
+    tilt = abs(wrap_angle(float(x[THETA])))
+    reason = None
+    if not crashed_this_stay:
+        if touchdown and speed > ground.crash_speed:
+            reason = f"touchdown at {speed:.3f} m/s > crash_speed {ground.crash_speed:g} m/s"
+        elif tilt > ground.crash_tilt:
+            reason = f"on the ground tilted {tilt:.3f} rad > crash_tilt {ground.crash_tilt:g} rad"
+    return x, Contact(touchdown, speed, tilt, reason)
