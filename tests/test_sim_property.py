@@ -5,7 +5,8 @@ length, NaN, inf, huge, subnormal, not even numbers) and to
 :meth:`SimulatorCore.apply_disturbance` as a push, the core either accepts it
 and its state stays finite and equals the Euler step with the clamped
 command, or refuses it with :class:`InvalidInputError` and changes nothing but
-the rejection counter.  No other exception, ever.
+the rejection counter.  No other exception, ever.  With the ground model on,
+no step ends below the ground, and a crash that stops the core freezes it.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from quad2d_sim.errors import InvalidInputError
+from quad2d_sim.ground import CrashedError, GroundConfig
 from quad2d_sim.model import (
     CONTROL_DIM,
     OMEGA,
@@ -224,3 +226,55 @@ def test_validate_disturbance_returns_three_bounded_values_or_refuses(dv, max_pu
     assert out.shape == (3,) and np.all(np.isfinite(out))
     assert np.max(np.abs(out)) <= max_push
     np.testing.assert_array_equal(out, flat)
+
+
+ground_configs = st.builds(
+    GroundConfig,
+    enabled=st.just(True),
+    ground_height=st.floats(-10.0, 10.0),
+    crash_speed=st.floats(1e-3, 100.0),
+    crash_tilt=st.floats(1e-3, np.pi),
+    friction=st.floats(0.0, 5.0),
+    after_crash=st.sampled_from(["stop", "continue"]),
+)
+moves = st.one_of(
+    st.tuples(st.just("step"), hnp.arrays(np.float64, CONTROL_DIM, elements=st.floats(-5.0, 15.0))),
+    st.tuples(st.just("push"), hnp.arrays(np.float64, 3, elements=st.floats(-5.0, 5.0))),
+)
+
+
+@PROPERTY
+@given(
+    ground=ground_configs,
+    x0=hnp.arrays(np.float64, STATE_DIM, elements=st.floats(-20.0, 20.0)),
+    lift=st.floats(0.0, 5.0),
+    sequence=st.lists(moves, min_size=1, max_size=40),
+)
+def test_with_the_ground_on_the_state_never_goes_below_it(ground, x0, lift, sequence):
+    """Any commands and pushes: py >= ground_height after every step, the state finite,
+    and after a crash with after_crash stop nothing moves any more."""
+    x0 = x0.copy()
+    x0[PY] = ground.ground_height + lift
+    core = SimulatorCore(PARAMS, x0, ground=ground)
+    for kind, value in sequence:
+        stopped, before = core.stopped, core.state.copy()
+        try:
+            if kind == "step":
+                core.step(value)
+            else:
+                core.apply_disturbance(value)
+        except CrashedError:
+            assert stopped
+            np.testing.assert_array_equal(core.state, before)
+            continue
+        assert not stopped
+        assert np.all(np.isfinite(core.state))
+        if kind == "step":
+            assert core.state[PY] >= ground.ground_height
+            if core.ground_state.touching:
+                assert core.state[PY] == ground.ground_height and core.state[VY] >= 0.0
+    c = core.counters
+    assert c.crashes <= c.touchdowns + c.steps
+    assert core.ground_state.crashed == (c.crashes > 0)
+    if ground.after_crash == "stop":
+        assert c.crashes <= 1
