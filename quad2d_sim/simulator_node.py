@@ -76,7 +76,8 @@ from quad2d_sim.base_node import (
     wait_for_subscribers_spec,
 )
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import STATE_DIM
+from quad2d_sim.ground import AFTER_CRASH, CrashedError, GroundConfig
+from quad2d_sim.model import PY, STATE_DIM
 from quad2d_sim.simulation import SimulatorCore, step_of_stamp, validate_disturbance
 
 # A push stamped further ahead of the state than this (sim time) is refused:
@@ -146,14 +147,75 @@ def simulator_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec("publish_markers", True, "publish quad2d/markers (body, rotors, thrusts)"),
         ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
+        *ground_param_specs(),
     ]
+
+
+# ROS parameter -> GroundConfig field (quad2d_sim.ground).
+GROUND_PARAMS = {
+    "ground_enabled": "enabled",
+    "ground_height": "ground_height",
+    "crash_speed": "crash_speed",
+    "crash_tilt": "crash_tilt",
+    "ground_friction": "friction",
+    "after_crash": "after_crash",
+}
+
+
+def ground_param_specs() -> list[ParamSpec]:
+    """The ground model's parameters (off by default: the plain Euler model of SPEC §1)."""
+    d = GroundConfig()
+    return [
+        ParamSpec(
+            "ground_enabled",
+            d.enabled,
+            "a ground at ground_height: no penetration, touchdowns, crashes",
+            read_only=True,
+        ),
+        ParamSpec("ground_height", d.ground_height, "ground level, m", -1e6, 1e6, read_only=True),
+        ParamSpec(
+            "crash_speed", d.crash_speed, "a touchdown faster than this crashes, m/s", 1e-6, 1e3
+        ),
+        ParamSpec(
+            "crash_tilt",
+            d.crash_tilt,
+            "on the ground tilted past this (|theta| wrapped to (-pi, pi]) crashes, rad",
+            1e-6,
+            math.pi,
+        ),
+        ParamSpec(
+            "ground_friction", d.friction, "Coulomb friction of the contact on vx, omega", 0.0, 1e3
+        ),
+        ParamSpec(
+            "after_crash",
+            d.after_crash,
+            "stop (stepping stops, like finished) or continue",
+            choices=AFTER_CRASH,
+            read_only=True,
+        ),
+    ]
+
+
+def ground_from(values: dict[str, Any]) -> GroundConfig:
+    """The GroundConfig of a node's parameter values; errors name the ROS parameter."""
+    try:
+        return GroundConfig(**{field: values[name] for name, field in GROUND_PARAMS.items()})
+    except InvalidParameterError as exc:
+        name = next(n for n, f in GROUND_PARAMS.items() if f == exc.field)
+        raise InvalidParameterError(name, str(exc).split(": ", 1)[-1]) from None
 
 
 def build_simulator_config(values: dict[str, Any]) -> dict[str, Any]:
     params = params_from(values)
     if values["command_error_timeout"] < values["command_warn_timeout"]:
         raise InvalidParameterError("command_error_timeout", "must be >= command_warn_timeout")
-    return {**values, "params": params}
+    ground = ground_from(values)
+    if ground.enabled and values["initial_state"][PY] < ground.ground_height:
+        raise InvalidParameterError(
+            "initial_state",
+            f"py {values['initial_state'][PY]!r} is below ground_height {ground.ground_height!r}",
+        )
+    return {**values, "params": params, "ground": ground}
 
 
 class SimulatorNode(Node):
@@ -163,7 +225,9 @@ class SimulatorNode(Node):
             self, simulator_param_specs(), build_simulator_config, self._reconfigure
         )
         cfg = self._params.config
-        self.core = SimulatorCore(cfg["params"], np.array(cfg["initial_state"]))
+        self.core = SimulatorCore(
+            cfg["params"], np.array(cfg["initial_state"]), ground=cfg["ground"]
+        )
         self.lockstep = cfg["mode"] == "lockstep"
         self.held_command = np.full(2, cfg["params"].hover_thrust)
         self.fresh_command = False
@@ -212,6 +276,7 @@ class SimulatorNode(Node):
     # ---------------------------------------------------------------- params
     def _reconfigure(self, cfg: dict[str, Any]) -> None:
         self.core.params = cfg["params"]
+        self.core.ground = cfg["ground"]  # only the crash limits and friction may change
 
     @property
     def cfg(self) -> dict[str, Any]:
@@ -280,6 +345,8 @@ class SimulatorNode(Node):
 
     # ------------------------------------------------------------- stepping
     def _done(self) -> bool:
+        if self.core.stopped:
+            return True  # crashed, after_crash stop
         return self.cfg["steps"] > 0 and self.core.step_index >= self.cfg["steps"]
 
     def _due_pushes(self) -> list[np.ndarray]:
@@ -296,18 +363,27 @@ class SimulatorNode(Node):
         return [self._pushes.pop(step) for step in due]
 
     def _step_and_publish(self, u: np.ndarray, pushes: list[np.ndarray]) -> None:
+        crashes = self.core.counters.crashes
         self.core.step(u)  # validated already; saturation counted in the core
         self._applied, _ = self.core.saturate(u)
         for push in pushes:
             # Checked against max_push on arrival (the bound may have changed since,
             # and two pushes for one step add up); the core still refuses a push
-            # that would make the state non-finite (counted there).
+            # that would make the state non-finite, or comes after a crash that
+            # stopped it (counted there).
             try:
                 self.core.apply_disturbance(push)
-            except InvalidInputError as exc:
+            except (InvalidInputError, CrashedError) as exc:
                 self.get_logger().warn(f"disturbance not applied: {exc}")
+        crashed = self.core.counters.crashes > crashes
+        if crashed:
+            self.get_logger().error(
+                f"crash at step {self.core.step_index}: {self.core.ground_state.last_crash_reason}"
+                + ("; stepping stops (after_crash stop)" if self.core.stopped else "")
+            )
         self._publish_state()
-        self._finish_if_done()
+        if not self._finish_if_done() and crashed:
+            self._publish_diagnostics(force=True)  # ERROR goes out with the crash
 
     def _finish_if_done(self) -> bool:
         """Stop stepping once ``steps`` are done (also when ``steps`` was lowered
@@ -315,7 +391,8 @@ class SimulatorNode(Node):
         if not self.finished and self._done():
             self.finished = True
             self._finish_wall = time.monotonic()
-            self.get_logger().info(f"finished: {self.core.step_index} steps, stepping stops")
+            why = "crashed (after_crash stop)" if self.core.stopped else "finished"
+            self.get_logger().info(f"{why}: {self.core.step_index} steps, stepping stops")
             self._publish_diagnostics(force=True)
         return self.finished
 
@@ -420,6 +497,20 @@ class SimulatorNode(Node):
         return None
 
     def _status(self, age: float) -> tuple[int, str]:
+        """Level and message: a crash is ERROR, whatever else holds; it leads the message."""
+        level, message = self._flight_status(age)
+        g = self.core.ground_state
+        if not g.crashed:
+            return level, message
+        first = f"crashed at step {g.crash_step}: {g.crash_reason}"
+        n = self.core.counters.crashes
+        if n > 1:
+            first = f"{n} crashes; first {first}"
+        if self.core.stopped:
+            return LEVEL_ERROR, f"{first}; stepping stopped after {self.core.step_index} steps"
+        return LEVEL_ERROR, f"{first}; {message}"
+
+    def _flight_status(self, age: float) -> tuple[int, str]:
         """Level and message: by the seconds since the last valid command, or the push awaited."""
         if self.finished:
             return LEVEL_OK, f"finished after {self.core.step_index} steps"
@@ -474,12 +565,29 @@ class SimulatorNode(Node):
             "seconds_since_command": age,
             "awaited_push_step": -1 if push_step is None else push_step,
             "finished": self.finished,
+            **self._ground_values(),
             # the model this run steps, so a bag's reader needs no copy of our defaults
             **{f"model.{k}": v for k, v in asdict(self.core.params).items()},
         }
         name = f"{self.get_namespace().rstrip('/')}/{self.get_name()}".lstrip("/")
         status = diagnostic_status(name, level, message, values, hardware_id="quad2d")
         self.diag_pub.publish(diagnostic_array([status], self.core.time))
+
+    def _ground_values(self) -> dict[str, Any]:
+        """Touchdowns, crashes and the ground model (``ground.<field>``) for /diagnostics."""
+        c, g = self.core.counters, self.core.ground_state
+        return {
+            "touchdowns": c.touchdowns,
+            "crashes": c.crashes,
+            "crashed": g.crashed,
+            "crash_step": g.crash_step,
+            "crash_reason": g.crash_reason,
+            "stopped_by_crash": self.core.stopped,
+            "touching_ground": g.touching,
+            "last_touchdown_speed": g.last_touchdown_speed,
+            "max_touchdown_speed": g.max_touchdown_speed,
+            **{f"ground.{k}": v for k, v in asdict(self.core.ground).items()},
+        }
 
 
 def main(args: list[str] | None = None) -> int:
