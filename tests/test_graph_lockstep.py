@@ -38,6 +38,7 @@ from quad2d_sim.base_node import (  # noqa: E402
     THRUST_TOPIC,
 )
 from quad2d_sim.disturbance_node import DisturbanceNode  # noqa: E402
+from quad2d_sim.ground import CrashedError, GroundConfig  # noqa: E402
 from quad2d_sim.model import PY, THETA  # noqa: E402
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule  # noqa: E402
 from quad2d_sim.simulator_node import SimulatorNode  # noqa: E402
@@ -71,19 +72,29 @@ class Recorder(Node):
         self.pushes.append((time_to_nanoseconds(msg.header.stamp), msg_to_disturbance(msg)))
 
 
-def run_graph(seed: int = SEED, steps: int = STEPS):
+def run_graph(
+    seed: int = SEED, steps: int = STEPS, amplitude: float = 1.0, sim_params: dict | None = None
+):
     with ros_context() as ctx:
         recorder = Recorder(context=ctx)
         mpc = MpcNode(context=ctx, parameter_overrides=[Parameter("lockstep", value=True)])
-        dist = DisturbanceNode(context=ctx, parameter_overrides=[Parameter("seed", value=seed)])
-        sim = SimulatorNode(
+        dist = DisturbanceNode(
             context=ctx,
             parameter_overrides=[
-                Parameter("mode", value="lockstep"),
-                Parameter("steps", value=steps),
-                Parameter("lockstep_disturbance_period", value=25),
-                Parameter("wait_for_subscribers", value=3),
+                Parameter("seed", value=seed),
+                Parameter("amplitude", value=amplitude),
             ],
+        )
+        sim_params = {
+            "mode": "lockstep",
+            "steps": steps,
+            "lockstep_disturbance_period": 25,
+            "wait_for_subscribers": 3,
+            **(sim_params or {}),
+        }
+        sim = SimulatorNode(
+            context=ctx,
+            parameter_overrides=[Parameter(k, value=v) for k, v in sim_params.items()],
         )
         executor = SingleThreadedExecutor(context=ctx)
         for node in (recorder, mpc, dist, sim):
@@ -91,7 +102,8 @@ def run_graph(seed: int = SEED, steps: int = STEPS):
         try:
             done = spin_until(
                 executor,
-                lambda: sim.finished and len(recorder.thrusts) >= steps + 1,
+                # a crash with after_crash stop finishes the run early
+                lambda: sim.finished and len(recorder.thrusts) >= sim.core.step_index + 1,
                 timeout=600.0,
             )
             assert done, f"lockstep run stalled at step {sim.core.step_index}"
@@ -104,6 +116,7 @@ def run_graph(seed: int = SEED, steps: int = STEPS):
                 "pushes": recorder.pushes,
                 "sim_state": sim.core.state.copy(),
                 "sim_counters": sim.core.counters,
+                "sim_ground_state": sim.core.ground_state,
                 "unexpected": sim.unexpected_commands,
                 "mpc_counters": counters,
                 "markers": list(recorder.markers),
@@ -115,14 +128,22 @@ def run_graph(seed: int = SEED, steps: int = STEPS):
     return result
 
 
-def offline_run(seed: int = SEED, steps: int = STEPS):
-    """The same scenario with the pure library: same ticker, same pushes, same conversions."""
+def offline_run(
+    seed: int = SEED,
+    steps: int = STEPS,
+    amplitude: float = 1.0,
+    ground: GroundConfig | None = None,
+    core: list | None = None,
+):
+    """The same scenario with the pure library: same ticker, same pushes, same conversions.
+
+    ``core``, if given, receives the SimulatorCore at the end (its counters)."""
     values = {s.name: s.default for s in mpc_param_specs()}
     values["lockstep"] = True
     ticker = build_ticker(values)
     params = ticker.controller.params
-    sim = SimulatorCore(params)
-    pushes = disturbance_schedule(steps, seed)
+    sim = SimulatorCore(params, ground=ground or GroundConfig())
+    pushes = disturbance_schedule(steps, seed, amplitude)
     xs, us = [sim.state.copy()], []
     for k in range(steps + 1):
         stamp_ns = int(round(k * params.dt * 1e9))
@@ -130,12 +151,17 @@ def offline_run(seed: int = SEED, steps: int = STEPS):
         x = odometry_to_state(msg, theta_hint=ticker.theta_hint(k))
         u = ticker.on_state(stamp_ns, x).output.command
         us.append(u)
-        if k == steps:
+        if k == steps or sim.stopped:  # the MPC answers the crashed state too
             break
         sim.step(u)
         if k in pushes:
-            sim.apply_disturbance(pushes[k])
+            try:
+                sim.apply_disturbance(pushes[k])
+            except CrashedError:
+                pass  # refused and counted, as the node does
         xs.append(sim.state.copy())
+    if core is not None:
+        core.append(sim)
     return np.array(xs), np.array(us)
 
 
@@ -205,3 +231,32 @@ def test_markers_show_the_applied_thrusts(graph_run):
             start, end = arrows[marker_id].points
             length = math.hypot(end.x - start.x, end.y - start.y)
             assert length == pytest.approx(THRUST_ARROW_SCALE * thrust, abs=1e-12)
+
+
+# Seed 8 at amplitude 1 touches down at 0.87 m/s at step 93 (bench/ground_touchdowns.py):
+# with crash_speed 0.5 that is a crash, and after_crash stop ends the run there.
+GROUND_SEED, GROUND_STEPS, GROUND_CRASH_SPEED = 8, 120, 0.5
+
+
+def test_graph_equals_offline_simulation_with_the_ground_on():
+    ground = GroundConfig(enabled=True, crash_speed=GROUND_CRASH_SPEED, after_crash="stop")
+    run = run_graph(
+        GROUND_SEED,
+        GROUND_STEPS,
+        sim_params={
+            "ground_enabled": True,
+            "crash_speed": GROUND_CRASH_SPEED,
+            "after_crash": "stop",
+        },
+    )
+    cores: list = []
+    x_off, u_off = offline_run(GROUND_SEED, GROUND_STEPS, ground=ground, core=cores)
+    x_graph = unwrapped_states(run["states"])
+    assert x_graph.shape == x_off.shape and x_off.shape[0] < GROUND_STEPS + 1  # stopped early
+    np.testing.assert_allclose(x_graph, x_off, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(run["thrusts"], u_off, atol=1e-9, rtol=0)
+    assert x_graph[:, PY].min() >= 0.0  # never below the ground
+    counters, ground_state = run["sim_counters"], run["sim_ground_state"]
+    assert counters.crashes == 1 and ground_state.crashed
+    assert counters == cores[0].counters and ground_state == cores[0].ground_state
+    assert ground_state.crash_step == x_off.shape[0] - 1  # the last state is the crashed one
