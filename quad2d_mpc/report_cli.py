@@ -11,7 +11,8 @@ topics were recorded, and writes a report folder:
   diagnostics were recorded; ``animation.gif`` (and ``.mp4`` with ffmpeg);
 * ``cost.png`` -- the MPC's horizon cost per tick with the push instants;
 * ``summary.json`` and ``summary.md`` -- tracking errors, thrust range, solve
-  times, counters, message counts, and whether the run is complete
+  times, counters (the ground's touchdowns and crashes among them, from the
+  simulator's last diagnostics), message counts, and whether the run is complete
   (:mod:`quad2d_mpc.completeness`: every state, command and push the nodes
   sent is in the bag; ``--require-complete`` exits 1 when not).
 
@@ -564,6 +565,29 @@ def _counter(record: DiagnosticRecord | None, key: str) -> int | None:
     return int(value) if math.isfinite(value) else None
 
 
+def _flag(record: DiagnosticRecord | None, key: str) -> bool | None:
+    if record is None or key not in record.values:
+        return None
+    return record.values[key] == "True"
+
+
+def ground_summary(sim_last: DiagnosticRecord | None) -> dict:
+    """Touchdowns and crashes from the simulator's last status (None where not recorded:
+    no simulator diagnostics, or a simulator from before the ground model)."""
+    crashed = _flag(sim_last, "crashed")
+    speed = sim_last.number("max_touchdown_speed") if sim_last is not None else math.nan
+    return {
+        "ground_enabled": _flag(sim_last, "ground.enabled"),
+        "touchdowns": _counter(sim_last, "touchdowns"),
+        "crashes": _counter(sim_last, "crashes"),
+        "crashed": crashed,
+        "crash_step": _counter(sim_last, "crash_step") if crashed else None,
+        "crash_reason": sim_last.values.get("crash_reason") if crashed else None,
+        "stopped_by_crash": _flag(sim_last, "stopped_by_crash"),
+        "max_touchdown_speed_mps": speed if math.isfinite(speed) else None,
+    }
+
+
 def build_report(
     bag_path: str | Path,
     out_dir: str | Path | None = None,
@@ -740,6 +764,8 @@ def build_report(
         "simulator_mode": sim_mode,
         "simulator_last_diagnostics": sim_last.values if sim_last else None,
         "stale_ticks": _counter(sim_last, "stale_ticks"),
+        "simulator_last_message": sim_last.message if sim_last else None,
+        **ground_summary(sim_last),
         "completeness": asdict(check),
         "complete": check.complete,
         "out_dir": str(out),
@@ -774,6 +800,22 @@ def _skipped_text(c: dict) -> str:
     return f"{len(skipped)}" + (f" (steps {step_ranges(skipped)})" if skipped else "")
 
 
+def _ground_text(s: dict) -> str:
+    if s["ground_enabled"] is None:
+        return "n/a (not in the simulator's diagnostics)"
+    if not s["ground_enabled"]:
+        return "off (py may go below the ground: see min py)"
+    text = (
+        f"on: {s['touchdowns']} touchdowns (fastest {_fmt(s['max_touchdown_speed_mps'], '.3f')} "
+        f"m/s), {s['crashes']} crashes"
+    )
+    if s["crashed"]:
+        text += f"; **crashed** at step {s['crash_step']}: {s['crash_reason']}"
+        if s["stopped_by_crash"]:
+            text += " (the simulator stopped there)"
+    return text
+
+
 def summary_markdown(s: dict) -> str:
     """The summary as a Markdown document (two tables: the run, the topics)."""
     ns = s["namespace"] or "/"
@@ -798,6 +840,7 @@ def summary_markdown(s: dict) -> str:
         ("max \\|θ − θ_ref\\|", _fmt(s["max_abs_theta_error_rad"], unit="rad")),
         ("final θ", _fmt(s["final_theta_rad"], unit="rad")),
         ("min py", _fmt(s["min_py_m"], unit="m")),
+        ("ground: touchdowns, crashes", _ground_text(s)),
         ("commands", str(s["commands"])),
         (
             "thrust range",

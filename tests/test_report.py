@@ -171,6 +171,7 @@ def write_bag(
     offset_ns: int = 0,
     sim_model: dict | None = None,
     drop: dict[str, set[int]] | None = None,
+    sim_extra: dict | None = None,
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
@@ -179,6 +180,8 @@ def write_bag(
     the simulator's.  ``writer`` (with its ``conns``, topic -> connection) adds
     to an open bag, for several robots in one bag.  ``drop`` leaves out what a
     recorder would have missed: role ("state", "thrust", "push", "mpc") -> steps.
+    ``sim_extra``: more values of the simulator's statuses, each a value or a
+    function of the step.
     """
     drop = drop or {}
     ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
@@ -237,6 +240,8 @@ def write_bag(
             # a push stamped j dt is applied after the step j -> j+1
             sim_values["disturbances_applied"] = sum(j < int(step) for j in run.pushes)
             sim_values.update({f"model.{k}": v for k, v in (sim_model or {}).items()})
+            for k, v in (sim_extra or {}).items():
+                sim_values[k] = v(int(step)) if callable(v) else v
             put("/diagnostics", DIAG, diagnostics(sim_name, 0, sim_values, stamp), wall + 60_000)
     if own:
         writer.close()
@@ -390,6 +395,61 @@ def test_the_model_comes_from_the_simulator_diagnostics(tmp_path, sim_run) -> No
         path, tmp_path / "report2", animation=False, thrust_bounds=(0.0, 10.0)
     )
     assert s["thrust_bounds_N"] == [0.0, 10.0] and s["thrust_bound_violations"] == 2
+
+
+def test_crashes_and_touchdowns_come_from_the_simulators_last_diagnostics(tmp_path, sim_run):
+    """A crash at step 120 (after_crash continue): the last status's counters are reported."""
+    path = tmp_path / "bag"
+    reason = "touchdown at 3.100 m/s > crash_speed 2.5 m/s"
+    write_bag(
+        path,
+        sim_run,
+        sim_extra={
+            "ground.enabled": "True",
+            "touchdowns": lambda k: 1 + (k >= 125) + (k >= 200),
+            "crashes": lambda k: int(k >= 125),
+            "crashed": lambda k: str(k >= 125),
+            "crash_step": lambda k: 120 if k >= 125 else -1,
+            "crash_reason": lambda k: reason if k >= 125 else "",
+            "stopped_by_crash": "False",
+            "max_touchdown_speed": lambda k: 3.1 if k >= 125 else 0.25,
+        },
+    )
+    s = report_cli.build_report(path, tmp_path / "report", animation=False)
+    assert s["ground_enabled"] is True and s["crashed"] is True
+    assert s["touchdowns"] == 3 and s["crashes"] == 1 and s["crash_step"] == 120
+    assert s["crash_reason"] == reason and s["stopped_by_crash"] is False
+    assert s["max_touchdown_speed_mps"] == 3.1
+    assert s["min_py_m"] == pytest.approx(sim_run.x[:, PY].min(), abs=1e-12)  # as before
+    md = (tmp_path / "report" / "summary.md").read_text()
+    assert (
+        "| ground: touchdowns, crashes | on: 3 touchdowns (fastest 3.100 m/s), 1 crashes; "
+        f"**crashed** at step 120: {reason} |" in md
+    )
+
+    # Ground on, no crash; ground off; a simulator from before the ground model.
+    write_bag(
+        tmp_path / "soft",
+        sim_run,
+        sim_extra={
+            "ground.enabled": "True",
+            "crashed": "False",
+            "touchdowns": 2,
+            "crashes": 0,
+            "max_touchdown_speed": 0.4,
+        },
+    )
+    s = report_cli.build_report(tmp_path / "soft", tmp_path / "r2", animation=False)
+    assert s["crashed"] is False and s["crashes"] == 0 and s["crash_step"] is None
+    assert s["crash_reason"] is None and s["touchdowns"] == 2
+    write_bag(tmp_path / "off", sim_run, sim_extra={"ground.enabled": "False", "crashes": 0})
+    s = report_cli.build_report(tmp_path / "off", tmp_path / "r3", animation=False)
+    assert s["ground_enabled"] is False
+    assert "off (py may go below the ground" in (tmp_path / "r3" / "summary.md").read_text()
+    write_bag(tmp_path / "old", sim_run)
+    s = report_cli.build_report(tmp_path / "old", tmp_path / "r5", animation=False)
+    assert s["ground_enabled"] is None and s["crashes"] is None and s["touchdowns"] is None
+    assert "| ground: touchdowns, crashes | n/a" in (tmp_path / "r5" / "summary.md").read_text()
 
 
 def test_both_storages_and_a_bare_mcap_file_read_the_same(tmp_path, sim_run) -> None:
