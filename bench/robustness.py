@@ -9,7 +9,19 @@ pushes: the reference has step corners the undisturbed run is 0.68 m RMSE
 away from, so "near the reference" alone is the wrong yardstick); the
 recovery time is the number of steps after the push from which it stays so.
 A run *succeeds* when every push is recovered, py never goes below
-``-ground_tol`` and every command is within the thrust bounds.
+``-ground_tol``, it does not crash and every command is within the thrust
+bounds.
+
+Crashes are the headline figure.  Without the ground model (the default, the
+report's scenario) a run *crashes* when py falls below ``-crash_depth``
+(0.25 m: a push alone dips 0.22 m at most up to amplitude 3) and *touches the
+ground* when py goes below ``-ground_tol``.  With ``--ground`` the simulator
+core has the ground model on (quad2d_sim.ground, default crash_speed and
+crash_tilt, ``after_crash="continue"`` so the rest of the run is still scored):
+a run crashes when the core counts a crash, and touches the ground when a
+touchdown is faster than ``--touch-speed`` (the undisturbed run rides the
+ground-level reference with touchdowns below 1 mm/s).  Its results go to
+``robustness_<mode>-ground.json``, beside the runs without it.
 
 Each mode's runs go to ``robustness_<mode>.json`` in ``--out``; the table
 (``robustness.md``) and the figure (``robustness.png``) are rebuilt from every
@@ -20,6 +32,7 @@ stops a run that takes longer (wall clock) and reports it as timed out
 
     python -m bench.robustness --seeds 100 --amplitudes 0.5 1 2 3 --mode rti --workers 1
     python -m bench.robustness --seeds 100 --modes sqp rti [--run-time-cap 60]
+    python -m bench.robustness --seeds 100 --mode sqp --ground
 """
 
 from __future__ import annotations
@@ -30,6 +43,7 @@ import multiprocessing
 import os
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +51,7 @@ import numpy as np
 from bench.bench_plan import machine
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_sim.ground import GroundConfig
 from quad2d_sim.model import PX, PY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
@@ -65,18 +80,41 @@ class CappedController:
         return self._controller.step(*args, **kwargs)
 
 
-def closed_loop(mode: str, seed: int | None, amplitude: float, cap_s: float | None = None):
+# The ground model of --ground: the core's defaults, and runs go on after a crash.
+BENCH_GROUND = GroundConfig(enabled=True, after_crash="continue")
+
+
+def closed_loop(
+    mode: str,
+    seed: int | None,
+    amplitude: float,
+    cap_s: float | None = None,
+    ground: GroundConfig | None = None,
+):
     controller = MPCController(QuadrotorParams(), MPCConfig(mode=mode))
     deadline = None if cap_s is None else time.perf_counter() + cap_s
     pushes = None if seed is None else disturbance_schedule(STEPS, seed, amplitude, PERIOD)
-    return run_closed_loop(CappedController(controller, deadline), np.zeros(6), STEPS, pushes)
+    return run_closed_loop(
+        CappedController(controller, deadline), np.zeros(6), STEPS, pushes, ground=ground
+    )
 
 
 def evaluate(args) -> dict:
-    mode, seed, amplitude, nominal_x, recover_m, ground_tol, cap_s = args
+    (
+        mode,
+        seed,
+        amplitude,
+        nominal_x,
+        recover_m,
+        ground_tol,
+        cap_s,
+        ground,
+        crash_depth,
+        touch_speed,
+    ) = args
     start = time.perf_counter()
     try:
-        run = closed_loop(mode, seed, amplitude, cap_s)
+        run = closed_loop(mode, seed, amplitude, cap_s, ground)
     except RunTimeCap:
         return {"seed": seed, "amplitude": amplitude, "timed_out": True, "wall_s": cap_s}
     wall = time.perf_counter() - start
@@ -98,11 +136,22 @@ def evaluate(args) -> dict:
     min_py = float(run.x[:, PY].min())
     recovered = all(r is not None for r in recovery)
     cap = MPCConfig().sqp.max_iterations
+    if ground is not None and ground.enabled:
+        crashed = run.counters.crashes > 0
+        touched = run.ground_state.max_touchdown_speed > touch_speed
+    else:
+        crashed, touched = min_py < -crash_depth, min_py < -ground_tol
     return {
         "seed": seed,
         "amplitude": amplitude,
         "timed_out": False,
-        "success": recovered and in_bounds and min_py >= -ground_tol,
+        "success": recovered and in_bounds and min_py >= -ground_tol and not crashed,
+        "crashed": crashed,
+        "touched_ground": touched,
+        "crashes": run.counters.crashes,
+        "touchdowns": run.counters.touchdowns,
+        "max_touchdown_speed_mps": run.ground_state.max_touchdown_speed,
+        "crash_reason": run.ground_state.crash_reason,
         "recovered_all": recovered,
         "recovery_steps": recovery,
         "min_py_m": min_py,
@@ -133,6 +182,8 @@ def summarize(rows: list[dict], amplitudes: list[float], ground_tol: float) -> l
                 "runs": len(runs),
                 "timed_out": len(all_runs) - len(runs),
                 "success_rate": float(np.mean([r["success"] for r in runs])),
+                "crash_rate": float(np.mean([r["crashed"] for r in runs])),
+                "touching_runs": int(sum(r["touched_ground"] for r in runs)),
                 "pushes_recovered": len(times) / pushes,
                 "recovery_steps_median": float(np.median(times)) if times else None,
                 "recovery_steps_p90": float(np.percentile(times, 90)) if times else None,
@@ -153,7 +204,8 @@ def markdown(results: dict[str, dict]) -> str:
     for mode, res in results.items():
         a = res["args"]
         lines.append(
-            f"- `{mode}` (QP solver {res.get('solver', '?')}): {a['seeds']} seeds per amplitude, "
+            f"- `{mode}` (QP solver {res.get('solver', '?')}, ground model "
+            f"{'on' if a.get('ground') else 'off'}): {a['seeds']} seeds per amplitude, "
             f"{res['wall_s']:.0f} s "
             f"with {a['workers']} worker(s); `{res['command']}`"
         )
@@ -162,19 +214,24 @@ def markdown(results: dict[str, dict]) -> str:
         "",
         f"recovered = back within {first['recover_m']} m of the undisturbed run before the "
         f"next push; success = all pushes recovered, py >= -{first['ground_tol']} m, "
-        "commands in bounds; recovery in steps of 40 ms",
+        "commands in bounds, no crash; recovery in steps of 40 ms; crash = py below "
+        f"-{first.get('crash_depth', 0.25)} m without the ground model, a touchdown faster than "
+        "crash_speed or tilted past crash_tilt with it (`-ground`); touching = py below "
+        f"-{first['ground_tol']} m, or a touchdown faster than {first.get('touch_speed', 0.05)} "
+        "m/s with it",
         "",
-        "| mode | push amplitude | runs | success | pushes recovered "
+        "| mode | push amplitude | runs | crash rate | runs touching the ground | success "
+        "| pushes recovered "
         "| recovery steps median / p90 | RMSE median / p90 m | worst min py m "
         "| fallbacks | ticks at the SQP cap |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for mode, res in results.items():
         for t in res["table"]:
             if not t["runs"]:
                 lines.append(
                     f"| {mode} | {t['amplitude']:g} | 0 (+{t['timed_out']} timed out) "
-                    "| - | - | - | - | - | - | - |"
+                    "| - | - | - | - | - | - | - | - | - |"
                 )
                 continue
             rec = (
@@ -183,9 +240,12 @@ def markdown(results: dict[str, dict]) -> str:
                 else "-"
             )
             runs = f"{t['runs']}" + (f" (+{t['timed_out']} timed out)" if t["timed_out"] else "")
-            cap = f"{100 * t['ticks_at_iteration_cap']:.1f} %" if mode == "sqp" else "-"
+            cap = f"{100 * t['ticks_at_iteration_cap']:.1f} %" if mode.startswith("sqp") else "-"
+            crash = f"{100 * t['crash_rate']:.0f} %" if "crash_rate" in t else "-"
+            touching = str(t["touching_runs"]) if "touching_runs" in t else "-"
             lines.append(
-                f"| {mode} | {t['amplitude']:g} | {runs} | {100 * t['success_rate']:.0f} % "
+                f"| {mode} | {t['amplitude']:g} | {runs} | {crash} | {touching} "
+                f"| {100 * t['success_rate']:.0f} % "
                 f"| {100 * t['pushes_recovered']:.1f} % | {rec} "
                 f"| {t['rmse_median_m']:.3f} / {t['rmse_p90_m']:.3f} "
                 f"| {t['min_py_worst_m']:.3f} | {t['fallbacks']} | {cap} |"
@@ -193,20 +253,38 @@ def markdown(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def variant(mode: str, ground: bool) -> str:
+    """The name of a mode's results: ``sqp``, or ``sqp-ground`` with the ground model."""
+    return f"{mode}-ground" if ground else mode
+
+
 def load_results(out: Path) -> dict[str, dict]:
     results = {}
     for mode in MODES:
-        path = out / f"robustness_{mode}.json"
-        if path.exists():
-            results[mode] = json.loads(path.read_text())
+        for ground in (False, True):
+            path = out / f"robustness_{variant(mode, ground)}.json"
+            if path.exists():
+                results[variant(mode, ground)] = json.loads(path.read_text())
     return results
 
 
 def run_mode(mode: str, args, command: str) -> dict:
     start = time.perf_counter()
-    nominal = closed_loop(mode, None, 0.0).x
+    ground = BENCH_GROUND if args.ground else None
+    nominal = closed_loop(mode, None, 0.0, ground=ground).x
     jobs = [
-        (mode, seed, amp, nominal, args.recover_m, args.ground_tol, args.run_time_cap)
+        (
+            mode,
+            seed,
+            amp,
+            nominal,
+            args.recover_m,
+            args.ground_tol,
+            args.run_time_cap,
+            ground,
+            args.crash_depth,
+            args.touch_speed,
+        )
         for amp in args.amplitudes
         for seed in range(args.seeds)
     ]
@@ -220,14 +298,16 @@ def run_mode(mode: str, args, command: str) -> dict:
                 eta = elapsed / i * (len(jobs) - i)
                 done = [r for r in rows if r["amplitude"] == row["amplitude"]]
                 ok = sum(bool(r.get("success")) for r in done)
+                crashed = sum(bool(r.get("crashed")) for r in done)
                 print(
-                    f"[{mode}] {i}/{len(jobs)} runs, {elapsed / 60:.1f} min, "
+                    f"[{variant(mode, args.ground)}] {i}/{len(jobs)} runs, {elapsed / 60:.1f} min, "
                     f"ETA {eta / 60:.1f} min; amplitude {row['amplitude']:g}: "
-                    f"{ok}/{len(done)} succeeded",
+                    f"{ok}/{len(done)} succeeded, {crashed} crashed",
                     flush=True,
                 )
     return {
         "mode": mode,
+        "ground": None if ground is None else asdict(ground),
         "solver": MPCConfig(mode=mode).qp_solver,
         "machine": machine(),
         "command": command,
@@ -236,6 +316,9 @@ def run_mode(mode: str, args, command: str) -> dict:
             "amplitudes": args.amplitudes,
             "recover_m": args.recover_m,
             "ground_tol": args.ground_tol,
+            "ground": args.ground,
+            "crash_depth": args.crash_depth,
+            "touch_speed": args.touch_speed,
             "workers": args.workers,
             "run_time_cap_s": args.run_time_cap,
         },
@@ -253,6 +336,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--modes", choices=MODES, nargs="+", default=None)
     parser.add_argument("--recover-m", type=float, default=0.25)
     parser.add_argument("--ground-tol", type=float, default=0.05)
+    parser.add_argument(
+        "--ground", action="store_true", help="the simulator's ground model on (crashes counted)"
+    )
+    parser.add_argument(
+        "--crash-depth",
+        type=float,
+        default=0.25,
+        help="without --ground: a crash is py below -this",
+    )
+    parser.add_argument(
+        "--touch-speed",
+        type=float,
+        default=0.05,
+        help="with --ground: a run touches the ground with a touchdown faster than this, m/s",
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
         "--run-time-cap", type=float, default=None, help="wall seconds per run (default: none)"
@@ -264,7 +362,7 @@ def main(argv: list[str] | None = None) -> None:
     command = "python -m bench.robustness " + " ".join(argv if argv is not None else sys.argv[1:])
     for mode in modes:
         result = run_mode(mode, args, command)
-        path = args.out / f"robustness_{mode}.json"
+        path = args.out / f"robustness_{variant(mode, args.ground)}.json"
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(result, indent=1))
         os.replace(tmp, path)
@@ -283,7 +381,12 @@ def figure(results: dict[str, dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    styles = {"sqp": ("tab:blue", "o"), "rti": ("tab:orange", "s")}
+    styles = {
+        "sqp": ("tab:blue", "o"),
+        "rti": ("tab:orange", "s"),
+        "sqp-ground": ("tab:green", "^"),
+        "rti-ground": ("tab:red", "v"),
+    }
     all_amps = sorted({t["amplitude"] for res in results.values() for t in res["table"]})
     width = 0.8 / max(len(results), 1)
     for i, (mode, res) in enumerate(results.items()):
@@ -306,14 +409,24 @@ def figure(results: dict[str, dict], path: Path) -> None:
             alpha=0.7,
             label=f"{mode}: pushes recovered",
         )
+        if all("crash_rate" in t for t in table):
+            a.plot(
+                amps,
+                [100 * t["crash_rate"] for t in table],
+                marker=marker,
+                color=color,
+                linestyle="-.",
+                linewidth=2.0,
+                label=f"{mode}: runs crashing",
+            )
         a.plot(
             amps,
-            [100 * t["below_ground_runs"] / t["runs"] for t in table],
+            [100 * t.get("touching_runs", t["below_ground_runs"]) / t["runs"] for t in table],
             marker=marker,
             color=color,
             linestyle=":",
             alpha=0.7,
-            label=f"{mode}: runs below -ground_tol",
+            label=f"{mode}: runs touching the ground",
         )
         data = [
             [
