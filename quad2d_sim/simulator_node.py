@@ -27,6 +27,12 @@ writer), so with ``wait_for_controller`` a realtime simulator also re-sends
 state 0 every ``start_resend_period`` s and steps only once the first valid
 command has arrived (lockstep waits for it anyway): no discovery order
 loses the start of a run.
+
+With ``ground_enabled`` (off by default) the core keeps the quadrotor above
+``ground_height`` and counts touchdowns and crashes (docs/ground.md); a crash
+makes the status ERROR for the rest of the run, and with ``after_crash``
+``stop`` the simulator stops stepping as if its ``steps`` were done
+(``finished`` and ``stopped_by_crash`` in /diagnostics).
 """
 
 from __future__ import annotations
@@ -391,8 +397,8 @@ class SimulatorNode(Node):
         if not self.finished and self._done():
             self.finished = True
             self._finish_wall = time.monotonic()
-            why = "crashed (after_crash stop)" if self.core.stopped else "finished"
-            self.get_logger().info(f"{why}: {self.core.step_index} steps, stepping stops")
+            if not self.core.stopped:  # a crash that stops it was logged as an error
+                self.get_logger().info(f"finished: {self.core.step_index} steps, stepping stops")
             self._publish_diagnostics(force=True)
         return self.finished
 

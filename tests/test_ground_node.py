@@ -195,3 +195,17 @@ def test_an_initial_state_below_the_ground_is_refused_by_name(ctx):
                 Parameter("initial_state", value=[0.0, 0.0, -0.5, 0.0, 0.0, 0.0]),
             ],
         )
+
+
+def test_realtime_stops_stepping_after_a_crash_too(ctx):
+    """Realtime steps on its own (hover held): the first step crashes, then the timer stops."""
+    sim, tester, executor, until = start(ctx, mode="realtime", after_crash="stop")
+    try:
+        until(lambda: sim.finished, "the crash to stop the simulator")
+        assert sim.core.step_index == 1 and sim.core.counters.crashes == 1
+        until(lambda: tester.statuses and tester.statuses[-1][2]["finished"] == "True", "status")
+        assert tester.statuses[-1][0] == LEVEL_ERROR
+        spin_until(executor, lambda: 2 in tester.states, timeout=0.3)  # ~7 timer periods
+        assert 2 not in tester.states and sim.core.step_index == 1
+    finally:
+        close(executor, sim, tester)
