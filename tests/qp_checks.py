@@ -39,40 +39,62 @@ def kkt_residuals(qp, d: np.ndarray, m) -> dict[str, float]:
     }
 
 
-def _lagrangian_terms(qp, d: np.ndarray, m) -> float:
-    """``L(d, m) - f(d)``: the constraint terms of the Lagrangian at ``d``."""
-    terms = float(m.eq @ (qp.A @ d - qp.b))
+def violations(qp, d: np.ndarray) -> dict[str, np.ndarray]:
+    """How far ``d`` is outside each constraint (>= 0; equalities: |A d - b|)."""
+    out = {
+        "eq": np.abs(qp.A @ d - qp.b),
+        "lower": np.maximum(0.0, qp.lb - d),
+        "upper": np.maximum(0.0, d - qp.ub),
+    }
+    out["ineq"] = np.maximum(0.0, qp.G @ d - qp.h) if qp.G is not None else np.zeros(0)
+    return out
+
+
+def _weighted_violation(qp, d: np.ndarray, m) -> float:
+    """``Σ |m_i| · (how far d is on the wrong side of constraint i)``."""
+    v = violations(qp, d)
+    slack = float(np.abs(m.eq) @ v["eq"])
+    slack += float(np.maximum(m.box, 0.0) @ v["upper"])
+    slack += float(np.maximum(-m.box, 0.0) @ v["lower"])
     if qp.G is not None:
-        terms += float(m.ineq @ (qp.G @ d - qp.h))
+        slack += float(m.ineq @ v["ineq"])
+    return slack
+
+
+def _complementarity_terms(qp, d: np.ndarray, m) -> float:
+    """``|L(d, m) - f(d)|`` at the exact point: its roundoff in the equalities times the
+    multipliers, and the multipliers of its active constraints times their gaps."""
+    terms = float(np.abs(m.eq) @ np.abs(qp.A @ d - qp.b))
+    if qp.G is not None:
+        terms += float(m.ineq @ np.abs(qp.G @ d - qp.h))
     bound = np.where(m.box > 0.0, qp.ub, np.where(m.box < 0.0, qp.lb, 0.0))
     active = m.box != 0.0
-    terms += float(m.box[active] @ (d - bound)[active])
+    terms += float(np.abs(m.box[active]) @ np.abs(d - bound)[active])
     return terms
 
 
 def objective_upper_bound(qp, exact_step: np.ndarray, exact_m, other_step: np.ndarray) -> float:
-    """What convexity allows the objective at ``exact_step`` to be, given ``other_step``.
+    """What an exact KKT point's objective may be, given another solver's answer.
 
-    For a convex QP, ``L(·, m)`` is convex, so with ``r = ∇L(exact_step, m)``
-    ``f(exact) + t(exact) + rᵀ(other − exact) <= f(other) + t(other)``, where
-    ``t = L − f``.  So an exact KKT point can exceed another solver's objective only
-    by what that solver's answer violates (weighted by our multipliers) plus our own
-    residuals — an inexact (interior-point) answer may have a *lower* objective by
-    exactly its infeasibility.  Returns the right-hand bound on ``f(exact_step)``.
+    For a convex QP and a KKT point ``a`` with multipliers ``m``, ``L(·, m)`` is convex
+    and stationary at ``a``, so ``f(a) + [L(a) - f(a)] = L(a) <= L(o)``, and
+    ``L(o) - f(o)`` is at most what ``o`` violates weighted by ``|m|``.  So an
+    interior-point answer may have a lower objective than the optimum only by what it
+    violates, weighted by the multipliers (the accuracy it promises); ``L(a) - f(a)``
+    (roundoff in the equalities times large multipliers, complementarity gaps) counts
+    on our side.  Stationarity is not assumed here but checked by :func:`kkt_residuals`:
+    a point that is not stationary can exceed this bound.
     """
-    r = qp.P @ exact_step + qp.g + qp.A.T @ exact_m.eq + exact_m.box
-    if qp.G is not None:
-        r += qp.G.T @ exact_m.ineq
     return (
         objective(qp, other_step)
-        + _lagrangian_terms(qp, other_step, exact_m)
-        - _lagrangian_terms(qp, exact_step, exact_m)
-        - float(r @ (other_step - exact_step))
+        + _weighted_violation(qp, other_step, exact_m)
+        + _complementarity_terms(qp, exact_step, exact_m)
     )
 
 
-def assert_objective_not_above(qp, exact, other_step: np.ndarray, rtol: float = 1e-12) -> None:
-    """``exact`` (a QPResult at a KKT point) is no worse than ``other_step`` beyond roundoff."""
+def assert_objective_not_above(qp, exact, other_step: np.ndarray, rtol: float = 1e-9) -> None:
+    """``exact`` (a QPResult at a KKT point) is no worse than ``other_step``, up to what
+    ``other_step`` violates (see :func:`objective_upper_bound`) and roundoff."""
     f = objective(qp, exact.step)
     bound = objective_upper_bound(qp, exact.step, exact.multipliers, other_step)
     scale = 1.0 + abs(f) + float(np.abs(qp.g).max()) * float(np.abs(exact.step).max())

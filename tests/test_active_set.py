@@ -67,7 +67,7 @@ def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
         # PIQP stops at its own tolerance; the QPs are strictly convex, so one solution
         np.testing.assert_allclose(a.step, b.step, atol=2e-3)
         # PIQP's answer is feasible only to its tolerance, so its objective may be lower
-        # by what it violates: bound ours through the Lagrangian, not at 1e-9 relative
+        # by what it violates (weighted by the multipliers), not at 1e-9 relative
         assert_objective_not_above(qp, a, b.step)
         if not a.extras["fallback"]:
             own += 1
@@ -193,3 +193,25 @@ def test_zero_quadratic_slack_penalty_needs_no_fallback():
     res = backend.solve(qp)
     assert res.found and not res.extras["fallback"], backend.fallback_reason
     assert_kkt(qp, res)
+
+
+def test_the_objective_bound_catches_a_point_that_is_not_optimal(qps):
+    """The PIQP comparison above can fail: a feasible but worse "exact" answer (moved
+    along the equalities' null space, on variables no active constraint holds) breaks it."""
+    import scipy.linalg
+
+    qp = qps[3]
+    exact = ActiveSetBackend().solve(qp)
+    piqp = PiqpBackend().solve(qp)
+    assert_objective_not_above(qp, exact, piqp.step)
+    m = exact.multipliers
+    held = m.box != 0.0
+    if qp.G is not None:
+        held |= np.asarray(abs(qp.G[m.ineq > 0.0]).sum(axis=0)).ravel() > 0.0
+    free = np.flatnonzero(~held)
+    null = scipy.linalg.null_space(qp.A.toarray()[:, free])
+    direction = np.zeros(qp.A.shape[1])
+    direction[free] = null @ np.random.default_rng(0).normal(size=null.shape[1])
+    worse = replace(exact, step=exact.step + 0.05 * direction / np.abs(direction).max())
+    with pytest.raises(AssertionError):
+        assert_objective_not_above(qp, worse, piqp.step)
