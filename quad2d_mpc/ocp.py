@@ -28,6 +28,11 @@ from enum import Enum
 import numpy as np
 import scipy.sparse as sp
 
+from quad2d_mpc.newton import (
+    CONVEXIFY_SHIFT,
+    lagrangian_curvature,
+    riccati_convexify,
+)
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import (
     CONTROL_DIM,
@@ -152,6 +157,20 @@ class QPData:
     layout: TrajectoryProblem | None = None
     point: np.ndarray | None = None  # the z the QP is taken at (the caller's, not copied)
     curvature_multipliers: Multipliers | None = None  # behind a non-Gauss-Newton Hessian
+    # The exact-Hessian QP (ocp.exact_qp): P's stage blocks ((N, 8, 8) of (x_k, u_k),
+    # (6, 6) of x_N; the slacks' curvature stays in hessian_diag), and P'_k (N+1, 6, 6)
+    # that map its dynamics multipliers back: λ_(k) = λ'_(k) - P'_k d_(x_k).
+    stage_hessians: tuple[np.ndarray, np.ndarray] | None = None
+    eq_multiplier_shift: np.ndarray | None = None
+    lifted_stages: int = 0  # stages whose reduced-Hessian pivot was lifted
+
+    def original_multipliers(self, step: np.ndarray, m: Multipliers) -> Multipliers:
+        """The multipliers of the QP before convexification (the NLP's estimate)."""
+        if self.eq_multiplier_shift is None:
+            return m
+        dx = step[self.layout.state_index]  # (N+1, 6)
+        shift = np.matmul(self.eq_multiplier_shift, dx[:, :, None])[:, :, 0]
+        return Multipliers(m.eq - shift.ravel(), m.ineq, m.box)
 
 
 @dataclass
@@ -508,6 +527,134 @@ class TrajectoryProblem:
             layout=self,
             point=z,
             curvature_multipliers=curvature_multipliers,
+        )
+
+    def exact_stage_hessians(
+        self, z: np.ndarray, eq_multipliers: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``∇²_yy L`` at z as stage blocks: (N, 8, 8) of (x_k, u_k) and (6, 6) of x_N.
+
+        ``L = J + λᵀc`` (the stationarity's sign): the cost's diagonal plus the
+        dynamics' curvature on each stage's (θ_k, u1_k, u2_k).
+        """
+        N = self.horizon
+        x, u = self.split(z)
+        lam = np.asarray(eq_multipliers, dtype=float).reshape(N + 1, STATE_DIM)[1:]
+        theta_theta, theta_thrust = lagrangian_curvature(
+            x[:-1, THETA], u[:, 0] + u[:, 1], lam, self.params.dt, self.params.mass
+        )
+        stage_diag = self.hessian_diag[: STAGE_DIM * N].reshape(N, STAGE_DIM)
+        hs = np.zeros((N, STAGE_DIM, STAGE_DIM))
+        idx = np.arange(STAGE_DIM)
+        hs[:, idx, idx] = stage_diag
+        hs[:, THETA, THETA] += theta_theta
+        for j in range(CONTROL_DIM):
+            hs[:, THETA, STATE_DIM + j] = theta_thrust
+            hs[:, STATE_DIM + j, THETA] = theta_thrust
+        return hs, np.diag(self.hessian_diag[self.state_index[-1]])
+
+    def _block_pattern(self) -> None:
+        """CSC pattern of a P with full stage blocks, and the map from the blocks' values."""
+        N = self.horizon
+        k = np.arange(N)[:, None, None] * STAGE_DIM
+        i = np.arange(STAGE_DIM)
+        rows = [np.broadcast_to(k + i[None, :, None], (N, STAGE_DIM, STAGE_DIM)).ravel()]
+        cols = [np.broadcast_to(k + i[None, None, :], (N, STAGE_DIM, STAGE_DIM)).ravel()]
+        t = STAGE_DIM * N + np.arange(STATE_DIM)
+        rows.append(np.repeat(t, STATE_DIM))
+        cols.append(np.tile(t, STATE_DIM))
+        rows.append(self.slack_index)
+        cols.append(self.slack_index)
+        rows_all, cols_all = np.concatenate(rows), np.concatenate(cols)
+        nnz = rows_all.size
+        tagged = sp.coo_matrix(
+            (np.arange(1, nnz + 1, dtype=float), (rows_all, cols_all)), shape=(self.n_z, self.n_z)
+        ).tocsc()
+        self._block_perm = tagged.data.astype(np.int64) - 1
+        self._block_P = tagged
+
+    def exact_qp(
+        self,
+        z: np.ndarray,
+        multipliers: Multipliers,
+        floor: float = 1e-3,
+        shift: float = CONVEXIFY_SHIFT,
+        project: bool = False,
+    ) -> QPData | None:
+        """The SQP subproblem at z with the exact Lagrangian Hessian, made convex.
+
+        The reduced Hessian's Riccati pivots below ``floor`` are lifted and the
+        QP is rewritten with positive definite stage blocks and the same
+        solution (:func:`~quad2d_mpc.newton.riccati_convexify`, ``shift`` its
+        margin w).  ``None`` when that fails (the caller takes a Gauss-Newton
+        step instead).
+        """
+        base = self.qp(z)
+        ad, bd = base.stage_jacobians
+        hs, ht = self.exact_stage_hessians(z, multipliers.eq)
+        N = self.horizon
+        weights = self.hessian_diag[self.state_index]  # (N+1, 6): W_k's scale
+        weights = np.maximum(weights, 1e-6 * (1.0 + float(weights.max())))
+        b = base.b.reshape(N + 1, STATE_DIM)
+        lift = np.empty((N, CONTROL_DIM, CONTROL_DIM))
+        h_out = np.empty((N, STAGE_DIM, STAGE_DIM))
+        ht_out = np.empty((STATE_DIM, STATE_DIM))
+        p_out = np.empty((N + 1, STATE_DIM, STATE_DIM))
+        g_out = np.empty((N + 1, STAGE_DIM))
+        # thrusts at a bound, or with a bound multiplier: the active set expected
+        u_lb, u_ub = base.lb[self.control_index], base.ub[self.control_index]
+        nu = multipliers.box[self.control_index]
+        nu_zero = 1e-9 * (1.0 + float(np.abs(nu).max(initial=0.0)))
+        active = (u_lb > -1e-9) | (u_ub < 1e-9) | (np.abs(nu) > nu_zero)
+        lifted = riccati_convexify(
+            hs,
+            ht,
+            ad,
+            bd,
+            b,
+            shift * weights,
+            floor,
+            active,
+            project,
+            lift,
+            h_out,
+            ht_out,
+            p_out,
+            g_out,
+        )
+        if lifted < 0 or not np.all(np.isfinite(h_out)):
+            return None
+        if not hasattr(self, "_block_perm"):
+            self._block_pattern()
+        slack_diag = self.hessian_diag[self.slack_index]
+        values = np.concatenate([h_out.ravel(), ht_out.ravel(), slack_diag])
+        pattern = self._block_P
+        P = sp.csc_matrix(
+            (values[self._block_perm], pattern.indices, pattern.indptr), shape=pattern.shape
+        )
+        g = base.g.copy()
+        g[: STAGE_DIM * N] += g_out[:N].ravel()
+        diag = np.concatenate(
+            [np.diagonal(h_out, axis1=1, axis2=2).ravel(), np.diagonal(ht_out), slack_diag]
+        )
+        p_out[0] = 0.0  # the x_0 term has no gradient where c0 holds
+        return QPData(
+            P=P,
+            g=g,
+            A=base.A,
+            b=base.b,
+            G=base.G,
+            h=base.h,
+            lb=base.lb,
+            ub=base.ub,
+            hessian_diag=diag,
+            stage_jacobians=base.stage_jacobians,
+            layout=self,
+            point=z,
+            curvature_multipliers=multipliers,
+            stage_hessians=(h_out, ht_out),
+            eq_multiplier_shift=p_out,
+            lifted_stages=int(lifted),
         )
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:

@@ -226,7 +226,7 @@ class OsqpBackend:
         ``time_limit`` (s) caps OSQP's run time for this solve.
         """
         start = time.perf_counter()
-        key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
         if self._workspace is None or self._key[:3] != key:
             self._setup(qp)
         else:
@@ -316,7 +316,7 @@ class PiqpBackend:
             self._workspace.setup(qp.P, qp.g, qp.A, qp.b, qp.G, self._h_lower, qp.h, lb, ub)
         else:
             self._workspace.setup(qp.P, qp.g, qp.A, qp.b, None, None, None, lb, ub)
-        self._key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        self._key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
         self._P = qp.P
 
     def solve(
@@ -330,7 +330,7 @@ class PiqpBackend:
         import piqp
 
         start = time.perf_counter()
-        key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
         if self._workspace is None or self._key != key:
             self._setup(qp, qp.lb, qp.ub)
         else:

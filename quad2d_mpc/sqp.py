@@ -29,7 +29,7 @@ class SQPStatus(str, Enum):
     BUDGET_EXHAUSTED = "budget_exhausted"  # stopped by the caller's time budget
 
 
-HESSIANS = ("gauss-newton", "theta-curvature")
+HESSIANS = ("gauss-newton", "theta-curvature", "exact")
 
 
 @dataclass(frozen=True)
@@ -48,8 +48,13 @@ class SQPSettings:
         hessian: the QP's Hessian: ``gauss-newton`` (SPEC §2: the cost's P)
             or ``theta-curvature`` (P plus the dynamics' curvature on the θ
             diagonal, :meth:`TrajectoryProblem.theta_curvature`, from the
-            current multipliers).  The stopping rule is the same, so both end
-            at the same KKT points.
+            current multipliers) or ``exact`` (the Lagrangian Hessian from the
+            current multipliers, its reduced Hessian made positive definite,
+            :meth:`TrajectoryProblem.exact_qp`; a Gauss-Newton QP for an
+            iteration where that fails).  The stopping rule is the same, so all
+            end at the same KKT points.
+        regularization: the floor of the exact Hessian's reduced-Hessian
+            pivots (a pivot's eigenvalue l below it becomes max(floor, |l|)).
     """
 
     max_iterations: int = 100
@@ -59,6 +64,7 @@ class SQPSettings:
     alpha_min: float = 1e-6
     time_budget: float | None = None
     hessian: str = "gauss-newton"
+    regularization: float = 1e-3
 
     def __post_init__(self) -> None:
         if self.hessian not in HESSIANS:
@@ -73,7 +79,7 @@ class SQPSettings:
             raise InvalidParameterError(
                 "max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}"
             )
-        for name in ("tolerance", "step_tolerance", "alpha_min"):
+        for name in ("tolerance", "step_tolerance", "alpha_min", "regularization"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
                 raise InvalidParameterError(name, f"must be a finite number > 0, got {v!r}")
@@ -132,6 +138,8 @@ class IterationRecord:
     qp_iterations: int
     assembly_time: float
     line_search_time: float
+    hessian: str = ""  # the Hessian this iteration's QP had (exact falls back to gauss-newton)
+    lifted_stages: int = 0  # exact: stages whose reduced-Hessian pivot was lifted
 
 
 @dataclass
@@ -157,8 +165,10 @@ class SQPResult:
 
     def history_arrays(self) -> dict[str, np.ndarray]:
         """The per-iteration history as arrays keyed by field name."""
-        names = IterationRecord.__dataclass_fields__.keys()
-        return {n: np.array([getattr(r, n) for r in self.history], dtype=float) for n in names}
+        names = [n for n in IterationRecord.__dataclass_fields__ if n != "hessian"]
+        out = {n: np.array([getattr(r, n) for r in self.history], dtype=float) for n in names}
+        out["hessian"] = np.array([r.hessian for r in self.history], dtype=object)
+        return out
 
 
 def solve_sqp(
@@ -204,12 +214,21 @@ def solve_sqp(
                 status = SQPStatus.BUDGET_EXHAUSTED
                 break
         t0 = time.perf_counter()
-        qp = problem.qp(z, lam if settings.hessian == "theta-curvature" else None)
+        qp = None
+        hessian = settings.hessian
+        if hessian == "exact":
+            qp = problem.exact_qp(z, lam, settings.regularization)
+            if qp is None:
+                hessian = "gauss-newton"  # the defined fallback: this iteration only
+        if qp is None:
+            qp = problem.qp(z, lam if hessian == "theta-curvature" else None)
         t1 = time.perf_counter()
         # Successive Gauss-Newton steps shrink geometrically with nearly the
         # same direction: the last step is a good primal start for the QP.
         res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
         qp_status = res.status
+        if res.found:
+            res.multipliers = qp.original_multipliers(res.step, res.multipliers)
         if not res.found:
             timed_out = (
                 time_limit is not None and time.perf_counter() - start >= settings.time_budget
@@ -256,6 +275,8 @@ def solve_sqp(
                 qp_iterations=res.iterations,
                 assembly_time=t1 - t0,
                 line_search_time=t3 - t2,
+                hessian=hessian,
+                lifted_stages=qp.lifted_stages,
             )
         )
         if violation < settings.tolerance and stationarity < settings.tolerance:

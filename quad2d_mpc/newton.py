@@ -1,0 +1,289 @@
+"""The exact Lagrangian Hessian and its convexification for the stage-structured QP.
+
+Curvature of ``L = J + λᵀc`` (the sign of :meth:`TrajectoryProblem.stationarity`)
+beyond the cost's diagonal sits only in each stage's (θ_k, u1_k, u2_k) block:
+``c(k+1) = x(k+1) - x(k) - dt f(x(k), u(k))`` with the thrust tilt
+``-T sin θ / m`` (vx row) and ``T cos θ / m`` (vy row), ``T = u1 + u2``.
+
+The stage blocks are often indefinite, but the QP needs its Hessian positive
+definite only on the null space of the dynamics and of the bounds that are
+active.  At the MPC's solutions the indefiniteness lies almost only along
+thrusts at a bound (where no step goes), so one backward Riccati sweep does it
+without a dense matrix:
+
+- ``Z_k = H_k + M_kᵀ P'_{k+1} M_k`` (``M_k = [A_k B_k]``) and
+  ``P'_k = Z_xx - Z_xu Z_uu⁻¹ Z_ux - W_k`` with a small margin
+  ``W_k = w diag(Q_k)``: the Riccati recursion of the Hessian with ``W_k`` taken
+  off each stage's state block, whose reduced Hessian is positive definite iff
+  every pivot ``Z_uu`` is.  A thrust expected at its bound (at it, or with a
+  bound multiplier) gets curvature far above the pivot's (``ACTIVE_PIN``): the
+  QP's solution does not change while it stays there, and the recursion becomes
+  the one with that thrust fixed.  A pivot eigenvalue still below ``floor`` is
+  lifted (to ``max(floor, |l|)``) by a 2 x 2 term on that stage's control block
+  (acados' PROJECT_REDUC_HESS idea).  Where the reduced Hessian on the free
+  thrusts is positive definite (with the margin W), nothing else changes.
+- A sparsity-preserving convexification (the idea of Verschueren et al. 2017):
+  adding ``½ Σ_k [w_kᵀ P'_{k+1} w_k - x_{k+1}ᵀ P'_{k+1} x_{k+1}]`` with
+  ``w_k = M_k z_k + b_{k+1}``, and ``-½ (x_0 - b_0)ᵀ P'_0 (x_0 - b_0)``, all
+  zero wherever the QP's equalities hold, changes no feasible point's
+  objective, so the QP's solution is unchanged; with these ``P'_k`` every new
+  stage block is ``[[Kᵀ Z_uu K + W_k, Z_xu], [Z_ux, Z_uu]]`` (K the gain),
+  positive definite, which is what the active-set solver's range-space system
+  ``A H⁻¹ Aᵀ`` and PIQP need.  Only the dynamics' multipliers differ:
+  ``λ_(k) = λ'_(k) - P'_k dx_k`` for k >= 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from quad2d_sim.model import CONTROL_DIM, STATE_DIM, VX, VY
+
+try:  # compiled when numba is there; the same code runs (slowly) without it
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency
+
+    def njit(*args, **kwargs):
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+
+NX, NU = STATE_DIM, CONTROL_DIM
+NZ = NX + NU
+
+# W_k = w diag(Q_k): the margin that keeps the new stage blocks' state part away from singular.
+CONVEXIFY_SHIFT = 1e-1
+
+# Curvature added to a thrust expected at its bound, times the pivot's size: large
+# enough that the recursion is (nearly) the one with that thrust fixed.
+ACTIVE_PIN = 1e3
+
+
+def lagrangian_curvature(
+    theta: np.ndarray, total_thrust: np.ndarray, lam: np.ndarray, dt: float, mass: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``∂²(λᵀc)/∂θ_k²`` and ``∂²(λᵀc)/∂θ_k ∂u_k`` (the same for both rotors), each (N,).
+
+    ``lam`` (N, 6) are the multipliers of c(1) .. c(N).
+    """
+    s, c = np.sin(theta), np.cos(theta)
+    dt_m = dt / mass
+    theta_theta = -dt_m * total_thrust * (lam[:, VX] * s - lam[:, VY] * c)
+    theta_thrust = dt_m * (lam[:, VX] * c + lam[:, VY] * s)
+    return theta_theta, theta_thrust
+
+
+@njit(cache=True)
+def _pivot_lift(a, b, c, floor):
+    """The symmetric 2 x 2 ``E`` lifting each eigenvalue l of [[a, b], [b, c]] below floor.
+
+    l goes to max(floor, |l|): a pivot lifted to a tiny floor would make the
+    next stages' P (and the gains) explode.
+    """
+    mean = 0.5 * (a + c)
+    half = 0.5 * (a - c)
+    rad = np.sqrt(half * half + b * b)
+    lo, hi = mean - rad, mean + rad
+    e00 = e01 = e11 = 0.0
+    if lo < floor:
+        # unit eigenvector of lo: (b, lo - a), or an axis when b == 0
+        if abs(b) > 1e-300:
+            v0, v1 = b, lo - a
+            nv = np.sqrt(v0 * v0 + v1 * v1)
+            v0, v1 = v0 / nv, v1 / nv
+        elif a <= c:
+            v0, v1 = 1.0, 0.0
+        else:
+            v0, v1 = 0.0, 1.0
+        d = max(floor, -lo) - lo
+        e00 += d * v0 * v0
+        e01 += d * v0 * v1
+        e11 += d * v1 * v1
+        if hi < floor:  # both low: the other eigenvector is orthogonal
+            d = max(floor, -hi) - hi
+            e00 += d * v1 * v1
+            e01 -= d * v0 * v1
+            e11 += d * v0 * v0
+    return e00, e01, e11
+
+
+@njit(cache=True)
+def _pivot_low(z, floor):
+    """True when the pivot z_uu has an eigenvalue below floor."""
+    a, b, c = z[NX, NX], z[NX, NX + 1], z[NX + 1, NX + 1]
+    half = 0.5 * (a - c)
+    return 0.5 * (a + c) - np.sqrt(half * half + b * b) < floor
+
+
+@njit(cache=True)
+def _project_psd(p):
+    """``p`` (symmetric, in place) with its negative eigenvalues set to 0."""
+    vals, vecs = np.linalg.eigh(p)
+    if vals[0] >= 0.0:
+        return
+    for i in range(NX):
+        for j in range(NX):
+            acc = 0.0
+            for q in range(NX):
+                if vals[q] < 0.0:
+                    acc -= vals[q] * vecs[i, q] * vecs[j, q]
+            p[i, j] += acc
+
+
+@njit(cache=True)
+def _stage_z(h, p, ad, bd, z, m, pm):
+    """``z = h + Mᵀ p M`` with ``M = [ad bd]`` (scratch ``m``, ``pm``)."""
+    for i in range(NX):
+        for j in range(NX):
+            m[i, j] = ad[i, j]
+        for j in range(NU):
+            m[i, NX + j] = bd[i, j]
+    for i in range(NX):
+        for j in range(NZ):
+            acc = 0.0
+            for q in range(NX):
+                acc += p[i, q] * m[q, j]
+            pm[i, j] = acc
+    for i in range(NZ):
+        for j in range(i, NZ):
+            acc = h[i, j]
+            for q in range(NX):
+                acc += m[q, i] * pm[q, j]
+            z[i, j] = acc
+            z[j, i] = acc
+
+
+@njit(cache=True)
+def _schur(z, p_out, k_gain):
+    """``p_out = z_xx - z_xu z_uu⁻¹ z_ux`` and ``k_gain = z_uu⁻¹ z_ux``; False if z_uu is not PD."""
+    a, b, c = z[NX, NX], z[NX, NX + 1], z[NX + 1, NX + 1]
+    det = a * c - b * b
+    if not (a > 0.0 and det > 1e-14 * (a * c + 1e-300)):
+        return False
+    i00, i01, i11 = c / det, -b / det, a / det
+    for j in range(NX):
+        k_gain[0, j] = i00 * z[NX, j] + i01 * z[NX + 1, j]
+        k_gain[1, j] = i01 * z[NX, j] + i11 * z[NX + 1, j]
+    for i in range(NX):
+        for j in range(i, NX):
+            v = z[i, j] - z[NX, i] * k_gain[0, j] - z[NX + 1, i] * k_gain[1, j]
+            p_out[i, j] = v
+            p_out[j, i] = v
+    return True
+
+
+@njit(cache=True)
+def riccati_convexify(
+    hs, ht, ad, bd, b, shift, floor, active, project, lift, h_out, ht_out, p_out, g_out
+):
+    """The lifted, convexified QP from the exact stage blocks in one backward sweep.
+
+    ``hs`` (N, 8, 8) stage blocks of (x_k, u_k), ``ht`` (6, 6) the terminal block,
+    ``shift`` (N+1, 6) W_k's diagonal, ``b`` (N+1, 6) the QP's equality right-hand
+    sides, ``active`` (N, 2) the thrusts expected at a bound: their curvature is
+    raised well above the pivot's (no effect on the QP's solution while they stay
+    there), so the recursion is the one of the free thrusts, where the reduced
+    Hessian matters.  ``project``: also project P'_{k+1} to PSD where a pivot is
+    low (bounded, but a larger change than a lift).  Writes the lifts ``lift``
+    (N, 2, 2) (added to the stages' control blocks: the regularized Hessian
+    is ``hs + lift``), ``h_out`` (N, 8, 8), ``ht_out`` (6, 6) the equivalent
+    QP's blocks, ``p_out``
+    (N+1, 6, 6) the P'_k and ``g_out`` (N+1, 8) the gradient's change on
+    (x_k, u_k), x_N in row N.  Returns how many stages were lifted, -1 when a
+    pivot cannot be inverted even so (non-finite data).
+    """
+    n = hs.shape[0]
+    z = np.empty((NZ, NZ))
+    m = np.empty((NX, NZ))
+    pm = np.empty((NX, NZ))
+    kg = np.empty((NU, NX))
+    schur = np.empty((NX, NX))
+    for i in range(NX):
+        for j in range(NX):
+            ht_out[i, j] = 0.0
+            p_out[n, i, j] = ht[i, j]
+        ht_out[i, i] = shift[n, i]
+        p_out[n, i, i] -= shift[n, i]
+    g_out[n, :] = 0.0
+    lifted = 0
+    for k in range(n - 1, -1, -1):
+        p_next = p_out[k + 1]
+        _stage_z(hs[k], p_next, ad[k], bd[k], z, m, pm)
+        pin0 = pin1 = 0.0
+        if active[k, 0] or active[k, 1]:
+            scale = 1.0 + abs(z[NX, NX]) + abs(z[NX + 1, NX + 1]) + 2.0 * abs(z[NX, NX + 1])
+            pin0 = ACTIVE_PIN * scale if active[k, 0] else 0.0
+            pin1 = ACTIVE_PIN * scale if active[k, 1] else 0.0
+            z[NX, NX] += pin0
+            z[NX + 1, NX + 1] += pin1
+        if project and _pivot_low(z, floor):
+            # Not positive definite here: the cost-to-go's negative curvature is what
+            # lowers the pivot; projecting P'_{k+1} to PSD (adding F to x_{k+1}'s block)
+            # keeps the modification bounded, where lifting the pivot alone lets P' explode.
+            _project_psd(p_next)
+            _stage_z(hs[k], p_next, ad[k], bd[k], z, m, pm)
+            z[NX, NX] += pin0
+            z[NX + 1, NX + 1] += pin1
+            lifted += 1
+        e00, e01, e11 = _pivot_lift(z[NX, NX], z[NX, NX + 1], z[NX + 1, NX + 1], floor)
+        lift[k, 0, 0], lift[k, 0, 1], lift[k, 1, 0], lift[k, 1, 1] = (
+            e00 + pin0,
+            e01,
+            e01,
+            e11 + pin1,
+        )
+        if e00 != 0.0 or e01 != 0.0 or e11 != 0.0:
+            lifted += 1
+            z[NX, NX] += e00
+            z[NX, NX + 1] += e01
+            z[NX + 1, NX] += e01
+            z[NX + 1, NX + 1] += e11
+        if not _schur(z, schur, kg):
+            return -1
+        for i in range(NZ):
+            for j in range(NZ):
+                h_out[k, i, j] = z[i, j]
+        for i in range(NX):
+            for j in range(NX):
+                h_out[k, i, j] = z[i, j] - schur[i, j]
+                p_out[k, i, j] = schur[i, j]
+            h_out[k, i, i] += shift[k, i]
+            p_out[k, i, i] -= shift[k, i]
+        # Mᵀ P'_{k+1} b_{k+1}: pm holds P'_{k+1} M
+        for j in range(NZ):
+            acc = 0.0
+            for q in range(NX):
+                acc += pm[q, j] * b[k + 1, q]
+            g_out[k, j] = acc
+    # -½ (x_0 - b_0)ᵀ P'_0 (x_0 - b_0): its linear term P'_0 b_0 on x_0
+    for i in range(NX):
+        acc = 0.0
+        for q in range(NX):
+            acc += p_out[0, i, q] * b[0, q]
+        g_out[0, i] += acc
+    return lifted
+
+
+def warm_up() -> None:
+    """Compile the sweeps (numba) on a tiny problem, so no tick pays for it."""
+    n = 2
+    hs = np.tile(np.eye(NZ), (n, 1, 1))
+    ad = np.tile(np.eye(NX), (n, 1, 1))
+    bd = np.zeros((n, NX, NU))
+    riccati_convexify(
+        hs,
+        np.eye(NX),
+        ad,
+        bd,
+        np.zeros((n + 1, NX)),
+        np.ones((n + 1, NX)),
+        1e-3,
+        np.zeros((n, NU), dtype=np.bool_),
+        True,
+        np.zeros((n, NU, NU)),
+        np.zeros((n, NZ, NZ)),
+        np.zeros((NX, NX)),
+        np.zeros((n + 1, NX, NX)),
+        np.zeros((n + 1, NZ)),
+    )
