@@ -122,6 +122,23 @@ class ActiveSetBackend:
         self._factor = np.zeros((width, n), order="F")
         self._ab_flat = self._ab.T.reshape(-1)  # a view: writes land in _ab
         assert np.shares_memory(self._ab_flat, self._ab)
+        # Full stage blocks (a non-diagonal Hessian): S's blocks are dense, band 11.
+        kd_b = 2 * STATE_DIM - 1
+        width_b = kd_b + 1
+        ua, ub_ = np.triu_indices(STATE_DIM)
+        rows = (blocks + ua[None, :]).ravel()
+        cols = (blocks + ub_[None, :]).ravel()
+        self._blk_diag_ab = (ua, ub_)
+        self._blk_diag_pos = cols * width_b + (kd_b + rows - cols)
+        fa, fb = np.meshgrid(np.arange(STATE_DIM), np.arange(STATE_DIM), indexing="ij")
+        fa, fb = fa.ravel(), fb.ravel()
+        rows = (blocks[:-1] + fa[None, :]).ravel()
+        cols = (blocks[:-1] + STATE_DIM + fb[None, :]).ravel()
+        self._blk_off_pos = cols * width_b + (kd_b + rows - cols)
+        self._blk_ab = np.zeros((width_b, n), order="F")
+        self._blk_factor = np.zeros((width_b, n), order="F")
+        self._blk_ab_flat = self._blk_ab.T.reshape(-1)
+        assert np.shares_memory(self._blk_ab_flat, self._blk_ab)
         self._bounded = np.flatnonzero(np.isfinite(qp.lb) | np.isfinite(qp.ub))
         self._slack = np.asarray(layout.slack_index)
         self._bounded = np.setdiff1d(self._bounded, self._slack)
@@ -144,6 +161,8 @@ class ActiveSetBackend:
             return False
         if layout.n_slack and qp.h is None:
             return False
+        if qp.stage_hessians is not None:
+            return True  # full stage blocks (the exact Hessian's, convexified: PD)
         # the slacks never enter the banded system (a zero quadratic penalty is fine)
         return bool(np.all(qp.hessian_diag[: layout.n_y] > 0.0))
 
@@ -299,7 +318,17 @@ class ActiveSetBackend:
             "ub_b": qp.ub[self._bounded],
             "tol": 1e-10 * (1.0 + float(np.abs(qp.g).max())),
             "n_stages": n_stages,
+            "blocks": None,
         }
+        if qp.stage_hessians is not None:
+            hs, ht = qp.stage_hessians
+            hb = np.zeros((n_stages + 1, STAGE_DIM, STAGE_DIM))
+            hb[:-1] = hs
+            hb[-1, :STATE_DIM, :STATE_DIM] = ht
+            hb[-1, STATE_DIM:, STATE_DIM:] = np.eye(CONTROL_DIM)  # x_N has no controls
+            prep["blocks"] = hb
+            prep["m"] = m
+            prep["m_t"] = m.transpose(0, 2, 1).copy()
         if self._slack.size:
             prep["floor"] = -qp.h  # d_py + d_s >= floor
             prep["s_lb"] = qp.lb[self._slack]  # d_s >= s_lb
@@ -337,36 +366,13 @@ class ActiveSetBackend:
             step[py_at] = (floor - s_lb)[at]
             free[py_at] = False
 
-        inv = np.zeros_like(curvature)
-        np.divide(1.0, curvature, out=inv, where=free)  # fixed ones (incl. slacks) stay 0
-        n = prep["n_stages"]
-        stage_inv = inv[: STAGE_DIM * n].reshape(n, STAGE_DIM)  # (N, 8): D of (x_k, u_k)
-        d_x = inv[self._state_index]  # (N+1, 6)
-        # S = A D Aᵀ in 6 x 6 blocks: S_00 = D_x0, S_jj = [A B] D [A B]ᵀ + D_xj,
-        # S_j,j+1 = -D_xj A_jᵀ
-        upper_entries = np.empty((n + 1, prep["outer_t"].shape[2]))
-        upper_entries[0] = 0.0
-        np.matmul(stage_inv[:, None, :], prep["outer_t"], out=upper_entries[1:, None, :])
-        upper_entries[:, prep["diag_mask"]] += d_x
-        ab_flat = self._ab_flat
-        ab_flat[self._diag_pos] = upper_entries.ravel()
-        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, self._off_ab[0]]).ravel()
-        # dpbtrf fills the band in place; the template keeps the structural zeros
-        np.copyto(self._factor, self._ab)
-        factor, info = dpbtrf(self._factor, lower=0, overwrite_ab=1)
-        if info != 0:
+        if prep["blocks"] is None:
+            solved = self._diagonal_solve(qp, prep, h, curvature, g, step, free)
+        else:
+            solved = self._block_solve(qp, prep, curvature - h, g, step, free)
+        if solved is None:
             return None
-        ad, bd = prep["ad"], prep["bd"]
-        rhs = self._apply_a(step - inv * g, ad, bd)
-        rhs -= qp.b
-        lam, info = dpbtrs(factor, rhs, lower=0)
-        if info != 0:
-            return None
-        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
-        step = np.where(free, -inv * (g + at_lam), step)
-
-        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
-        residual = h * step + qp.g + at_lam
+        step, lam, residual = solved
         box = np.zeros(qp.g.size)
         tol = prep["tol"]
         # Candidate corrections of the active set: (kind, index, new state, score);
@@ -403,6 +409,134 @@ class ActiveSetBackend:
             dual.append((1, np.where(at, nu_s, -np.inf), BELOW, tol))
         changed = self._correct(primal, dual)
         return step, Multipliers(lam, mu, box), changed
+
+    def _diagonal_solve(self, qp, prep, h, curvature, g, step, free):
+        """The equality-constrained solve with a diagonal Hessian ``curvature``.
+
+        Returns (step, λ, the stationarity residual without Gᵀμ + ν) or None.
+        """
+        inv = np.zeros_like(curvature)
+        np.divide(1.0, curvature, out=inv, where=free)  # fixed ones (incl. slacks) stay 0
+        n = prep["n_stages"]
+        stage_inv = inv[: STAGE_DIM * n].reshape(n, STAGE_DIM)  # (N, 8): D of (x_k, u_k)
+        d_x = inv[self._state_index]  # (N+1, 6)
+        # S = A D Aᵀ in 6 x 6 blocks: S_00 = D_x0, S_jj = [A B] D [A B]ᵀ + D_xj,
+        # S_j,j+1 = -D_xj A_jᵀ
+        upper_entries = np.empty((n + 1, prep["outer_t"].shape[2]))
+        upper_entries[0] = 0.0
+        np.matmul(stage_inv[:, None, :], prep["outer_t"], out=upper_entries[1:, None, :])
+        upper_entries[:, prep["diag_mask"]] += d_x
+        ab_flat = self._ab_flat
+        ab_flat[self._diag_pos] = upper_entries.ravel()
+        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, self._off_ab[0]]).ravel()
+        # dpbtrf fills the band in place; the template keeps the structural zeros
+        np.copyto(self._factor, self._ab)
+        factor, info = dpbtrf(self._factor, lower=0, overwrite_ab=1)
+        if info != 0:
+            return None
+        ad, bd = prep["ad"], prep["bd"]
+        rhs = self._apply_a(step - inv * g, ad, bd)
+        rhs -= qp.b
+        lam, info = dpbtrs(factor, rhs, lower=0)
+        if info != 0:
+            return None
+        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
+        step = np.where(free, -inv * (g + at_lam), step)
+
+        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
+        residual = h * step + qp.g + at_lam
+        return step, lam, residual
+
+    def _block_solve(self, qp, prep, extra, g, step, free):
+        """The equality-constrained solve with full (x_k, u_k) blocks.
+
+        ``extra`` is curvature added on the diagonal (the slack's on py below
+        the floor); ``step`` holds the fixed variables' values.  The free part
+        solves ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``, so ``S = A D Aᵀ`` with D the
+        inverse of each block's free part.  Returns (step, λ, residual) or None.
+        """
+        n = prep["n_stages"]
+        n_y = STAGE_DIM * n + STATE_DIM
+        nb = n + 1
+        hb0 = prep["blocks"]
+        pad = np.zeros(STAGE_DIM * nb)
+        pad[:n_y] = extra[:n_y]
+        hb = hb0.copy()
+        idx = np.arange(STAGE_DIM)
+        hb[:, idx, idx] += pad.reshape(nb, STAGE_DIM)
+        fr = np.zeros(STAGE_DIM * nb, dtype=bool)
+        fr[:n_y] = free[:n_y]
+        fr = fr.reshape(nb, STAGE_DIM)
+        both = fr[:, :, None] & fr[:, None, :]
+        hf = np.where(both, hb, 0.0)
+        hf[:, idx, idx] += ~fr
+        try:
+            d = np.linalg.inv(hf)
+        except np.linalg.LinAlgError:
+            return None
+        d *= both
+        fixed = np.zeros(STAGE_DIM * nb)
+        fixed[:n_y] = np.where(free[:n_y], 0.0, step[:n_y])
+        fixed = fixed.reshape(nb, STAGE_DIM)
+        g_pad = np.zeros(STAGE_DIM * nb)
+        g_pad[:n_y] = g[:n_y]
+        g_eff = g_pad.reshape(nb, STAGE_DIM) + np.matmul(hb, fixed[:, :, None])[:, :, 0]
+        # S = A D Aᵀ: S_jj = D_xx,j + M_{j-1} D_{j-1} M_{j-1}ᵀ, S_j,j+1 = -D_x·,j M_jᵀ
+        m, m_t = prep["m"], prep["m_t"]
+        s_diag = d[:, :STATE_DIM, :STATE_DIM].copy()
+        s_diag[1:] += np.matmul(np.matmul(m, d[:-1]), m_t)
+        s_off = -np.matmul(d[:-1, :STATE_DIM, :], m_t)
+        ua, ub = self._blk_diag_ab
+        ab_flat = self._blk_ab_flat
+        ab_flat[self._blk_diag_pos] = s_diag[:, ua, ub].ravel()
+        ab_flat[self._blk_off_pos] = s_off.ravel()
+        np.copyto(self._blk_factor, self._blk_ab)
+        factor, info = dpbtrf(self._blk_factor, lower=0, overwrite_ab=1)
+        if info != 0:
+            return None
+        ad, bd = prep["ad"], prep["bd"]
+        dg = np.matmul(d, g_eff[:, :, None])[:, :, 0].ravel()[:n_y]
+        v = step.copy()
+        v[:n_y] = fixed.ravel()[:n_y] - dg
+        rhs = self._apply_a(v, ad, bd)
+        rhs -= qp.b
+        lam, info = dpbtrs(factor, rhs, lower=0)
+        if info != 0:
+            return None
+        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
+        at_pad = np.zeros(STAGE_DIM * nb)
+        at_pad[:n_y] = at_lam[:n_y]
+        d_free = -np.matmul(d, (g_eff + at_pad.reshape(nb, STAGE_DIM))[:, :, None])[:, :, 0]
+        step = step.copy()
+        step[:n_y] = np.where(free[:n_y], d_free.ravel()[:n_y], step[:n_y])
+        # One step of iterative refinement on the same factorization: the convexified
+        # blocks are ill-conditioned (pinned thrusts), which costs the range-space
+        # solve digits that A d = b and the stationarity need.
+        s_pad = np.zeros(STAGE_DIM * nb)
+        s_pad[:n_y] = step[:n_y]
+        r_d = np.matmul(hb, s_pad.reshape(nb, STAGE_DIM, 1))[:, :, 0] + g_pad.reshape(nb, -1)
+        r_d += at_pad.reshape(nb, STAGE_DIM)
+        r_d *= fr
+        r_p = self._apply_a(step, ad, bd) - qp.b
+        dr = np.matmul(d, r_d[:, :, None])[:, :, 0].ravel()
+        v = np.zeros(qp.g.size)
+        v[:n_y] = -dr[:n_y]
+        d_lam, info = dpbtrs(factor, self._apply_a(v, ad, bd) + r_p, lower=0)
+        if info != 0:
+            return None
+        at_d = self._apply_a_transpose(d_lam, ad, bd, qp.g.size)
+        at_pad[:n_y] = at_d[:n_y]
+        d_step = -np.matmul(d, (r_d + at_pad.reshape(nb, STAGE_DIM))[:, :, None])[:, :, 0]
+        step[:n_y] += d_step.ravel()[:n_y]
+        lam = lam + d_lam
+        at_lam = at_lam + at_d
+        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
+        s_pad = np.zeros(STAGE_DIM * nb)
+        s_pad[:n_y] = step[:n_y]
+        residual = qp.g + at_lam
+        residual[:n_y] += np.matmul(hb0, s_pad.reshape(nb, STAGE_DIM, 1))[:, :, 0].ravel()[:n_y]
+        residual[n_y:] += qp.hessian_diag[n_y:] * step[n_y:]
+        return step, lam, residual
 
     def _correct(self, primal: list, dual: list) -> bool:
         """Apply the corrections (every one, or one at a time once the states cycle).
