@@ -39,6 +39,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
+from quad2d_mpc.newton import block_kkt_solve
 from quad2d_mpc.ocp import Multipliers, QPData, jacobian_pattern
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
@@ -122,23 +123,6 @@ class ActiveSetBackend:
         self._factor = np.zeros((width, n), order="F")
         self._ab_flat = self._ab.T.reshape(-1)  # a view: writes land in _ab
         assert np.shares_memory(self._ab_flat, self._ab)
-        # Full stage blocks (a non-diagonal Hessian): S's blocks are dense, band 11.
-        kd_b = 2 * STATE_DIM - 1
-        width_b = kd_b + 1
-        ua, ub_ = np.triu_indices(STATE_DIM)
-        rows = (blocks + ua[None, :]).ravel()
-        cols = (blocks + ub_[None, :]).ravel()
-        self._blk_diag_ab = (ua, ub_)
-        self._blk_diag_pos = cols * width_b + (kd_b + rows - cols)
-        fa, fb = np.meshgrid(np.arange(STATE_DIM), np.arange(STATE_DIM), indexing="ij")
-        fa, fb = fa.ravel(), fb.ravel()
-        rows = (blocks[:-1] + fa[None, :]).ravel()
-        cols = (blocks[:-1] + STATE_DIM + fb[None, :]).ravel()
-        self._blk_off_pos = cols * width_b + (kd_b + rows - cols)
-        self._blk_ab = np.zeros((width_b, n), order="F")
-        self._blk_factor = np.zeros((width_b, n), order="F")
-        self._blk_ab_flat = self._blk_ab.T.reshape(-1)
-        assert np.shares_memory(self._blk_ab_flat, self._blk_ab)
         self._bounded = np.flatnonzero(np.isfinite(qp.lb) | np.isfinite(qp.ub))
         self._slack = np.asarray(layout.slack_index)
         self._bounded = np.setdiff1d(self._bounded, self._slack)
@@ -327,8 +311,9 @@ class ActiveSetBackend:
             hb[-1, :STATE_DIM, :STATE_DIM] = ht
             hb[-1, STATE_DIM:, STATE_DIM:] = np.eye(CONTROL_DIM)  # x_N has no controls
             prep["blocks"] = hb
-            prep["m"] = m
-            prep["m_t"] = m.transpose(0, 2, 1).copy()
+            prep["pad"] = np.zeros(STAGE_DIM * (n_stages + 1))
+            prep["pad_bool"] = np.zeros(STAGE_DIM * (n_stages + 1), dtype=bool)
+            prep["b_blocks"] = qp.b.reshape(n_stages + 1, STATE_DIM)
         if self._slack.size:
             prep["floor"] = -qp.h  # d_py + d_s >= floor
             prep["s_lb"] = qp.lb[self._slack]  # d_s >= s_lb
@@ -452,89 +437,40 @@ class ActiveSetBackend:
 
         ``extra`` is curvature added on the diagonal (the slack's on py below
         the floor); ``step`` holds the fixed variables' values.  The free part
-        solves ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``, so ``S = A D Aᵀ`` with D the
-        inverse of each block's free part.  Returns (step, λ, residual) or None.
+        solves ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``
+        (:func:`~quad2d_mpc.newton.block_kkt_solve`).  Returns (step, λ, residual)
+        or None.
         """
         n = prep["n_stages"]
         n_y = STAGE_DIM * n + STATE_DIM
         nb = n + 1
         hb0 = prep["blocks"]
-        pad = np.zeros(STAGE_DIM * nb)
-        pad[:n_y] = extra[:n_y]
         hb = hb0.copy()
         idx = np.arange(STAGE_DIM)
+        pad = prep["pad"]
+        pad[:n_y] = extra[:n_y]
         hb[:, idx, idx] += pad.reshape(nb, STAGE_DIM)
-        fr = np.zeros(STAGE_DIM * nb, dtype=bool)
+        fr = prep["pad_bool"]
         fr[:n_y] = free[:n_y]
-        fr = fr.reshape(nb, STAGE_DIM)
-        both = fr[:, :, None] & fr[:, None, :]
-        hf = np.where(both, hb, 0.0)
-        hf[:, idx, idx] += ~fr
-        try:
-            d = np.linalg.inv(hf)
-        except np.linalg.LinAlgError:
+        pad[:n_y] = step[:n_y]
+        fixed = pad.reshape(nb, STAGE_DIM).copy()
+        pad[:n_y] = g[:n_y]
+        g_b = pad.reshape(nb, STAGE_DIM).copy()
+        step_b = np.zeros((nb, STAGE_DIM))
+        lam = np.zeros((nb, STATE_DIM))
+        ok = block_kkt_solve(
+            hb, fr.reshape(nb, STAGE_DIM), fixed, g_b, prep["ad"], prep["bd"],
+            prep["b_blocks"], step_b, lam,
+        )  # fmt: skip
+        if not ok:
             return None
-        d *= both
-        fixed = np.zeros(STAGE_DIM * nb)
-        fixed[:n_y] = np.where(free[:n_y], 0.0, step[:n_y])
-        fixed = fixed.reshape(nb, STAGE_DIM)
-        g_pad = np.zeros(STAGE_DIM * nb)
-        g_pad[:n_y] = g[:n_y]
-        g_eff = g_pad.reshape(nb, STAGE_DIM) + np.matmul(hb, fixed[:, :, None])[:, :, 0]
-        # S = A D Aᵀ: S_jj = D_xx,j + M_{j-1} D_{j-1} M_{j-1}ᵀ, S_j,j+1 = -D_x·,j M_jᵀ
-        m, m_t = prep["m"], prep["m_t"]
-        s_diag = d[:, :STATE_DIM, :STATE_DIM].copy()
-        s_diag[1:] += np.matmul(np.matmul(m, d[:-1]), m_t)
-        s_off = -np.matmul(d[:-1, :STATE_DIM, :], m_t)
-        ua, ub = self._blk_diag_ab
-        ab_flat = self._blk_ab_flat
-        ab_flat[self._blk_diag_pos] = s_diag[:, ua, ub].ravel()
-        ab_flat[self._blk_off_pos] = s_off.ravel()
-        np.copyto(self._blk_factor, self._blk_ab)
-        factor, info = dpbtrf(self._blk_factor, lower=0, overwrite_ab=1)
-        if info != 0:
-            return None
-        ad, bd = prep["ad"], prep["bd"]
-        dg = np.matmul(d, g_eff[:, :, None])[:, :, 0].ravel()[:n_y]
-        v = step.copy()
-        v[:n_y] = fixed.ravel()[:n_y] - dg
-        rhs = self._apply_a(v, ad, bd)
-        rhs -= qp.b
-        lam, info = dpbtrs(factor, rhs, lower=0)
-        if info != 0:
-            return None
-        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
-        at_pad = np.zeros(STAGE_DIM * nb)
-        at_pad[:n_y] = at_lam[:n_y]
-        d_free = -np.matmul(d, (g_eff + at_pad.reshape(nb, STAGE_DIM))[:, :, None])[:, :, 0]
         step = step.copy()
-        step[:n_y] = np.where(free[:n_y], d_free.ravel()[:n_y], step[:n_y])
-        # One step of iterative refinement on the same factorization: the convexified
-        # blocks are ill-conditioned (pinned thrusts), which costs the range-space
-        # solve digits that A d = b and the stationarity need.
-        s_pad = np.zeros(STAGE_DIM * nb)
-        s_pad[:n_y] = step[:n_y]
-        r_d = np.matmul(hb, s_pad.reshape(nb, STAGE_DIM, 1))[:, :, 0] + g_pad.reshape(nb, -1)
-        r_d += at_pad.reshape(nb, STAGE_DIM)
-        r_d *= fr
-        r_p = self._apply_a(step, ad, bd) - qp.b
-        dr = np.matmul(d, r_d[:, :, None])[:, :, 0].ravel()
-        v = np.zeros(qp.g.size)
-        v[:n_y] = -dr[:n_y]
-        d_lam, info = dpbtrs(factor, self._apply_a(v, ad, bd) + r_p, lower=0)
-        if info != 0:
-            return None
-        at_d = self._apply_a_transpose(d_lam, ad, bd, qp.g.size)
-        at_pad[:n_y] = at_d[:n_y]
-        d_step = -np.matmul(d, (r_d + at_pad.reshape(nb, STAGE_DIM))[:, :, None])[:, :, 0]
-        step[:n_y] += d_step.ravel()[:n_y]
-        lam = lam + d_lam
-        at_lam = at_lam + at_d
+        step[:n_y] = step_b.ravel()[:n_y]
+        lam = lam.ravel()
+        at_lam = self._apply_a_transpose(lam, prep["ad"], prep["bd"], qp.g.size)
         # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
-        s_pad = np.zeros(STAGE_DIM * nb)
-        s_pad[:n_y] = step[:n_y]
         residual = qp.g + at_lam
-        residual[:n_y] += np.matmul(hb0, s_pad.reshape(nb, STAGE_DIM, 1))[:, :, 0].ravel()[:n_y]
+        residual[:n_y] += np.matmul(hb0, step_b[:, :, None])[:, :, 0].ravel()[:n_y]
         residual[n_y:] += qp.hessian_diag[n_y:] * step[n_y:]
         return step, lam, residual
 

@@ -287,3 +287,256 @@ def warm_up() -> None:
         np.zeros((n + 1, NX, NX)),
         np.zeros((n + 1, NZ)),
     )
+
+
+@njit(cache=True)
+def _chol(a, n):
+    """In-place lower Cholesky of the leading n x n of ``a``; False if not PD."""
+    for j in range(n):
+        s = a[j, j]
+        for q in range(j):
+            s -= a[j, q] * a[j, q]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        a[j, j] = d
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for q in range(j):
+                s -= a[i, q] * a[j, q]
+            a[i, j] = s / d
+        for i in range(j):
+            a[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _chol_solve(l, n, v):
+    """``v`` <- (L Lᵀ)⁻¹ v for the leading n entries (L lower, from _chol)."""
+    for i in range(n):
+        s = v[i]
+        for q in range(i):
+            s -= l[i, q] * v[q]
+        v[i] = s / l[i, i]
+    for i in range(n - 1, -1, -1):
+        s = v[i]
+        for q in range(i + 1, n):
+            s -= l[q, i] * v[q]
+        v[i] = s / l[i, i]
+
+
+@njit(cache=True)
+def _apply_a(v, ad, bd, out):
+    """``out = A v`` (rows c0 = x0, c(k+1) = x(k+1) - A_k x(k) - B_k u(k)); v (N+1, 8)."""
+    nb = v.shape[0]
+    for i in range(NX):
+        out[0, i] = v[0, i]
+    for j in range(1, nb):
+        for i in range(NX):
+            s = v[j, i]
+            for q in range(NX):
+                s -= ad[j - 1, i, q] * v[j - 1, q]
+            for q in range(NU):
+                s -= bd[j - 1, i, q] * v[j - 1, NX + q]
+            out[j, i] = s
+
+
+@njit(cache=True)
+def _apply_at(lam, ad, bd, out):
+    """``out = Aᵀ λ`` as (N+1, 8) blocks (the last block's controls stay 0)."""
+    nb = lam.shape[0]
+    for j in range(nb):
+        for i in range(NZ):
+            out[j, i] = 0.0
+        for i in range(NX):
+            out[j, i] = lam[j, i]
+        if j < nb - 1:
+            for i in range(NX):
+                s = 0.0
+                for q in range(NX):
+                    s += ad[j, q, i] * lam[j + 1, q]
+                out[j, i] -= s
+            for i in range(NU):
+                s = 0.0
+                for q in range(NX):
+                    s += bd[j, q, i] * lam[j + 1, q]
+                out[j, NX + i] = -s
+
+
+@njit(cache=True)
+def _s_solve(lf, lo, r):
+    """``r`` <- S⁻¹ r with S = L Lᵀ block bidiagonal (diagonal ``lf``, below it ``lo``)."""
+    nb = lf.shape[0]
+    for j in range(nb):
+        if j > 0:
+            for i in range(NX):
+                s = 0.0
+                for q in range(NX):
+                    s += lo[j - 1, i, q] * r[j - 1, q]
+                r[j, i] -= s
+        for i in range(NX):
+            s = r[j, i]
+            for q in range(i):
+                s -= lf[j, i, q] * r[j, q]
+            r[j, i] = s / lf[j, i, i]
+    for j in range(nb - 1, -1, -1):
+        if j < nb - 1:
+            for i in range(NX):
+                s = 0.0
+                for q in range(NX):
+                    s += lo[j, q, i] * r[j + 1, q]
+                r[j, i] -= s
+        for i in range(NX - 1, -1, -1):
+            s = r[j, i]
+            for q in range(i + 1, NX):
+                s -= lf[j, q, i] * r[j, q]
+            r[j, i] = s / lf[j, i, i]
+
+
+@njit(cache=True)
+def block_kkt_solve(hb, free, fixed, g, ad, bd, b, step, lam):
+    """The equality-constrained QP with full (x_k, u_k) blocks, by the range-space method.
+
+    ``hb`` (N+1, 8, 8) the blocks (the last one's controls are dummies, not
+    free), ``free`` (N+1, 8) bool, ``fixed`` (N+1, 8) the fixed variables'
+    values, ``g`` (N+1, 8), ``b`` (N+1, 6).  Solves ``H_ff d_f = -(g + H d_F +
+    Aᵀλ)_f``, ``A d = b`` through ``S = A D Aᵀ`` (D the inverse of each block's
+    free part: block tridiagonal S, block Cholesky), plus one step of iterative
+    refinement.  Writes ``step`` (N+1, 8) and ``lam`` (N+1, 6); False when a
+    block or S is not positive definite.
+    """
+    nb = hb.shape[0]
+    d = np.zeros((nb, NZ, NZ))
+    hl = np.empty((NZ, NZ))
+    col = np.empty(NZ)
+    idx = np.empty(NZ, dtype=np.int64)
+    for j in range(nb):
+        nf = 0
+        for i in range(NZ):
+            if free[j, i]:
+                idx[nf] = i
+                nf += 1
+        for a in range(nf):
+            for c in range(nf):
+                hl[a, c] = hb[j, idx[a], idx[c]]
+        if not _chol(hl, nf):
+            return False
+        for c in range(nf):
+            for a in range(nf):
+                col[a] = 1.0 if a == c else 0.0
+            _chol_solve(hl, nf, col)
+            for a in range(nf):
+                d[j, idx[a], idx[c]] = col[a]
+    # S's blocks, factored as they come: L_jj L_jjᵀ = S_jj - L_j,j-1 L_j,j-1ᵀ
+    lf = np.zeros((nb, NX, NX))
+    lo = np.zeros((nb, NX, NX))  # lo[j] = L_{j+1, j}
+    md = np.empty((NX, NZ))
+    for j in range(nb):
+        for a in range(NX):
+            for c in range(NX):
+                lf[j, a, c] = d[j, a, c]
+        if j > 0:
+            # + M_{j-1} D_{j-1} M_{j-1}ᵀ
+            for a in range(NX):
+                for c in range(NZ):
+                    s = 0.0
+                    for q in range(NX):
+                        s += ad[j - 1, a, q] * d[j - 1, q, c]
+                    for q in range(NU):
+                        s += bd[j - 1, a, q] * d[j - 1, NX + q, c]
+                    md[a, c] = s
+            for a in range(NX):
+                for c in range(NX):
+                    s = 0.0
+                    for q in range(NX):
+                        s += md[a, q] * ad[j - 1, c, q]
+                    for q in range(NU):
+                        s += md[a, NX + q] * bd[j - 1, c, q]
+                    lf[j, a, c] += s
+            for a in range(NX):
+                for c in range(NX):
+                    s = 0.0
+                    for q in range(NX):
+                        s += lo[j - 1, a, q] * lo[j - 1, c, q]
+                    lf[j, a, c] -= s
+        if not _chol(lf[j], NX):
+            return False
+        if j < nb - 1:
+            # S_j+1,j = S_j,j+1ᵀ = -M_j D_j[:, :6]; L_j+1,j = S_j+1,j L_jj⁻ᵀ
+            for a in range(NX):
+                for c in range(NX):
+                    s = 0.0
+                    for q in range(NX):
+                        s += ad[j, a, q] * d[j, q, c]
+                    for q in range(NU):
+                        s += bd[j, a, q] * d[j, NX + q, c]
+                    lo[j, a, c] = -s
+            for a in range(NX):  # row a of lo[j] solves L_jj x = row, forward
+                for c in range(NX):
+                    s = lo[j, a, c]
+                    for q in range(c):
+                        s -= lo[j, a, q] * lf[j, c, q]
+                    lo[j, a, c] = s / lf[j, c, c]
+    g_eff = np.empty((nb, NZ))
+    for j in range(nb):
+        for a in range(NZ):
+            s = g[j, a]
+            for c in range(NZ):
+                if not free[j, c]:
+                    s += hb[j, a, c] * fixed[j, c]
+            g_eff[j, a] = s
+    v = np.empty((nb, NZ))
+    r = np.empty((nb, NX))
+    at = np.empty((nb, NZ))
+    rd = np.empty((nb, NZ))
+    rd_p = np.empty((nb, NX))
+    for sweep in range(2):
+        # sweep 0: the solve; sweep 1: refinement on the residuals
+        for j in range(nb):
+            for a in range(NZ):
+                s = 0.0
+                for c in range(NZ):
+                    s += d[j, a, c] * (g_eff[j, c] if sweep == 0 else rd[j, c])
+                v[j, a] = (fixed[j, a] if (sweep == 0 and not free[j, a]) else 0.0) - s
+        _apply_a(v, ad, bd, r)
+        for j in range(nb):
+            for a in range(NX):
+                if sweep == 0:
+                    r[j, a] -= b[j, a]
+                else:
+                    r[j, a] += rd_p[j, a]
+        _s_solve(lf, lo, r)
+        _apply_at(r, ad, bd, at)
+        for j in range(nb):
+            for a in range(NZ):
+                if free[j, a]:
+                    s = 0.0
+                    for c in range(NZ):
+                        s += d[j, a, c] * ((g_eff[j, c] if sweep == 0 else rd[j, c]) + at[j, c])
+                    if sweep == 0:
+                        step[j, a] = -s
+                    else:
+                        step[j, a] -= s
+                elif sweep == 0:
+                    step[j, a] = fixed[j, a]
+            for a in range(NX):
+                if sweep == 0:
+                    lam[j, a] = r[j, a]
+                else:
+                    lam[j, a] += r[j, a]
+        if sweep == 0:
+            _apply_at(lam, ad, bd, at)
+            for j in range(nb):
+                for a in range(NZ):
+                    if free[j, a]:
+                        s = g[j, a] + at[j, a]
+                        for c in range(NZ):
+                            s += hb[j, a, c] * step[j, c]
+                        rd[j, a] = s
+                    else:
+                        rd[j, a] = 0.0
+            _apply_a(step, ad, bd, rd_p)
+            for j in range(nb):
+                for a in range(NX):
+                    rd_p[j, a] -= b[j, a]
+    return True
