@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from quad2d_mpc.newton import warm_up
 from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
 from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
@@ -127,6 +128,8 @@ class MPCController:
             lambda start, count: loop_reference(start, count, mode)
         )
         self.backend = make_backend(self.config.qp_solver)
+        if self.config.sqp.hessian == "exact":
+            warm_up()  # compile (or load) the Riccati and block solve before the first tick
         self.reset()
 
     def reset(self) -> None:

@@ -287,6 +287,20 @@ def warm_up() -> None:
         np.zeros((n + 1, NX, NX)),
         np.zeros((n + 1, NZ)),
     )
+    hb = np.tile(np.eye(NZ), (n + 1, 1, 1))
+    free = np.ones((n + 1, NZ), dtype=np.bool_)
+    free[n, NX:] = False
+    block_kkt_solve(
+        hb,
+        free,
+        np.zeros((n + 1, NZ)),
+        np.ones((n + 1, NZ)),
+        ad,
+        bd,
+        np.zeros((n + 1, NX)),
+        np.zeros((n + 1, NZ)),
+        np.zeros((n + 1, NX)),
+    )
 
 
 @njit(cache=True)

@@ -460,10 +460,10 @@ class TrajectoryProblem:
         values = self._eq_values
         values[self._eq_slices[0]] = -ad[:, self._a_rows, self._a_cols].ravel()
         values[self._eq_slices[1]] = -bd[:, self._b_rows, self._b_cols].ravel()
-        pattern = self.A_eq
-        self.A_eq = sp.csc_matrix(
-            (values[self._eq_perm], pattern.indices, pattern.indptr), shape=pattern.shape
-        )
+        # a matrix of its own; the index arrays (never written) are shared, which
+        # skips scipy's format checks
+        self.A_eq = copy.copy(self.A_eq)
+        self.A_eq.data = values[self._eq_perm]
         return self.A_eq
 
     def theta_curvature(self, z: np.ndarray, eq_multipliers: np.ndarray) -> np.ndarray:
@@ -628,10 +628,8 @@ class TrajectoryProblem:
             self._block_pattern()
         slack_diag = self.hessian_diag[self.slack_index]
         values = np.concatenate([h_out.ravel(), ht_out.ravel(), slack_diag])
-        pattern = self._block_P
-        P = sp.csc_matrix(
-            (values[self._block_perm], pattern.indices, pattern.indptr), shape=pattern.shape
-        )
+        P = copy.copy(self._block_P)  # shares the (never written) index arrays
+        P.data = values[self._block_perm]
         g = base.g.copy()
         g[: STAGE_DIM * N] += g_out[:N].ravel()
         diag = np.concatenate(

@@ -226,6 +226,11 @@ def solve_sqp(
         # Successive Gauss-Newton steps shrink geometrically with nearly the
         # same direction: the last step is a good primal start for the QP.
         res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
+        if not res.found and hessian == "exact":
+            # the defined fallback: a Gauss-Newton QP for this iteration
+            hessian = "gauss-newton"
+            qp = problem.qp(z)
+            res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
         qp_status = res.status
         if res.found:
             res.multipliers = qp.original_multipliers(res.step, res.multipliers)
