@@ -229,6 +229,15 @@ class ActiveSetBackend:
                 continue
             if solved is None:  # S not positive definite: let the IPM decide
                 self.fallback_reason = "banded factorization failed"
+                if qp.stage_hessians is not None:
+                    # a convexified exact-Hessian QP this ill-conditioned costs PIQP its
+                    # iteration cap; the SQP's Gauss-Newton retry is the cheaper way on
+                    self._bound_state = None
+                    self._altitude_state = None
+                    return QPResult(
+                        False, None, None, self.fallback_reason,
+                        time.perf_counter() - start, iteration,
+                    )  # fmt: skip
                 break
             step, multipliers, changed = solved
             if not changed and not self._satisfies_equalities(qp, step, prepared):

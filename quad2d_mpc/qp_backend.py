@@ -300,6 +300,7 @@ class PiqpBackend:
         self.settings = {"eps_abs": 1e-8, "eps_rel": 1e-9, **(settings or {})}
         self._workspace = None
         self._key = None
+        self._parked: dict = {}
 
     def reset(self) -> None:
         """Nothing to forget: each solve starts from PIQP's own initial point."""
@@ -331,6 +332,12 @@ class PiqpBackend:
 
         start = time.perf_counter()
         key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        if self._workspace is not None and self._key != key:
+            # one workspace per pattern: the exact Hessian's SQP alternates between
+            # its block P and a Gauss-Newton iteration's diagonal one
+            self._parked[self._key] = (self._workspace, self._P)
+            self._workspace, self._P = self._parked.pop(key, (None, None))
+            self._key = key if self._workspace is not None else None
         if self._workspace is None or self._key != key:
             self._setup(qp, qp.lb, qp.ub)
         else:
