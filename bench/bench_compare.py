@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.casadi_models import IpoptNMPC, build_ipopt_plan
+from bench.casadi_models import FatropNMPC, IpoptNMPC, build_ipopt_plan
 from bench.common import (
     MONITOR,
     TimedBackend,
@@ -54,15 +54,17 @@ from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 
 PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent", "active-set")
-GN, CURVED = "gauss-newton", "theta-curvature"
-MPC_CONFIGS = (  # (mode, QP solver, SQP Hessian)
+GN, CURVED, EXACT = "gauss-newton", "theta-curvature", "exact"
+MPC_CONFIGS = (  # (mode, QP solver, SQP Hessian); OSQP rows left out (slowest, not a default)
+    ("sqp", "active-set", EXACT),
+    ("sqp", "piqp-persistent", EXACT),
     ("sqp", "active-set", GN),
     ("sqp", "active-set", CURVED),
     ("sqp", "piqp-persistent", GN),
-    ("sqp", "osqp-persistent", GN),
+    ("rti", "active-set", EXACT),
+    ("rti", "piqp-persistent", EXACT),
     ("rti", "active-set", GN),
     ("rti", "piqp-persistent", GN),
-    ("rti", "osqp-persistent", GN),
 )
 
 
@@ -360,6 +362,7 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
     if warm_duals:
         variants.append(("CasADi + Ipopt NMPC (primal + dual warm start)", True))
     nmpcs = [(label, IpoptNMPC(mpc, params, ipopt_tol, wd)) for label, wd in variants]
+    nmpcs.append(("CasADi + Fatrop NMPC (primal warm start)", FatropNMPC(mpc, params, ipopt_tol)))
     build = time.perf_counter() - t0
     scenarios = []
     for name, short, pushes in (
@@ -375,12 +378,16 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
             print(f"    {label}", flush=True)
             rows.append(run_ipopt(n, steps, pushes, label, repeats))
         ipopt = rows[len(MPC_CONFIGS)]
+        fatrop = rows[-1]
         for r in rows[: len(MPC_CONFIGS)]:
             raw = ipopt["tick_ms"]["p99"] / r["tick_ms"]["p99"]
             filt = ipopt["tick_ms_min_of_repeats"]["p99"] / r["tick_ms_min_of_repeats"]["p99"]
             r["ipopt_p99_over_ours_p99"] = raw
             r["ipopt_p99_over_ours_p99_min_of_repeats"] = filt
             r["at_least_2x_faster_at_p99"] = bool(raw >= 2.0)
+            r["fatrop_p99_over_ours_p99_min_of_repeats"] = (
+                fatrop["tick_ms_min_of_repeats"]["p99"] / r["tick_ms_min_of_repeats"]["p99"]
+            )
         scenarios.append({"pushes": name, "short": short, "rows": rows})
     return {
         "steps": steps,
@@ -500,6 +507,7 @@ def mpc_markdown(m: dict) -> str:
         "min py m",
         "final θ rad",
         "Ipopt p99 / ours p99 (raw; min of runs)",
+        "Fatrop p99 / ours p99 (min of runs)",
     ]
     for sc in m["scenarios"]:
         rows = []
@@ -510,6 +518,8 @@ def mpc_markdown(m: dict) -> str:
             if ratio is not None:
                 filt = r["ipopt_p99_over_ours_p99_min_of_repeats"]
                 ratio_cell = f"{ratio:.2f}; {filt:.2f} ({'≥ 2×' if ratio >= 2 else '< 2×'})"
+            fatrop_ratio = r.get("fatrop_p99_over_ours_p99_min_of_repeats")
+            fatrop_cell = "—" if fatrop_ratio is None else f"{fatrop_ratio:.2f}"
             rows.append(
                 [
                     r["controller"],
@@ -524,6 +534,7 @@ def mpc_markdown(m: dict) -> str:
                     fmt(r["min_py_m"], 3),
                     fmt(r["final_theta_rad"], 2),
                     ratio_cell,
+                    fatrop_cell,
                 ]
             )
         lines += [f"**Pushes: {sc['pushes']}**", "", table(header, rows), ""]
@@ -602,7 +613,8 @@ BAR_TARGETS = {
     "full SQP converged ticks": (99.0, "%", "min"),
     "Ipopt p99 / full-SQP p99": (2.0, "x", "min"),
     "RTI RMSE over full-SQP RMSE": (105.0, "%", "max"),
-    "plan wall time / Ipopt": (1.5, "x", "max"),
+    "Fatrop p99 / full-SQP p99": (1.0, "x", "min"),  # issue 11: reported; 1 = as fast
+    "plan wall time / Ipopt": (1.0, "x", "max"),
     "plan cost difference vs Ipopt": (0.1, "%", "max"),
 }
 
@@ -633,11 +645,14 @@ def bars(data: dict) -> list[dict]:
     """
     out = []
     default = {mode: MPCConfig(mode=mode).qp_solver for mode in ("sqp", "rti")}
+    hessian = MPCConfig().sqp.hessian
     for sc in data.get("mpc", {}).get("scenarios", []):
         rows = {r["controller"]: r for r in sc["rows"]}
-        sqp, rti = rows[ours_label("sqp", default["sqp"])], rows[ours_label("rti", default["rti"])]
+        sqp = rows[ours_label("sqp", default["sqp"], hessian)]
+        rti = rows[ours_label("rti", default["rti"], hessian)]
         curved = rows.get(ours_label("sqp", default["sqp"], CURVED))
-        ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi"))
+        ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi + Ipopt"))
+        fatrop = next(r for r in sc["rows"] if r["controller"].startswith("CasADi + Fatrop"))
         where = f"MPC, pushes {sc['short']}"
         out += [
             _bar("full-SQP tick p99", sqp["tick_ms_min_of_repeats"]["p99"], where),
@@ -649,6 +664,11 @@ def bars(data: dict) -> list[dict]:
                 where,
             ),
             _bar("RTI RMSE over full-SQP RMSE", 100 * rti["rmse_m"] / sqp["rmse_m"], where),
+            _bar(
+                "Fatrop p99 / full-SQP p99",
+                fatrop["tick_ms_min_of_repeats"]["p99"] / sqp["tick_ms_min_of_repeats"]["p99"],
+                where,
+            ),
         ]
         if curved is not None:  # the same bars for the option, beside the default
             out += [

@@ -212,3 +212,126 @@ def solve_plan_with_ipopt(problem: TrajectoryProblem, z0: np.ndarray, tol: float
     if not solver.stats()["success"]:
         raise RuntimeError(f"Ipopt failed: {solver.stats()['return_status']}")
     return float(res["f"]), np.asarray(res["x"]).ravel()
+
+
+class FatropNMPC:
+    """CasADi + Fatrop NMPC on the same horizon problem (``casadi.Opti``), one solver for all ticks.
+
+    Fatrop needs the OCP's stage structure (``structure_detection: manual``):
+    variables stage by stage ``x_k`` then ``u_k`` (the thrusts and, from
+    step 2 on, that step's altitude slack ``s_k``; the last stage has x_H and
+    s_H), constraints stage by stage the dynamics ``x_(k+1) = F(x_k, u_k)``
+    first, then that stage's path constraints (``x_0 = x_init``, the thrust
+    bounds, ``s_k >= 0``, ``py_k + s_k >= py_min``).  Cost and warm start as
+    :class:`IpoptNMPC` (the previous solution shifted by one step).
+    """
+
+    def __init__(self, mpc: MPCConfig, params: QuadrotorParams, tol: float):
+        H, p, w, alt = mpc.horizon, params, mpc.weights, mpc.altitude
+        self.H, self.params = H, params
+        opti = ca.Opti()
+        X, U, S = [], [], {}
+        for k in range(H + 1):
+            X.append(opti.variable(STATE_DIM))
+            if k < H:
+                U.append(opti.variable(CONTROL_DIM))
+            if k >= 2:
+                S[k] = opti.variable()
+        self.p_x = opti.parameter(STATE_DIM)
+        self.p_ref = opti.parameter(STATE_DIM, H + 1)
+        cost = 0
+        for k in range(H):
+            cost += quad(X[k] - self.p_ref[:, k], w.state) + quad(U[k], w.control)
+        cost += quad(X[H] - self.p_ref[:, H], w.terminal)
+        for s in S.values():
+            cost += alt.l1_penalty * s + 0.5 * alt.l2_penalty * s * s
+        opti.minimize(cost)
+        nx, nu, ng = [], [], []
+        for k in range(H + 1):
+            n_g = 0
+            if k < H:
+                opti.subject_to(X[k + 1] == X[k] + p.dt * dynamics(X[k], U[k], p))
+            if k == 0:
+                opti.subject_to(X[0] == self.p_x)
+                n_g += STATE_DIM
+            if k < H:
+                opti.subject_to(opti.bounded(p.thrust_min, U[k], p.thrust_max))
+                n_g += CONTROL_DIM
+            if k in S:
+                opti.subject_to(S[k] >= 0)
+                opti.subject_to(X[k][PY] + S[k] >= alt.py_min)
+                n_g += 2
+            nx.append(STATE_DIM)
+            nu.append((CONTROL_DIM if k < H else 0) + (1 if k in S else 0))
+            ng.append(n_g)
+        opts = {
+            "structure_detection": "manual",
+            "nx": nx,
+            "nu": nu,
+            "ng": ng,
+            "N": H,
+            "expand": True,
+            "print_time": 0,
+            "fatrop.print_level": 0,
+            "fatrop.tol": tol,
+        }
+        opti.solver("fatrop", opts)
+        self.opti, self.X, self.U, self.S = opti, X, U, S
+        self.reference_mode = mpc.reference_mode
+        # one Function for every tick: parameters and the initial guess are its inputs
+        self._guess = [*X, *U, *S.values()]
+        self.solver = opti.to_function(
+            "fatrop_nmpc",
+            [self.p_x, self.p_ref, *self._guess],
+            [*X, *U, *S.values()],
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        self._xs = None
+
+    def _warm_start(self, x: np.ndarray):
+        H, p = self.H, self.params
+        if self._xs is None:
+            xs = np.repeat(x[None, :], H + 1, axis=0)
+            us = np.full((H, CONTROL_DIM), p.hover_thrust)
+            ss = np.zeros(H - 1)
+        else:
+            last = euler_step(self._xs[-1], self._us[-1], p)
+            xs = np.vstack([self._xs[1:], last[None, :]])
+            us = np.vstack([self._us[1:], self._us[-1:]])
+            ss = np.r_[self._ss[1:], self._ss[-1:]]
+        xs[0] = x
+        return xs, us, ss
+
+    def step(self, x: np.ndarray, k: int) -> dict:
+        t0 = time.perf_counter()
+        ref = loop_reference(k, self.H + 1, self.reference_mode)
+        xs, us, ss = self._warm_start(x)
+        t1 = time.perf_counter()
+        out = self.solver(x, ref.T, *xs, *us, *ss)
+        t2 = time.perf_counter()
+        H = self.H
+        xs = np.array([np.asarray(o).ravel() for o in out[: H + 1]])
+        us = np.array([np.asarray(o).ravel() for o in out[H + 1 : 2 * H + 1]])
+        ss = np.array([float(o) for o in out[2 * H + 1 :]])
+        st = self.solver.stats()
+        ok = bool(st.get("success", False)) and np.all(np.isfinite(us))
+        if np.all(np.isfinite(xs)) and np.all(np.isfinite(us)):
+            self._xs, self._us, self._ss = xs, us, ss
+            u = us[0].copy()
+        else:
+            u = np.full(CONTROL_DIM, self.params.hover_thrust)
+        u = np.clip(u, self.params.thrust_min, self.params.thrust_max)
+        t3 = time.perf_counter()
+        return {
+            "command": u,
+            "tick_time": t3 - t0,
+            "solve_call_time": t2 - t1,
+            "ipopt_wall": float(st.get("t_wall_total", np.nan)),
+            "function_eval": float("nan"),
+            "iterations": int(st.get("iter_count", -1)),
+            "success": ok,
+            "status": str(st.get("return_status", "")),
+            "cost": float("nan"),
+        }

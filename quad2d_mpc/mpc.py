@@ -29,6 +29,10 @@ MPC_MODES = ("sqp", "rti")
 # interior-point iterations give the tighter tail (bench_compare).
 AUTO_SOLVER = {"sqp": "active-set", "rti": "piqp-persistent"}
 
+# The exact Hessian's Newton steps: about 3 SQP iterations per tick against
+# Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
+DEFAULT_HESSIAN = "exact"
+
 # A reference provider maps (first step, count) to desired states (count, 6).
 ReferenceFn = Callable[[int, int], np.ndarray]
 
@@ -65,7 +69,9 @@ class MPCConfig:
     )
     reference_mode: str = "repeat"
     sqp: SQPSettings = field(
-        default_factory=lambda: SQPSettings(max_iterations=30, step_tolerance=1e-4)
+        default_factory=lambda: SQPSettings(
+            max_iterations=30, step_tolerance=1e-4, hessian=DEFAULT_HESSIAN
+        )
     )
     solver: str = "auto"
 

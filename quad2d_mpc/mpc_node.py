@@ -131,8 +131,9 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec(
             "hessian",
             d.sqp.hessian,
-            "QP Hessian: gauss-newton (the cost's, SPEC) or theta-curvature (plus the "
-            "dynamics' curvature on the attitude diagonal: fewer SQP iterations)",
+            "QP Hessian: exact (the Lagrangian's, reduced Hessian made positive definite: "
+            "Newton steps, the default), gauss-newton (the cost's, SPEC) or theta-curvature "
+            "(plus the dynamics' curvature on the attitude diagonal)",
             choices=HESSIANS,
         ),
         ParamSpec(
