@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop
-from quad2d_mpc.sqp import SQPSettings
+from quad2d_mpc.sqp import HESSIANS, SQPSettings
 from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
 
@@ -44,6 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
         "or another qpsolvers solver",
     )
     parser.add_argument("--max-iterations", type=int, default=500, help="SQP iteration cap")
+    parser.add_argument(
+        "--hessian",
+        choices=list(HESSIANS),
+        default=PlanConfig().sqp.hessian,
+        help="QP Hessian (default gauss-newton: it reaches the loop optimum from y = 0; exact "
+        "converges in fewer iterations where it is started near one)",
+    )
     parser.add_argument("--reference-mode", choices=["repeat", "hold"], default="repeat")
     parser.add_argument(
         "--out", type=Path, default=Path("plan"), help="output folder (default ./plan)"
@@ -143,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             altitude=not args.no_altitude,
             solver=args.solver,
             reference_mode=args.reference_mode,
-            sqp=SQPSettings(max_iterations=args.max_iterations),
+            sqp=SQPSettings(max_iterations=args.max_iterations, hessian=args.hessian),
         )
         result = plan_loop(config)
     except Quad2dError as exc:
