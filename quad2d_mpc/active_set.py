@@ -296,17 +296,9 @@ class ActiveSetBackend:
         """What every active-set correction of this QP shares."""
         ad, bd = qp.stage_jacobians
         n_stages = ad.shape[0]
-        a, b = self._diag_ab
-        # S_jj's upper entries are linear in the stage's inverse curvatures:
-        # S_jj[a, b] = Σ_i D_i M_i[a] M_i[b] over the columns i of M = [A_j, B_j].
-        m = np.concatenate([ad, bd], axis=2)  # (N, 6, 8)
-        outer = m[:, a, :] * m[:, b, :]  # (N, pairs, 8), pairs = S_jj's stored entries
         prep = {
             "ad": ad,
             "bd": bd,
-            "outer_t": outer.transpose(0, 2, 1).copy(),  # (N, 8, pairs)
-            "minus_ad_t": -ad.transpose(0, 2, 1)[:, self._off_ab[0], self._off_ab[1]],
-            "diag_mask": (a == b),
             "lb_b": qp.lb[self._bounded],
             "ub_b": qp.ub[self._bounded],
             "tol": 1e-10 * (1.0 + float(np.abs(qp.g).max())),
@@ -320,9 +312,19 @@ class ActiveSetBackend:
             hb[-1, :STATE_DIM, :STATE_DIM] = ht
             hb[-1, STATE_DIM:, STATE_DIM:] = np.eye(CONTROL_DIM)  # x_N has no controls
             prep["blocks"] = hb
-            prep["pad"] = np.zeros(STAGE_DIM * (n_stages + 1))
-            prep["pad_bool"] = np.zeros(STAGE_DIM * (n_stages + 1), dtype=bool)
+            n_pad = STAGE_DIM * (n_stages + 1)
+            prep["g_blocks"] = np.zeros(n_pad)
+            prep["g_blocks"][: qp.layout.n_y] = qp.g[: qp.layout.n_y]
             prep["b_blocks"] = qp.b.reshape(n_stages + 1, STATE_DIM)
+        else:
+            a, b = self._diag_ab
+            # S_jj's upper entries are linear in the stage's inverse curvatures:
+            # S_jj[a, b] = Σ_i D_i M_i[a] M_i[b] over the columns i of M = [A_j, B_j].
+            m = np.concatenate([ad, bd], axis=2)  # (N, 6, 8)
+            outer = m[:, a, :] * m[:, b, :]  # (N, pairs, 8), pairs = S_jj's stored entries
+            prep["outer_t"] = outer.transpose(0, 2, 1).copy()  # (N, 8, pairs)
+            prep["minus_ad_t"] = -ad.transpose(0, 2, 1)[:, self._off_ab[0], self._off_ab[1]]
+            prep["diag_mask"] = a == b
         if self._slack.size:
             prep["floor"] = -qp.h  # d_py + d_s >= floor
             prep["s_lb"] = qp.lb[self._slack]  # d_s >= s_lb
@@ -445,43 +447,41 @@ class ActiveSetBackend:
         """The equality-constrained solve with full (x_k, u_k) blocks.
 
         ``extra`` is curvature added on the diagonal (the slack's on py below
-        the floor); ``step`` holds the fixed variables' values.  The free part
-        solves ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``
+        the floor), ``g`` the gradient with the slacks' cost moved onto py;
+        ``step`` holds the fixed variables' values.  The free part solves
+        ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``
         (:func:`~quad2d_mpc.newton.block_kkt_solve`).  Returns (step, λ, residual)
         or None.
         """
-        n = prep["n_stages"]
-        n_y = STAGE_DIM * n + STATE_DIM
-        nb = n + 1
-        hb0 = prep["blocks"]
-        hb = hb0.copy()
-        idx = np.arange(STAGE_DIM)
-        pad = prep["pad"]
-        pad[:n_y] = extra[:n_y]
-        hb[:, idx, idx] += pad.reshape(nb, STAGE_DIM)
-        fr = prep["pad_bool"]
-        fr[:n_y] = free[:n_y]
-        pad[:n_y] = step[:n_y]
-        fixed = pad.reshape(nb, STAGE_DIM).copy()
-        pad[:n_y] = g[:n_y]
-        g_b = pad.reshape(nb, STAGE_DIM).copy()
-        step_b = np.zeros((nb, STAGE_DIM))
-        lam = np.zeros((nb, STATE_DIM))
+        n_y = qp.layout.n_y
+        nb = prep["n_stages"] + 1
+        n_pad = STAGE_DIM * nb
+        extra_b = np.zeros(n_pad)
+        extra_b[:n_y] = extra[:n_y]
+        free_b = np.zeros(n_pad, dtype=bool)
+        free_b[:n_y] = free[:n_y]
+        fixed = np.zeros(n_pad)
+        fixed[:n_y] = step[:n_y]
+        g_b = np.zeros(n_pad)
+        g_b[:n_y] = g[:n_y]
+        step_b = np.empty((nb, STAGE_DIM))
+        lam = np.empty((nb, STATE_DIM))
+        resid = np.empty((nb, STAGE_DIM))
         ok = block_kkt_solve(
-            hb, fr.reshape(nb, STAGE_DIM), fixed, g_b, prep["ad"], prep["bd"],
-            prep["b_blocks"], step_b, lam,
+            prep["blocks"], extra_b.reshape(nb, STAGE_DIM), free_b.reshape(nb, STAGE_DIM),
+            fixed.reshape(nb, STAGE_DIM), g_b.reshape(nb, STAGE_DIM),
+            prep["g_blocks"].reshape(nb, STAGE_DIM), prep["ad"], prep["bd"],
+            prep["b_blocks"], step_b, lam, resid,
         )  # fmt: skip
         if not ok:
             return None
         step = step.copy()
         step[:n_y] = step_b.ravel()[:n_y]
-        lam = lam.ravel()
-        at_lam = self._apply_a_transpose(lam, prep["ad"], prep["bd"], qp.g.size)
         # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
-        residual = qp.g + at_lam
-        residual[:n_y] += np.matmul(hb0, step_b[:, :, None])[:, :, 0].ravel()[:n_y]
-        residual[n_y:] += qp.hessian_diag[n_y:] * step[n_y:]
-        return step, lam, residual
+        residual = np.empty(qp.g.size)
+        residual[:n_y] = resid.ravel()[:n_y]
+        residual[n_y:] = qp.hessian_diag[n_y:] * step[n_y:] + qp.g[n_y:]
+        return step, lam.ravel(), residual
 
     def _correct(self, primal: list, dual: list) -> bool:
         """Apply the corrections (every one, or one at a time once the states cycle).

@@ -292,14 +292,17 @@ def warm_up() -> None:
     free[n, NX:] = False
     block_kkt_solve(
         hb,
+        np.zeros((n + 1, NZ)),
         free,
         np.zeros((n + 1, NZ)),
+        np.ones((n + 1, NZ)),
         np.ones((n + 1, NZ)),
         ad,
         bd,
         np.zeros((n + 1, NX)),
         np.zeros((n + 1, NZ)),
         np.zeros((n + 1, NX)),
+        np.zeros((n + 1, NZ)),
     )
 
 
@@ -408,18 +411,25 @@ def _s_solve(lf, lo, r):
 
 
 @njit(cache=True)
-def block_kkt_solve(hb, free, fixed, g, ad, bd, b, step, lam):
+def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resid):
     """The equality-constrained QP with full (x_k, u_k) blocks, by the range-space method.
 
-    ``hb`` (N+1, 8, 8) the blocks (the last one's controls are dummies, not
-    free), ``free`` (N+1, 8) bool, ``fixed`` (N+1, 8) the fixed variables'
+    ``hb0`` (N+1, 8, 8) the QP's blocks (the last one's controls are dummies,
+    not free) and ``extra`` (N+1, 8) curvature added on their diagonal,
+    ``free`` (N+1, 8) bool, ``fixed`` (N+1, 8) the fixed variables'
     values, ``g`` (N+1, 8), ``b`` (N+1, 6).  Solves ``H_ff d_f = -(g + H d_F +
     Aᵀλ)_f``, ``A d = b`` through ``S = A D Aᵀ`` (D the inverse of each block's
     free part: block tridiagonal S, block Cholesky), plus one step of iterative
-    refinement.  Writes ``step`` (N+1, 8) and ``lam`` (N+1, 6); False when a
-    block or S is not positive definite.
+    refinement.  Writes ``step`` (N+1, 8), ``lam`` (N+1, 6) and ``resid``
+    ``hb0 step + g_qp + Aᵀλ`` (the QP's own stationarity, before the bounds'
+    and inequalities' multipliers); False when a block or S is not positive
+    definite.
     """
-    nb = hb.shape[0]
+    nb = hb0.shape[0]
+    hb = hb0.copy()
+    for j in range(nb):
+        for i in range(NZ):
+            hb[j, i, i] += extra[j, i]
     d = np.zeros((nb, NZ, NZ))
     hl = np.empty((NZ, NZ))
     col = np.empty(NZ)
@@ -553,4 +563,11 @@ def block_kkt_solve(hb, free, fixed, g, ad, bd, b, step, lam):
             for j in range(nb):
                 for a in range(NX):
                     rd_p[j, a] -= b[j, a]
+    _apply_at(lam, ad, bd, at)
+    for j in range(nb):
+        for a in range(NZ):
+            s = g_qp[j, a] + at[j, a]
+            for c in range(NZ):
+                s += hb0[j, a, c] * step[j, c]
+            resid[j, a] = s
     return True
