@@ -46,6 +46,7 @@ from bench.common import (
 )
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_mpc.newton import warm_up
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference
@@ -76,15 +77,19 @@ def ours_label(mode: str, solver: str, hessian: str = GN) -> str:
 def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
     problem = build_plan_problem(PlanConfig(horizon=horizon))
     z0 = problem.initial_guess("zero")
+    warm_up()  # numba's compile (or cache load), untimed like CasADi's build
     settings = PlanConfig().sqp
     rows = []
-    for name in PLAN_BACKENDS:
+    plan_configs = [(name, GN) for name in PLAN_BACKENDS]
+    plan_configs += [("active-set", EXACT), ("piqp-persistent", EXACT)]
+    for name, hessian in plan_configs:
         MONITOR.sample()
         walls, split = [], []
+        run_settings = replace(settings, hessian=hessian)
         for _ in range(repeats):
             backend = make_backend(name)
             t0 = time.perf_counter()
-            r = solve_sqp(problem, z0, settings, backend)
+            r = solve_sqp(problem, z0, run_settings, backend)
             walls.append(time.perf_counter() - t0)
             h = r.history_arrays()
             split.append(
@@ -94,7 +99,7 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
         qp_iters = r.history_arrays()["qp_iterations"]
         rows.append(
             {
-                "solver": f"ours SQP + {name}",
+                "solver": f"ours SQP + {name}" + ("" if hessian == GN else f", {hessian}"),
                 "status": r.status.value,
                 "iterations": r.iterations,
                 "cost": r.cost,
@@ -139,8 +144,11 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
         )
     ours = [r for r in rows if r["solver"].startswith("ours")]
     ipopt = [r for r in rows if r["solver"].startswith("CasADi")]
-    best = min(ours, key=lambda r: r["wall_s"]["median"])
     ref = ipopt[0]
+    # the fastest of ours that reaches Ipopt's optimum (from y = 0 the exact Hessian's
+    # globalization can end in the other local minimum, theta ~ 3.7)
+    at_optimum = [r for r in ours if abs(r["cost"] - ref["cost"]) <= 1e-3 * abs(ref["cost"])]
+    best = min(at_optimum or ours, key=lambda r: r["wall_s"]["median"])
     summary = {
         "best_ours": best["solver"],
         "best_ours_median_s": best["wall_s"]["median"],
