@@ -163,6 +163,7 @@ class QPData:
     stage_hessians: tuple[np.ndarray, np.ndarray] | None = None
     eq_multiplier_shift: np.ndarray | None = None
     lifted_stages: int = 0  # stages whose reduced-Hessian pivot was lifted
+    pinned: np.ndarray | None = None  # (N, 2) thrusts given curvature as expected at a bound
 
     def original_multipliers(self, step: np.ndarray, m: Multipliers) -> Multipliers:
         """The multipliers of the QP before convexification (the NLP's estimate)."""
@@ -653,6 +654,7 @@ class TrajectoryProblem:
             stage_hessians=(h_out, ht_out),
             eq_multiplier_shift=p_out,
             lifted_stages=int(lifted),
+            pinned=active,
         )
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:

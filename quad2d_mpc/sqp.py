@@ -55,6 +55,11 @@ class SQPSettings:
             end at the same KKT points.
         regularization: the floor of the exact Hessian's reduced-Hessian
             pivots (a pivot's eigenvalue l below it becomes max(floor, |l|)).
+        lift_indefinite: where the exact Hessian's reduced Hessian on the free
+            thrusts is not positive definite, take the lifted QP (True) or the
+            Gauss-Newton QP for that iteration (False, the default: the lifted
+            directions' steps shrink by |l| / lift and the SQP crawled there,
+            measured on the MPC's ground-contact ticks).
     """
 
     max_iterations: int = 100
@@ -65,6 +70,7 @@ class SQPSettings:
     time_budget: float | None = None
     hessian: str = "gauss-newton"
     regularization: float = 1e-3
+    lift_indefinite: bool = False
 
     def __post_init__(self) -> None:
         if self.hessian not in HESSIANS:
@@ -218,6 +224,8 @@ def solve_sqp(
         hessian = settings.hessian
         if hessian == "exact":
             qp = problem.exact_qp(z, lam, settings.regularization)
+            if qp is not None and qp.lifted_stages and not settings.lift_indefinite:
+                qp = None  # indefinite on the free thrusts: Gauss-Newton is the safer step
             if qp is None:
                 hessian = "gauss-newton"  # the defined fallback: this iteration only
         if qp is None:
@@ -242,7 +250,16 @@ def solve_sqp(
             break
         step = warm_step = res.step
         step_norm = float(np.max(np.abs(step))) / (1.0 + float(np.max(np.abs(z))))
-        if violation < settings.tolerance and step_norm < settings.step_tolerance:
+        # A thrust pinned at its bound (exact Hessian) that moves anyway moves by
+        # a step its pin shrank: the step then says nothing about stationarity.
+        step_says_stationary = qp.pinned is None or not np.any(
+            np.abs(step[problem.control_index][qp.pinned]) > settings.step_tolerance
+        )
+        if (
+            violation < settings.tolerance
+            and step_norm < settings.step_tolerance
+            and step_says_stationary
+        ):
             # The QP at z returns (almost) no step: z is a KKT point and the
             # QP's multipliers are its multipliers.
             lam = res.multipliers
