@@ -51,6 +51,13 @@ def record_qps(ticks: int, seed: int) -> list:
     return qps
 
 
+def _dm(m) -> ca.DM:
+    """A casadi DM with the CSC pattern as stored (explicit zeros kept)."""
+    m = sp.csc_matrix(m)
+    sparsity = ca.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist())
+    return ca.DM(sparsity, m.data)
+
+
 class HpipmOnOcp:
     """One casadi ``conic(..., "hpipm")`` for the horizon QP, in the OCP ordering it needs."""
 
@@ -71,7 +78,7 @@ class HpipmOnOcp:
         inv[self.order] = np.arange(self.n)
         self.inv = inv
         self.nx = [6] * (N + 1)
-        self.nu = [2] + [3] * (N - 1)
+        self.nu = [2] + [3] * (N - 1) + [0]
         self.ng = [6] + [1] * (N - 1) + [0]
         h_sp, a_sp = self._matrices(qp)
         opts = {
@@ -80,15 +87,23 @@ class HpipmOnOcp:
             "nu": self.nu,
             "ng": self.ng,
             "print_time": False,
-            "hpipm": {"iter_max": 100, "tol_stat": 1e-8, "tol_eq": 1e-8, "tol_ineq": 1e-8,
-                      "tol_comp": 1e-8, "mode": "robust"},
+            "error_on_fail": False,
+            "hpipm": {
+                "iter_max": 100,
+                "res_g_max": 1e-8,
+                "res_b_max": 1e-8,
+                "res_d_max": 1e-8,
+                "res_m_max": 1e-8,
+            },
         }  # fmt: skip
         self.solver = ca.conic("hpipm", "hpipm", {"h": h_sp.sparsity(), "a": a_sp.sparsity()}, opts)
 
     def _matrices(self, qp):
         N = self.N
         o = self.order
-        H = sp.csc_matrix(qp.P)[o][:, o]
+        P = sp.csc_matrix(qp.P)
+        P.sort_indices()
+        H = P[o][:, o]
         ad, bd = qp.stage_jacobians
         rows, cols, vals = [], [], []
         lba, uba = [], []
@@ -104,13 +119,12 @@ class HpipmOnOcp:
                 uk = xk + 6
                 xn = off[k + 1]
                 # gap_k: A_k x_k + B_k u_k - x_(k+1) = -b_(k+1)
+                # dense blocks: the pattern must not depend on the values
                 for i in range(6):
                     for j in range(6):
-                        if ad[k, i, j] != 0.0:
-                            rows.append(row + i), cols.append(xk + j), vals.append(ad[k, i, j])
+                        rows.append(row + i), cols.append(xk + j), vals.append(ad[k, i, j])
                     for j in range(2):
-                        if bd[k, i, j] != 0.0:
-                            rows.append(row + i), cols.append(uk + j), vals.append(bd[k, i, j])
+                        rows.append(row + i), cols.append(uk + j), vals.append(bd[k, i, j])
                     rows.append(row + i), cols.append(xn + i), vals.append(-1.0)
                 lba += list(-b[k + 1])
                 uba += list(-b[k + 1])
@@ -125,19 +139,16 @@ class HpipmOnOcp:
                 # py_(k+1) + s_(k+1) >= floor, py_(k+1) = (A_k x_k + B_k u_k)[py] + b_(k+1)[py]
                 uk = xk + 6
                 for j in range(6):
-                    if ad[k, PY, j] != 0.0:
-                        rows.append(row), cols.append(xk + j), vals.append(ad[k, PY, j])
+                    rows.append(row), cols.append(xk + j), vals.append(ad[k, PY, j])
                 for j in range(2):
-                    if bd[k, PY, j] != 0.0:
-                        rows.append(row), cols.append(uk + j), vals.append(bd[k, PY, j])
+                    rows.append(row), cols.append(uk + j), vals.append(bd[k, PY, j])
                 rows.append(row), cols.append(uk + 2), vals.append(1.0)
                 lba.append(floor[k - 1] - b[k + 1, PY])
                 uba.append(np.inf)
                 row += 1
         A = sp.csc_matrix((vals, (rows, cols)), shape=(row, self.n))
-        self._A, self._H = A, H
         self._lba, self._uba = np.array(lba), np.array(uba)
-        return ca.DM(H), ca.DM(A)
+        return _dm(H), _dm(A)
 
     def solve(self, qp):
         h, a = self._matrices(qp)
