@@ -544,15 +544,20 @@ class TrajectoryProblem:
         theta_theta, theta_thrust = lagrangian_curvature(
             x[:-1, THETA], u[:, 0] + u[:, 1], lam, self.params.dt, self.params.mass
         )
-        stage_diag = self.hessian_diag[: STAGE_DIM * N].reshape(N, STAGE_DIM)
-        hs = np.zeros((N, STAGE_DIM, STAGE_DIM))
-        idx = np.arange(STAGE_DIM)
-        hs[:, idx, idx] = stage_diag
+        if not hasattr(self, "_stage_cost_blocks"):  # the cost's part never changes
+            stage_diag = self.hessian_diag[: STAGE_DIM * N].reshape(N, STAGE_DIM)
+            self._stage_cost_blocks = np.zeros((N, STAGE_DIM, STAGE_DIM))
+            idx = np.arange(STAGE_DIM)
+            self._stage_cost_blocks[:, idx, idx] = stage_diag
+            self._terminal_cost_block = np.diag(self.hessian_diag[self.state_index[-1]])
+            self._shift_weights = np.maximum(
+                self.hessian_diag[self.state_index], 1e-6 * (1.0 + float(self.hessian_diag.max()))
+            )
+        hs = self._stage_cost_blocks.copy()
         hs[:, THETA, THETA] += theta_theta
-        for j in range(CONTROL_DIM):
-            hs[:, THETA, STATE_DIM + j] = theta_thrust
-            hs[:, STATE_DIM + j, THETA] = theta_thrust
-        return hs, np.diag(self.hessian_diag[self.state_index[-1]])
+        hs[:, THETA, STATE_DIM:] = theta_thrust[:, None]
+        hs[:, STATE_DIM:, THETA] = theta_thrust[:, None]
+        return hs, self._terminal_cost_block.copy()
 
     def _block_pattern(self) -> None:
         """CSC pattern of a P with full stage blocks, and the map from the blocks' values."""
@@ -594,8 +599,7 @@ class TrajectoryProblem:
         ad, bd = base.stage_jacobians
         hs, ht = self.exact_stage_hessians(z, multipliers.eq)
         N = self.horizon
-        weights = self.hessian_diag[self.state_index]  # (N+1, 6): W_k's scale
-        weights = np.maximum(weights, 1e-6 * (1.0 + float(weights.max())))
+        weights = self._shift_weights  # (N+1, 6): W_k's scale, the state weights
         b = base.b.reshape(N + 1, STATE_DIM)
         lift = np.empty((N, CONTROL_DIM, CONTROL_DIM))
         h_out = np.empty((N, STAGE_DIM, STAGE_DIM))
