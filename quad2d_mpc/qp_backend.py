@@ -191,7 +191,13 @@ class OsqpBackend:
         self._workspace.setup(
             P=sp.triu(qp.P, format="csc"), q=qp.g, A=stacked, l=self._l, u=self._u, **self.settings
         )
-        self._key = (n, qp.A.nnz, None if qp.G is None else qp.G.nnz, tuple(self._bounded[:3]))
+        self._key = (
+            n,
+            qp.P.nnz,
+            qp.A.nnz,
+            None if qp.G is None else qp.G.nnz,
+            tuple(self._bounded[:3]),
+        )
         self._y = np.zeros(stacked.shape[0])
         self._P = qp.P
 
@@ -227,7 +233,7 @@ class OsqpBackend:
         """
         start = time.perf_counter()
         key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
-        if self._workspace is None or self._key[:3] != key:
+        if self._workspace is None or self._key[:4] != key:
             self._setup(qp)
         else:
             self._fill(qp)
