@@ -20,6 +20,8 @@ $(STAMP): setup.cfg setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[ros,test,crosscheck]"
+	# compile the numba kernels once into their cache (else the first MPC process pays ~10 s)
+	$(PY) -c "from quad2d_mpc.newton import warm_up; warm_up()"
 	touch $(STAMP)
 
 demo: $(STAMP)
