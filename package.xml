@@ -20,6 +20,7 @@
   <exec_depend>python3-qpsolvers-pip</exec_depend>
   <exec_depend>python3-osqp-pip</exec_depend>
   <exec_depend>python3-piqp-pip</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
