@@ -57,7 +57,7 @@ CONVEXIFY_SHIFT = 1e-1
 
 # Curvature added to a thrust expected at its bound, times the pivot's size: large
 # enough that the recursion is (nearly) the one with that thrust fixed.
-ACTIVE_PIN = 1e3
+ACTIVE_PIN = 30
 
 
 def lagrangian_curvature(

@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import scipy.sparse.linalg as spla
 
 from quad2d_mpc.active_set import ABOVE, AT, BELOW, ActiveSetBackend
 from quad2d_mpc.mpc import MPCConfig, MPCController
@@ -37,6 +38,20 @@ def kkt_residuals(qp, d, m):
         "inequality": g_viol,
         "complementarity": comp,
     }
+
+
+def lagrangian_bound(qp, m):
+    """The dual function at multipliers m: a lower bound on the (strictly convex) QP's optimum."""
+    rhs = qp.g + qp.A.T @ m.eq + m.box
+    if qp.G is not None:
+        rhs = rhs + qp.G.T @ m.ineq
+    x = -spla.spsolve(qp.P.tocsc(), rhs)
+    upper, lower = np.maximum(m.box, 0.0), np.maximum(-m.box, 0.0)
+    value = 0.5 * x @ (qp.P @ x) + qp.g @ x + m.eq @ (qp.A @ x - qp.b)
+    if qp.G is not None:
+        value += m.ineq @ (qp.G @ x - qp.h)
+    value += upper[upper > 0] @ (x - qp.ub)[upper > 0] + lower[lower > 0] @ (qp.lb - x)[lower > 0]
+    return float(value)
 
 
 def assert_kkt(qp, res, tol=1e-8):
@@ -91,7 +106,13 @@ def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
         np.testing.assert_allclose(a.step, b.step, atol=2e-3)
         obj_a = 0.5 * a.step @ (qp.P @ a.step) + qp.g @ a.step
         obj_b = 0.5 * b.step @ (qp.P @ b.step) + qp.g @ b.step
-        assert obj_a <= obj_b + 1e-9 * (1.0 + abs(obj_b))
+        # objectives at the solvers' accuracy: ours no worse than PIQP's within PIQP's
+        # own duality gap (its Lagrangian bound), not 1e-9 relative of a tiny objective
+        # (PIQP's multipliers are dual feasible to its 1e-8 tolerance, so is its bound)
+        bound_b = lagrangian_bound(qp, b.multipliers)
+        gap_b = max(obj_b - bound_b, 0.0)
+        assert obj_a <= obj_b + gap_b + 1e-8 * (1.0 + abs(obj_b))
+        assert obj_a >= bound_b - 1e-8 * (1.0 + abs(obj_b))
         if not a.extras["fallback"]:
             own += 1
             seen_states.update(np.unique(active_set._altitude_state).tolist())

@@ -287,7 +287,7 @@ def test_active_set_on_recorded_exact_qps_matches_piqp_at_the_solvers_accuracy()
         bound_a, bound_b = lagrangian_bound(qp, a.multipliers), lagrangian_bound(qp, b.multipliers)
         f_a, f_b = objective(qp, a.step), objective(qp, b.step)
         gap_b = f_b - bound_b
-        assert f_a >= bound_b - 1e-9 * (1 + abs(bound_b))
+        assert f_a >= bound_b - 1e-8 * (1 + abs(bound_b))  # PIQP's dual accuracy
         assert f_b >= bound_a - 1e-6 * (1 + abs(bound_a))
         assert f_a - bound_a < 1e-6 * (1 + abs(bound_a))
         assert f_a <= f_b + max(gap_b, 0.0) + 1e-9 * (1 + abs(f_b))
