@@ -238,6 +238,8 @@ def solve_sqp(
             # the defined fallback: a Gauss-Newton QP for this iteration
             hessian = "gauss-newton"
             qp = problem.qp(z)
+            if settings.time_budget is not None:
+                time_limit = max(settings.time_budget - (time.perf_counter() - start), 1e-6)
             res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
         qp_status = res.status
         if res.found:
