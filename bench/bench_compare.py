@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.casadi_models import IpoptNMPC, build_ipopt_plan
+from bench.casadi_models import FatropNMPC, IpoptNMPC, build_ipopt_plan
 from bench.common import (
     MONITOR,
     TimedBackend,
@@ -46,6 +46,7 @@ from bench.common import (
 )
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_mpc.newton import warm_up
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference
@@ -54,15 +55,17 @@ from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 
 PLAN_BACKENDS = ("osqp", "osqp-persistent", "piqp-persistent", "active-set")
-GN, CURVED = "gauss-newton", "theta-curvature"
-MPC_CONFIGS = (  # (mode, QP solver, SQP Hessian)
+GN, CURVED, EXACT = "gauss-newton", "theta-curvature", "exact"
+MPC_CONFIGS = (  # (mode, QP solver, SQP Hessian); OSQP rows left out (slowest, not a default)
+    ("sqp", "active-set", EXACT),
+    ("sqp", "piqp-persistent", EXACT),
     ("sqp", "active-set", GN),
     ("sqp", "active-set", CURVED),
     ("sqp", "piqp-persistent", GN),
-    ("sqp", "osqp-persistent", GN),
+    ("rti", "active-set", EXACT),
+    ("rti", "piqp-persistent", EXACT),
     ("rti", "active-set", GN),
     ("rti", "piqp-persistent", GN),
-    ("rti", "osqp-persistent", GN),
 )
 
 
@@ -74,15 +77,19 @@ def ours_label(mode: str, solver: str, hessian: str = GN) -> str:
 def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
     problem = build_plan_problem(PlanConfig(horizon=horizon))
     z0 = problem.initial_guess("zero")
+    warm_up()  # numba's compile (or cache load), untimed like CasADi's build
     settings = PlanConfig().sqp
     rows = []
-    for name in PLAN_BACKENDS:
+    plan_configs = [(name, GN) for name in PLAN_BACKENDS]
+    plan_configs += [("active-set", EXACT), ("piqp-persistent", EXACT)]
+    for name, hessian in plan_configs:
         MONITOR.sample()
         walls, split = [], []
+        run_settings = replace(settings, hessian=hessian)
         for _ in range(repeats):
             backend = make_backend(name)
             t0 = time.perf_counter()
-            r = solve_sqp(problem, z0, settings, backend)
+            r = solve_sqp(problem, z0, run_settings, backend)
             walls.append(time.perf_counter() - t0)
             h = r.history_arrays()
             split.append(
@@ -92,7 +99,7 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
         qp_iters = r.history_arrays()["qp_iterations"]
         rows.append(
             {
-                "solver": f"ours SQP + {name}",
+                "solver": f"ours SQP + {name}" + ("" if hessian == GN else f", {hessian}"),
                 "status": r.status.value,
                 "iterations": r.iterations,
                 "cost": r.cost,
@@ -137,8 +144,11 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
         )
     ours = [r for r in rows if r["solver"].startswith("ours")]
     ipopt = [r for r in rows if r["solver"].startswith("CasADi")]
-    best = min(ours, key=lambda r: r["wall_s"]["median"])
     ref = ipopt[0]
+    # the fastest of ours that reaches Ipopt's optimum (from y = 0 the exact Hessian's
+    # globalization can end in the other local minimum, theta ~ 3.7)
+    at_optimum = [r for r in ours if abs(r["cost"] - ref["cost"]) <= 1e-3 * abs(ref["cost"])]
+    best = min(at_optimum or ours, key=lambda r: r["wall_s"]["median"])
     summary = {
         "best_ours": best["solver"],
         "best_ours_median_s": best["wall_s"]["median"],
@@ -360,6 +370,7 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
     if warm_duals:
         variants.append(("CasADi + Ipopt NMPC (primal + dual warm start)", True))
     nmpcs = [(label, IpoptNMPC(mpc, params, ipopt_tol, wd)) for label, wd in variants]
+    nmpcs.append(("CasADi + Fatrop NMPC (primal warm start)", FatropNMPC(mpc, params, ipopt_tol)))
     build = time.perf_counter() - t0
     scenarios = []
     for name, short, pushes in (
@@ -375,12 +386,16 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
             print(f"    {label}", flush=True)
             rows.append(run_ipopt(n, steps, pushes, label, repeats))
         ipopt = rows[len(MPC_CONFIGS)]
+        fatrop = rows[-1]
         for r in rows[: len(MPC_CONFIGS)]:
             raw = ipopt["tick_ms"]["p99"] / r["tick_ms"]["p99"]
             filt = ipopt["tick_ms_min_of_repeats"]["p99"] / r["tick_ms_min_of_repeats"]["p99"]
             r["ipopt_p99_over_ours_p99"] = raw
             r["ipopt_p99_over_ours_p99_min_of_repeats"] = filt
             r["at_least_2x_faster_at_p99"] = bool(raw >= 2.0)
+            r["fatrop_p99_over_ours_p99_min_of_repeats"] = (
+                fatrop["tick_ms_min_of_repeats"]["p99"] / r["tick_ms_min_of_repeats"]["p99"]
+            )
         scenarios.append({"pushes": name, "short": short, "rows": rows})
     return {
         "steps": steps,
@@ -500,6 +515,7 @@ def mpc_markdown(m: dict) -> str:
         "min py m",
         "final θ rad",
         "Ipopt p99 / ours p99 (raw; min of runs)",
+        "Fatrop p99 / ours p99 (min of runs)",
     ]
     for sc in m["scenarios"]:
         rows = []
@@ -510,6 +526,8 @@ def mpc_markdown(m: dict) -> str:
             if ratio is not None:
                 filt = r["ipopt_p99_over_ours_p99_min_of_repeats"]
                 ratio_cell = f"{ratio:.2f}; {filt:.2f} ({'≥ 2×' if ratio >= 2 else '< 2×'})"
+            fatrop_ratio = r.get("fatrop_p99_over_ours_p99_min_of_repeats")
+            fatrop_cell = "—" if fatrop_ratio is None else f"{fatrop_ratio:.2f}"
             rows.append(
                 [
                     r["controller"],
@@ -524,6 +542,7 @@ def mpc_markdown(m: dict) -> str:
                     fmt(r["min_py_m"], 3),
                     fmt(r["final_theta_rad"], 2),
                     ratio_cell,
+                    fatrop_cell,
                 ]
             )
         lines += [f"**Pushes: {sc['pushes']}**", "", table(header, rows), ""]
@@ -602,7 +621,8 @@ BAR_TARGETS = {
     "full SQP converged ticks": (99.0, "%", "min"),
     "Ipopt p99 / full-SQP p99": (2.0, "x", "min"),
     "RTI RMSE over full-SQP RMSE": (105.0, "%", "max"),
-    "plan wall time / Ipopt": (1.5, "x", "max"),
+    "Fatrop p99 / full-SQP p99": (1.0, "x", "min"),  # issue 11: reported; 1 = as fast
+    "plan wall time / Ipopt": (1.0, "x", "max"),
     "plan cost difference vs Ipopt": (0.1, "%", "max"),
 }
 
@@ -633,11 +653,14 @@ def bars(data: dict) -> list[dict]:
     """
     out = []
     default = {mode: MPCConfig(mode=mode).qp_solver for mode in ("sqp", "rti")}
+    hessian = MPCConfig().sqp.hessian
     for sc in data.get("mpc", {}).get("scenarios", []):
         rows = {r["controller"]: r for r in sc["rows"]}
-        sqp, rti = rows[ours_label("sqp", default["sqp"])], rows[ours_label("rti", default["rti"])]
+        sqp = rows[ours_label("sqp", default["sqp"], hessian)]
+        rti = rows[ours_label("rti", default["rti"], hessian)]
         curved = rows.get(ours_label("sqp", default["sqp"], CURVED))
-        ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi"))
+        ipopt = next(r for r in sc["rows"] if r["controller"].startswith("CasADi + Ipopt"))
+        fatrop = next(r for r in sc["rows"] if r["controller"].startswith("CasADi + Fatrop"))
         where = f"MPC, pushes {sc['short']}"
         out += [
             _bar("full-SQP tick p99", sqp["tick_ms_min_of_repeats"]["p99"], where),
@@ -649,6 +672,11 @@ def bars(data: dict) -> list[dict]:
                 where,
             ),
             _bar("RTI RMSE over full-SQP RMSE", 100 * rti["rmse_m"] / sqp["rmse_m"], where),
+            _bar(
+                "Fatrop p99 / full-SQP p99",
+                fatrop["tick_ms_min_of_repeats"]["p99"] / sqp["tick_ms_min_of_repeats"]["p99"],
+                where,
+            ),
         ]
         if curved is not None:  # the same bars for the option, beside the default
             out += [

@@ -39,6 +39,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
+from quad2d_mpc.newton import block_kkt_solve
 from quad2d_mpc.ocp import Multipliers, QPData, jacobian_pattern
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
@@ -144,6 +145,8 @@ class ActiveSetBackend:
             return False
         if layout.n_slack and qp.h is None:
             return False
+        if qp.stage_hessians is not None:
+            return True  # full stage blocks (the exact Hessian's, convexified: PD)
         # the slacks never enter the banded system (a zero quadratic penalty is fine)
         return bool(np.all(qp.hessian_diag[: layout.n_y] > 0.0))
 
@@ -226,6 +229,15 @@ class ActiveSetBackend:
                 continue
             if solved is None:  # S not positive definite: let the IPM decide
                 self.fallback_reason = "banded factorization failed"
+                if qp.stage_hessians is not None:
+                    # a convexified exact-Hessian QP this ill-conditioned costs PIQP its
+                    # iteration cap; the SQP's Gauss-Newton retry is the cheaper way on
+                    self._bound_state = None
+                    self._altitude_state = None
+                    return QPResult(
+                        False, None, None, self.fallback_reason,
+                        time.perf_counter() - start, iteration,
+                    )  # fmt: skip
                 break
             step, multipliers, changed = solved
             if not changed and not self._satisfies_equalities(qp, step, prepared):
@@ -284,22 +296,35 @@ class ActiveSetBackend:
         """What every active-set correction of this QP shares."""
         ad, bd = qp.stage_jacobians
         n_stages = ad.shape[0]
-        a, b = self._diag_ab
-        # S_jj's upper entries are linear in the stage's inverse curvatures:
-        # S_jj[a, b] = Σ_i D_i M_i[a] M_i[b] over the columns i of M = [A_j, B_j].
-        m = np.concatenate([ad, bd], axis=2)  # (N, 6, 8)
-        outer = m[:, a, :] * m[:, b, :]  # (N, pairs, 8), pairs = S_jj's stored entries
         prep = {
             "ad": ad,
             "bd": bd,
-            "outer_t": outer.transpose(0, 2, 1).copy(),  # (N, 8, pairs)
-            "minus_ad_t": -ad.transpose(0, 2, 1)[:, self._off_ab[0], self._off_ab[1]],
-            "diag_mask": (a == b),
             "lb_b": qp.lb[self._bounded],
             "ub_b": qp.ub[self._bounded],
             "tol": 1e-10 * (1.0 + float(np.abs(qp.g).max())),
             "n_stages": n_stages,
+            "blocks": None,
         }
+        if qp.stage_hessians is not None:
+            hs, ht = qp.stage_hessians
+            hb = np.zeros((n_stages + 1, STAGE_DIM, STAGE_DIM))
+            hb[:-1] = hs
+            hb[-1, :STATE_DIM, :STATE_DIM] = ht
+            hb[-1, STATE_DIM:, STATE_DIM:] = np.eye(CONTROL_DIM)  # x_N has no controls
+            prep["blocks"] = hb
+            n_pad = STAGE_DIM * (n_stages + 1)
+            prep["g_blocks"] = np.zeros(n_pad)
+            prep["g_blocks"][: qp.layout.n_y] = qp.g[: qp.layout.n_y]
+            prep["b_blocks"] = qp.b.reshape(n_stages + 1, STATE_DIM)
+        else:
+            a, b = self._diag_ab
+            # S_jj's upper entries are linear in the stage's inverse curvatures:
+            # S_jj[a, b] = Σ_i D_i M_i[a] M_i[b] over the columns i of M = [A_j, B_j].
+            m = np.concatenate([ad, bd], axis=2)  # (N, 6, 8)
+            outer = m[:, a, :] * m[:, b, :]  # (N, pairs, 8), pairs = S_jj's stored entries
+            prep["outer_t"] = outer.transpose(0, 2, 1).copy()  # (N, 8, pairs)
+            prep["minus_ad_t"] = -ad.transpose(0, 2, 1)[:, self._off_ab[0], self._off_ab[1]]
+            prep["diag_mask"] = a == b
         if self._slack.size:
             prep["floor"] = -qp.h  # d_py + d_s >= floor
             prep["s_lb"] = qp.lb[self._slack]  # d_s >= s_lb
@@ -337,36 +362,13 @@ class ActiveSetBackend:
             step[py_at] = (floor - s_lb)[at]
             free[py_at] = False
 
-        inv = np.zeros_like(curvature)
-        np.divide(1.0, curvature, out=inv, where=free)  # fixed ones (incl. slacks) stay 0
-        n = prep["n_stages"]
-        stage_inv = inv[: STAGE_DIM * n].reshape(n, STAGE_DIM)  # (N, 8): D of (x_k, u_k)
-        d_x = inv[self._state_index]  # (N+1, 6)
-        # S = A D Aᵀ in 6 x 6 blocks: S_00 = D_x0, S_jj = [A B] D [A B]ᵀ + D_xj,
-        # S_j,j+1 = -D_xj A_jᵀ
-        upper_entries = np.empty((n + 1, prep["outer_t"].shape[2]))
-        upper_entries[0] = 0.0
-        np.matmul(stage_inv[:, None, :], prep["outer_t"], out=upper_entries[1:, None, :])
-        upper_entries[:, prep["diag_mask"]] += d_x
-        ab_flat = self._ab_flat
-        ab_flat[self._diag_pos] = upper_entries.ravel()
-        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, self._off_ab[0]]).ravel()
-        # dpbtrf fills the band in place; the template keeps the structural zeros
-        np.copyto(self._factor, self._ab)
-        factor, info = dpbtrf(self._factor, lower=0, overwrite_ab=1)
-        if info != 0:
+        if prep["blocks"] is None:
+            solved = self._diagonal_solve(qp, prep, h, curvature, g, step, free)
+        else:
+            solved = self._block_solve(qp, prep, curvature - h, g, step, free)
+        if solved is None:
             return None
-        ad, bd = prep["ad"], prep["bd"]
-        rhs = self._apply_a(step - inv * g, ad, bd)
-        rhs -= qp.b
-        lam, info = dpbtrs(factor, rhs, lower=0)
-        if info != 0:
-            return None
-        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
-        step = np.where(free, -inv * (g + at_lam), step)
-
-        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
-        residual = h * step + qp.g + at_lam
+        step, lam, residual = solved
         box = np.zeros(qp.g.size)
         tol = prep["tol"]
         # Candidate corrections of the active set: (kind, index, new state, score);
@@ -403,6 +405,83 @@ class ActiveSetBackend:
             dual.append((1, np.where(at, nu_s, -np.inf), BELOW, tol))
         changed = self._correct(primal, dual)
         return step, Multipliers(lam, mu, box), changed
+
+    def _diagonal_solve(self, qp, prep, h, curvature, g, step, free):
+        """The equality-constrained solve with a diagonal Hessian ``curvature``.
+
+        Returns (step, λ, the stationarity residual without Gᵀμ + ν) or None.
+        """
+        inv = np.zeros_like(curvature)
+        np.divide(1.0, curvature, out=inv, where=free)  # fixed ones (incl. slacks) stay 0
+        n = prep["n_stages"]
+        stage_inv = inv[: STAGE_DIM * n].reshape(n, STAGE_DIM)  # (N, 8): D of (x_k, u_k)
+        d_x = inv[self._state_index]  # (N+1, 6)
+        # S = A D Aᵀ in 6 x 6 blocks: S_00 = D_x0, S_jj = [A B] D [A B]ᵀ + D_xj,
+        # S_j,j+1 = -D_xj A_jᵀ
+        upper_entries = np.empty((n + 1, prep["outer_t"].shape[2]))
+        upper_entries[0] = 0.0
+        np.matmul(stage_inv[:, None, :], prep["outer_t"], out=upper_entries[1:, None, :])
+        upper_entries[:, prep["diag_mask"]] += d_x
+        ab_flat = self._ab_flat
+        ab_flat[self._diag_pos] = upper_entries.ravel()
+        ab_flat[self._off_pos] = (prep["minus_ad_t"] * d_x[:-1, self._off_ab[0]]).ravel()
+        # dpbtrf fills the band in place; the template keeps the structural zeros
+        np.copyto(self._factor, self._ab)
+        factor, info = dpbtrf(self._factor, lower=0, overwrite_ab=1)
+        if info != 0:
+            return None
+        ad, bd = prep["ad"], prep["bd"]
+        rhs = self._apply_a(step - inv * g, ad, bd)
+        rhs -= qp.b
+        lam, info = dpbtrs(factor, rhs, lower=0)
+        if info != 0:
+            return None
+        at_lam = self._apply_a_transpose(lam, ad, bd, qp.g.size)
+        step = np.where(free, -inv * (g + at_lam), step)
+
+        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
+        residual = h * step + qp.g + at_lam
+        return step, lam, residual
+
+    def _block_solve(self, qp, prep, extra, g, step, free):
+        """The equality-constrained solve with full (x_k, u_k) blocks.
+
+        ``extra`` is curvature added on the diagonal (the slack's on py below
+        the floor), ``g`` the gradient with the slacks' cost moved onto py;
+        ``step`` holds the fixed variables' values.  The free part solves
+        ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``
+        (:func:`~quad2d_mpc.newton.block_kkt_solve`).  Returns (step, λ, residual)
+        or None.
+        """
+        n_y = qp.layout.n_y
+        nb = prep["n_stages"] + 1
+        n_pad = STAGE_DIM * nb
+        extra_b = np.zeros(n_pad)
+        extra_b[:n_y] = extra[:n_y]
+        free_b = np.zeros(n_pad, dtype=bool)
+        free_b[:n_y] = free[:n_y]
+        fixed = np.zeros(n_pad)
+        fixed[:n_y] = step[:n_y]
+        g_b = np.zeros(n_pad)
+        g_b[:n_y] = g[:n_y]
+        step_b = np.empty((nb, STAGE_DIM))
+        lam = np.empty((nb, STATE_DIM))
+        resid = np.empty((nb, STAGE_DIM))
+        ok = block_kkt_solve(
+            prep["blocks"], extra_b.reshape(nb, STAGE_DIM), free_b.reshape(nb, STAGE_DIM),
+            fixed.reshape(nb, STAGE_DIM), g_b.reshape(nb, STAGE_DIM),
+            prep["g_blocks"].reshape(nb, STAGE_DIM), prep["ad"], prep["bd"],
+            prep["b_blocks"], step_b, lam, resid,
+        )  # fmt: skip
+        if not ok:
+            return None
+        step = step.copy()
+        step[:n_y] = step_b.ravel()[:n_y]
+        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
+        residual = np.empty(qp.g.size)
+        residual[:n_y] = resid.ravel()[:n_y]
+        residual[n_y:] = qp.hessian_diag[n_y:] * step[n_y:] + qp.g[n_y:]
+        return step, lam.ravel(), residual
 
     def _correct(self, primal: list, dual: list) -> bool:
         """Apply the corrections (every one, or one at a time once the states cycle).

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from quad2d_mpc.newton import warm_up
 from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
 from quad2d_mpc.qp_backend import make_backend
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
@@ -27,6 +28,10 @@ MPC_MODES = ("sqp", "rti")
 # PIQP's); the RTI's one QP per tick moves further, where PIQP's steady dozen
 # interior-point iterations give the tighter tail (bench_compare).
 AUTO_SOLVER = {"sqp": "active-set", "rti": "piqp-persistent"}
+
+# The exact Hessian's Newton steps: about 3 SQP iterations per tick against
+# Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
+DEFAULT_HESSIAN = "exact"
 
 # A reference provider maps (first step, count) to desired states (count, 6).
 ReferenceFn = Callable[[int, int], np.ndarray]
@@ -64,7 +69,9 @@ class MPCConfig:
     )
     reference_mode: str = "repeat"
     sqp: SQPSettings = field(
-        default_factory=lambda: SQPSettings(max_iterations=30, step_tolerance=1e-4)
+        default_factory=lambda: SQPSettings(
+            max_iterations=30, step_tolerance=1e-4, hessian=DEFAULT_HESSIAN
+        )
     )
     solver: str = "auto"
 
@@ -127,6 +134,8 @@ class MPCController:
             lambda start, count: loop_reference(start, count, mode)
         )
         self.backend = make_backend(self.config.qp_solver)
+        if self.config.sqp.hessian == "exact":
+            warm_up()  # compile (or load) the Riccati and block solve before the first tick
         self.reset()
 
     def reset(self) -> None:

@@ -191,7 +191,13 @@ class OsqpBackend:
         self._workspace.setup(
             P=sp.triu(qp.P, format="csc"), q=qp.g, A=stacked, l=self._l, u=self._u, **self.settings
         )
-        self._key = (n, qp.A.nnz, None if qp.G is None else qp.G.nnz, tuple(self._bounded[:3]))
+        self._key = (
+            n,
+            qp.P.nnz,
+            qp.A.nnz,
+            None if qp.G is None else qp.G.nnz,
+            tuple(self._bounded[:3]),
+        )
         self._y = np.zeros(stacked.shape[0])
         self._P = qp.P
 
@@ -226,8 +232,8 @@ class OsqpBackend:
         ``time_limit`` (s) caps OSQP's run time for this solve.
         """
         start = time.perf_counter()
-        key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
-        if self._workspace is None or self._key[:3] != key:
+        key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        if self._workspace is None or self._key[:4] != key:
             self._setup(qp)
         else:
             self._fill(qp)
@@ -300,6 +306,7 @@ class PiqpBackend:
         self.settings = {"eps_abs": 1e-8, "eps_rel": 1e-9, **(settings or {})}
         self._workspace = None
         self._key = None
+        self._parked: dict = {}
 
     def reset(self) -> None:
         """Nothing to forget: each solve starts from PIQP's own initial point."""
@@ -316,7 +323,7 @@ class PiqpBackend:
             self._workspace.setup(qp.P, qp.g, qp.A, qp.b, qp.G, self._h_lower, qp.h, lb, ub)
         else:
             self._workspace.setup(qp.P, qp.g, qp.A, qp.b, None, None, None, lb, ub)
-        self._key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        self._key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
         self._P = qp.P
 
     def solve(
@@ -330,7 +337,13 @@ class PiqpBackend:
         import piqp
 
         start = time.perf_counter()
-        key = (qp.g.size, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        key = (qp.g.size, qp.P.nnz, qp.A.nnz, None if qp.G is None else qp.G.nnz)
+        if self._workspace is not None and self._key != key:
+            # one workspace per pattern: the exact Hessian's SQP alternates between
+            # its block P and a Gauss-Newton iteration's diagonal one
+            self._parked[self._key] = (self._workspace, self._P)
+            self._workspace, self._P = self._parked.pop(key, (None, None))
+            self._key = key if self._workspace is not None else None
         if self._workspace is None or self._key != key:
             self._setup(qp, qp.lb, qp.ub)
         else:
