@@ -18,9 +18,9 @@ import time
 
 import numpy as np
 
-from quad2d_mpc.active_set import ActiveSetBackend
 from quad2d_mpc.planner import PlanConfig, plan_loop
-from quad2d_mpc.qp_backend import OsqpBackend, PiqpBackend, QpsolversBackend
+from quad2d_mpc.qp import OsqpBackend, PiqpBackend, QpsolversBackend
+from quad2d_mpc.qp.active_set import ActiveSetBackend
 
 
 def machine() -> str:

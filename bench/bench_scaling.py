@@ -38,7 +38,7 @@ from bench.common import (
 )
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
-from quad2d_mpc.qp_backend import make_backend
+from quad2d_mpc.qp import make_backend
 from quad2d_mpc.sqp import solve_sqp
 from quad2d_sim.model import STATE_DIM, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule

@@ -33,7 +33,7 @@ from bench.common import (
     table,
     write_outputs,
 )
-from quad2d_mpc.completeness import step_ranges
+from quad2d_mpc.report.completeness import step_ranges
 
 
 def _spin_forever() -> None:

@@ -23,9 +23,9 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from quad2d_mpc.active_set import ActiveSetBackend
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.qp_backend import PiqpBackend
+from quad2d_mpc.qp import PiqpBackend
+from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_sim.model import PY, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 

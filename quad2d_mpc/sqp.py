@@ -17,7 +17,7 @@ from enum import Enum
 import numpy as np
 
 from quad2d_mpc.ocp import Multipliers, TrajectoryProblem
-from quad2d_mpc.qp_backend import QPBackend, QpsolversBackend
+from quad2d_mpc.qp import QPBackend, QpsolversBackend
 from quad2d_sim.errors import InvalidParameterError
 
 

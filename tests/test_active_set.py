@@ -5,11 +5,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from quad2d_mpc.active_set import ABOVE, AT, BELOW, ActiveSetBackend
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
-from quad2d_mpc.qp_backend import PiqpBackend, make_backend
+from quad2d_mpc.qp import PiqpBackend, make_backend
+from quad2d_mpc.qp.active_set import ABOVE, AT, BELOW, ActiveSetBackend
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule

@@ -5,7 +5,7 @@ import pytest
 
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import MPCConfig, MPCController, clamp_command, trajectory_reference
-from quad2d_mpc.qp_backend import OsqpBackend
+from quad2d_mpc.qp import OsqpBackend
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import QuadrotorParams

@@ -6,7 +6,7 @@ from scipy.optimize import lsq_linear
 
 from quad2d_mpc.ocp import CostWeights, TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_loop
-from quad2d_mpc.qp_backend import QpsolversBackend
+from quad2d_mpc.qp import QpsolversBackend
 from quad2d_mpc.sqp import Filter, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import PY, THETA, QuadrotorParams

@@ -14,7 +14,7 @@ it has matched the MPC's and the disturbance node's writers; the simulator
 waits for the MPC's thrust writer and, in realtime, for the first command
 before it steps (``wait_for_controller``).  At the end the demo waits until
 the MPC has answered the last state and the recorder holds what was sent,
-then checks the bag (:mod:`quad2d_mpc.completeness`) and exits 1 naming the
+then checks the bag (:mod:`quad2d_mpc.report.completeness`) and exits 1 naming the
 topic and the gap when something is missing.
 
 The demo's processes use their own DDS domain (``--domain-id``, default one

@@ -13,7 +13,7 @@ topics were recorded, and writes a report folder:
 * ``summary.json`` and ``summary.md`` -- tracking errors, thrust range, solve
   times, counters (the ground's touchdowns and crashes among them, from the
   simulator's last diagnostics), message counts, and whether the run is complete
-  (:mod:`quad2d_mpc.completeness`: every state, command and push the nodes
+  (:mod:`quad2d_mpc.report.completeness`: every state, command and push the nodes
   sent is in the bag; ``--require-complete`` exits 1 when not).
 
 Only files are read: no rclpy, no ROS graph.  Messages are deserialized by
@@ -52,9 +52,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from quad2d_mpc.closed_loop import loop_metrics
-from quad2d_mpc.completeness import check_run, step_ranges
 from quad2d_mpc.reference import N_WAVE, ReferenceMode, loop_reference, parse_reference_mode
 from quad2d_mpc.report import figures  # selects the non-interactive Agg backend
+from quad2d_mpc.report.completeness import check_run, step_ranges
 from quad2d_msgs_util import (
     NS_PER_S,
     diagnostic_level,

@@ -18,16 +18,16 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from quad2d_mpc.active_set import ActiveSetBackend
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
-from quad2d_mpc.qp_backend import (
+from quad2d_mpc.qp import (
     OsqpBackend,
     PiqpBackend,
     QpsolversBackend,
     make_backend,
     solver_choices,
 )
+from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.sqp import HESSIANS, SQPSettings
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_msgs_util import (

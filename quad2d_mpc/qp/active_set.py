@@ -41,6 +41,8 @@ from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from quad2d_mpc.newton import block_kkt_solve
 from quad2d_mpc.ocp import Multipliers, QPData, jacobian_pattern
+from quad2d_mpc.qp.piqp_backend import PiqpBackend
+from quad2d_mpc.qp.result import QPResult
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM
@@ -71,8 +73,6 @@ class ActiveSetBackend:
     # corrections PIQP is the cheaper way to the answer (measured: RTI tick p99
     # 2.5 ms with 6, 5 ms with 25).
     def __init__(self, max_iterations: int = 6, fallback=None):
-        from quad2d_mpc.qp_backend import PiqpBackend
-
         self.max_iterations = max_iterations
         self.fallback = fallback or PiqpBackend()
         self.fallbacks = 0  # QPs handed to the fallback, for diagnostics and tests
@@ -202,8 +202,6 @@ class ActiveSetBackend:
         time_limit: float | None = None,
     ):
         """Solve one QP; ``warm_multipliers`` (if given) seed the active set."""
-        from quad2d_mpc.qp_backend import QPResult
-
         start = time.perf_counter()
         if not self._applicable(qp):
             self.fallback_reason = "no stage structure or a zero Hessian entry"
