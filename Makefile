@@ -36,7 +36,7 @@ plan: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
-# The pure tests only (no DDS, no processes): seconds, not minutes.
+# The pure tests only (no DDS, no processes; the tests marked `dds` are skipped).
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not dds" tests
 
@@ -52,13 +52,14 @@ test-latest:
 	$(LATEST_VENV)/bin/python -m pip install --quiet --upgrade -r $(LATEST_VENV)/requirements.txt
 	$(LATEST_VENV)/bin/python -m pip install --quiet --no-deps -e .
 	$(LATEST_VENV)/bin/python tools/install_ros_layout.py --prefix $(LATEST_VENV) > /dev/null
-	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/tested.txt
+	$(LATEST_VENV)/bin/python -m pip freeze --exclude-editable > $(LATEST_VENV)/tested.txt
 	$(LATEST_VENV)/bin/python -m pytest -q tests
 	@echo "test-latest passed with the versions in $(LATEST_VENV)/tested.txt"
 
-# Refresh the pins from the current .venv (after `make test-latest` passed, say).
-constraints: $(STAMP)
-	$(PY) -m pip freeze --exclude-editable > constraints.txt
+# Refresh the pins from what `make test-latest` installed and passed with.
+constraints:
+	test -f $(LATEST_VENV)/tested.txt || { echo "run make test-latest first"; exit 1; }
+	cp $(LATEST_VENV)/tested.txt constraints.txt
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

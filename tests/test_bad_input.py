@@ -344,6 +344,7 @@ def test_wait_for_controller_holds_state_0_until_a_thrust_writer_and_its_command
         assert spin_until(executor, lambda: len(states) >= 3, 15.0)  # state 0, re-sent
         assert {time_to_nanoseconds(m.header.stamp) for m in states} == {0}
         assert sim.core.step_index == 0 and sim.stale_ticks == 0 and sim.resent_states >= 2
+        assert spin_until(executor, lambda: thrust_pub.get_subscription_count() >= 1, 15.0)
         u = np.array([3.0, 2.0])
         thrust_pub.publish(thrust_to_msg(u))
         assert spin_until(

@@ -173,6 +173,8 @@ def write_bag(
     sim_model: dict | None = None,
     drop: dict[str, set[int]] | None = None,
     sim_extra: dict | None = None,
+    sim_mode: str = "lockstep",
+    skipped: set[int] = frozenset(),
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
@@ -185,6 +187,7 @@ def write_bag(
     function of the step.
     """
     drop = drop or {}
+    ticks = 0  # the MPC's count of commands published: it skips the ``skipped`` steps
     ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
     own = writer is None
     if own:
@@ -216,7 +219,8 @@ def write_bag(
                     push(run.pushes[int(step)], stamp),
                     wall + 30_000 + copy * 1_000,
                 )
-        if i < run.u.shape[0]:
+        if i < run.u.shape[0] and int(step) not in skipped:
+            ticks += 1
             if int(step) not in drop.get("thrust", ()):
                 put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 40_000)
             if run.solve_ms is not None and int(step) not in drop.get("mpc", ()):
@@ -230,14 +234,14 @@ def write_bag(
                     "fallbacks": 0,
                     "not_converged": 1,
                     "cost": repr(100.0 + i),
-                    "ticks": i + 1,  # the MPC's count of commands published
+                    "ticks": ticks,
                 }
                 level = 1 if run.solve_ms[i] > run.budget_ms else 0
                 put(
                     "/diagnostics", DIAG, diagnostics(mpc_full, level, values, stamp), wall + 50_000
                 )
         if int(step) % 25 == 0:
-            sim_values = {"mode": "lockstep", "step": int(step), "clamped_commands": 1}
+            sim_values = {"mode": sim_mode, "step": int(step), "clamped_commands": 1}
             # a push stamped j dt is applied after the step j -> j+1
             sim_values["disturbances_applied"] = sum(j < int(step) for j in run.pushes)
             sim_values.update({f"model.{k}": v for k, v in (sim_model or {}).items()})
@@ -653,3 +657,22 @@ def test_a_resent_state_that_differs_is_a_conflict(tmp_path, sim_run):
     writer.close()
     mixed = bag_report.read_run(tmp_path / "bag2")
     assert mixed.conflicting_states == 1
+
+
+@pytest.mark.parametrize(("outage", "problem"), [(24, False), (25, True)])
+def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_run, outage, problem):
+    """Realtime: states the busy MPC skipped are shown, not an error; 25 in a row (1 s,
+    the simulator's error timeout) are an outage.  Lockstep: any unanswered state fails."""
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    skipped = {7, 8} | set(range(100, 100 + outage))
+    write_bag(tmp_path / "rt", run, sim_mode="realtime", skipped=skipped)
+    c = bag_report.build_report(tmp_path / "rt", tmp_path / "r", animation=False)["completeness"]
+    assert c["skipped_ticks"] == sorted(skipped | {250})
+    assert c["commands_recorded"] == c["commands_published"] == 250 - len(skipped)
+    outages = [p for p in c["problems"] if "answered none" in p]
+    expected = [f"/quad2d/thrust: the MPC answered none of steps 100-{99 + outage}"]
+    assert outages == (expected if problem else [])
+    assert not [p for p in c["problems"] if "lockstep" in p]
+    write_bag(tmp_path / "ls", Recorded(**{**sim_run.__dict__, "counts": {}}), skipped={7})
+    c = bag_report.build_report(tmp_path / "ls", tmp_path / "r2", animation=False)["completeness"]
+    assert "/quad2d/thrust: lockstep states not answered by the MPC (steps 7, 250)" in c["problems"]

@@ -274,7 +274,7 @@ def test_with_the_ground_on_the_state_never_goes_below_it(ground, x0, lift, sequ
             if core.ground_state.touching:
                 assert core.state[PY] == ground.ground_height and core.state[VY] >= 0.0
     c = core.counters
-    assert c.crashes <= c.touchdowns + c.steps
+    assert c.crashes <= c.touchdowns + 1  # once per stay on the ground: the first may be the start
     assert core.ground_state.crashed == (c.crashes > 0)
     if ground.after_crash == "stop":
         assert c.crashes <= 1

@@ -44,6 +44,7 @@ NODES = {
 STOP_ORDER = ("simulator", "disturbance", "mpc", "recorder")
 START_TIMEOUT = 30.0  # s for the recorder to match the MPC's and the disturbance node's writers
 DRAIN_TIMEOUT = 10.0  # s for the last answer and the recorder to catch up after the finish
+STALL_TIMEOUT = 3.0  # s without a step after a deliberate kill: the run is over
 BREAKS = ("late-recorder", "kill-mpc")  # deliberately broken runs, to see the check fail
 
 
@@ -236,8 +237,10 @@ def _died(procs: ProcessGroup, expected: set[str]) -> str | None:
 
 
 def _wait_for_recorder(progress: Progress, procs: ProcessGroup) -> None:
-    """Until the recorder's reader has matched the MPC's and the disturbance node's writers."""
+    """Until the recorder's reader has matched the MPC's and the disturbance node's writers
+    (/diagnostics: the MPC's and the recorder's own)."""
     from quad2d_msgs_util.topics import (
+        DIAGNOSTICS_TOPIC,
         DISTURBANCE_TOPIC,
         PLAN_TOPIC,
         REFERENCE_TOPIC,
@@ -246,13 +249,16 @@ def _wait_for_recorder(progress: Progress, procs: ProcessGroup) -> None:
 
     topics = [THRUST_TOPIC, PLAN_TOPIC, REFERENCE_TOPIC, DISTURBANCE_TOPIC]
     deadline = time.monotonic() + START_TIMEOUT
-    while progress.unmatched_by_recorder(topics):
+    while (
+        progress.unmatched_by_recorder(topics)
+        or progress.recorder_count("publishers", DIAGNOSTICS_TOPIC) < 2
+    ):
         progress.spin(0.05)
         died = _died(procs, set())
         if died:
             raise DemoError(died)
         if time.monotonic() > deadline:
-            missing = ", ".join(progress.unmatched_by_recorder(topics))
+            missing = ", ".join(progress.unmatched_by_recorder(topics)) or DIAGNOSTICS_TOPIC
             raise DemoError(
                 f"the recorder matched no publisher of {missing} in {START_TIMEOUT:.0f} s"
             )
@@ -286,6 +292,7 @@ def run_demo(args) -> Path:
             _wait_for_recorder(progress, procs)
         start(procs, "simulator", args, out)
         start_time, last_print = time.monotonic(), 0.0
+        moved = (start_time, -1)  # (wall time, step) when the simulator last stepped
         while not progress.finished:
             progress.spin(0.1)
             step = int(progress.sim.get("step", 0))
@@ -298,11 +305,16 @@ def run_demo(args) -> Path:
             if failure:
                 break
             now = time.monotonic()
+            if step != moved[1]:
+                moved = (now, step)
+            elif killed and now - moved[0] > STALL_TIMEOUT:
+                break  # a lockstep simulator waits for the killed MPC forever
             if now - last_print > 1.0:
                 print(progress.line(args.steps), flush=True)
                 last_print = now
             if now - start_time > timeout:
-                raise DemoError(f"no finish after {timeout:.0f} s; simulator said {progress.sim}")
+                failure = f"no finish after {timeout:.0f} s; simulator said {progress.sim}"
+                break
         print(progress.line(args.steps), flush=True)
         if not failure:
             # the last answer, its diagnostics and the recorder's copies of everything sent
@@ -333,11 +345,7 @@ def _report(args, out: Path) -> list[str]:
         summary = build_report(bag, out / "report", animation=not args.no_animation)
     except ReportError as exc:
         return [f"the bag cannot be reported on: {exc}"]
-    c = summary["completeness"]
-    problems = list(c["problems"])
-    if c["commands_published"] is None:
-        problems.append("the bag holds no MPC tick status (/diagnostics)")
-    return problems
+    return list(summary["completeness"]["problems"])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,7 +9,9 @@ rclpy, no ROS graph).  What "complete" means:
   copy).
 * **Commands**: the bag holds as many thrust commands as the MPC says it
   published (its ``ticks`` counter), and one MPC status per tick.
-* **Answers**: in lockstep every state is answered; in realtime a state the
+* **Answers** (from the first recorded answer on: before it, a missing status
+  may be the recorder's gap, which the counts above already name): in
+  lockstep every state is answered; in realtime a state the
   MPC did not answer (it was busy and a newer one superseded it) is a
   *skipped tick*: counted and shown, not an error, unless the MPC answered
   none of ``MAX_SKIPPED_RUN`` states in a row (an outage, e.g. a dead MPC).
@@ -17,7 +19,8 @@ rclpy, no ROS graph).  What "complete" means:
   or after it never land) are the ones the simulator applied or refused.
 
 A missing recorded message is a problem in both modes; the problems name the
-topic and the gap.
+topic and the gap.  A bag without the MPC's or the simulator's statuses
+cannot be checked, and says so (a problem too: "complete" means checked).
 """
 
 from __future__ import annotations
@@ -98,10 +101,11 @@ def check_run(run: Run, dt: float) -> Completeness:
     mpc = [r for r in run.mpc_diagnostics() if "solve_time_ms" in r.values]
     published = _count(mpc[-1], "ticks") if mpc else None
     answered = {int(s) for s in (r.number("step") for r in mpc) if np.isfinite(s)}
-    skipped = [k for k in expected if k not in answered] if mpc else []
+    # from the first answer on: before it, a missing status may be the recorder's gap
+    first = min(answered, default=last_step + 1)
+    skipped = [k for k in range(first, last_step + 1) if k not in answered]
 
-    last_stamp = float(run.stamps[-1])
-    landable = int(np.sum(run.push_stamps < last_stamp - 0.5 * dt))
+    landable = int(np.sum(run.push_stamps < (last_step - 0.5) * dt))
     applied = _count(sim_last, "disturbances_applied")
     if applied is not None:
         applied += _count(sim_last, "rejected_disturbances") or 0
@@ -131,6 +135,15 @@ def check_run(run: Run, dt: float) -> Completeness:
     if run.conflicting_states:
         c.problems.append(
             f"{state_topic}: {run.conflicting_states} stamps recorded with different states"
+        )
+    if not mpc:
+        c.problems.append(
+            f"{DIAGNOSTICS_TOPIC}: no MPC tick status recorded, so the commands cannot be checked"
+        )
+    if sim_last is None:
+        c.problems.append(
+            f"{DIAGNOSTICS_TOPIC}: no simulator status recorded, so the last step and the "
+            "pushes cannot be checked"
         )
     if published is not None:
         if c.commands_recorded < published:

@@ -52,6 +52,7 @@ from quad2d_sim.ros.common import (
     THRUST_TOPIC,
     ParameterSet,
     ParamSpec,
+    enough_subscribers,
     model_param_specs,
     params_from,
     run_node,
@@ -300,8 +301,10 @@ class MpcNode(Node):
             self._solve_gc.trigger()
 
     def _solve_pending(self) -> None:
-        wanted = max(1, self._params.values["wait_for_subscribers"])
-        if self._pending is None or self.thrust_pub.get_subscription_count() < wanted:
+        wanted = self._params.values["wait_for_subscribers"]
+        if self._pending is None or not enough_subscribers(
+            self.thrust_pub, wanted, self.ticker.counters.ticks > 0
+        ):
             return
         msg, self._pending = self._pending, None
         ticker = self.ticker

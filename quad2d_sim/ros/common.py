@@ -294,17 +294,26 @@ def params_from(values: dict[str, Any]):
     )
 
 
-def wait_for_subscribers_spec(topic: str, what: str, read_only: bool = True) -> ParamSpec:
+def wait_for_subscribers_spec(
+    topic: str, what: str, read_only: bool = True, low: int = 1
+) -> ParamSpec:
     """``wait_for_subscribers``: publish on ``topic`` only once it has this many matched
     subscribers (the writer's side of the match: a sample written then reaches them)."""
     return ParamSpec(
         "wait_for_subscribers",
         1,
         f"{what} only once {topic} has this many matched subscribers",
-        0,
+        low,
         1000,
         read_only=read_only,
     )
+
+
+def enough_subscribers(publisher, wanted: int, published_before: bool) -> bool:
+    """Whether ``publisher`` may publish: ``wanted`` matched readers before its first
+    message (the start hand-shake), one afterwards (a reader that leaves later, e.g.
+    a recorder, must not stop the control loop)."""
+    return publisher.get_subscription_count() >= (1 if published_before else wanted)
 
 
 def model_param_specs() -> list[ParamSpec]:

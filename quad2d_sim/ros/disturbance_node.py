@@ -25,6 +25,7 @@ from quad2d_sim.ros.common import (
     STATE_TOPIC,
     ParameterSet,
     ParamSpec,
+    enough_subscribers,
     run_node,
     wait_for_subscribers_spec,
 )
@@ -66,8 +67,8 @@ class DisturbanceNode(Node):
         self.create_timer(0.02, self._flush)
 
     def _flush(self) -> None:
-        wanted = max(1, self._params.config["wait_for_subscribers"])
-        if self._unsent and self.pub.get_subscription_count() >= wanted:
+        wanted = self._params.config["wait_for_subscribers"]
+        if self._unsent and enough_subscribers(self.pub, wanted, self.published > 0):
             for msg in self._unsent:
                 self.pub.publish(msg)
             self.published += len(self._unsent)

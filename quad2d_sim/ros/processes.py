@@ -1,9 +1,10 @@
 """Nodes as OS processes: one ROS environment builder and one process runner.
 
-Used by ``quad2d-demo``, the process tests and the benchmarks (no rclpy here:
-the children import it).  Every child gets its own DDS domain, localhost
-discovery unless the caller's environment says otherwise, and its ROS home and
-log folder under the run's folder; its output goes to ``<name>.log`` there.
+Used by ``quad2d-demo`` and the process tests (no rclpy here: the children
+import it); the benchmarks still start their children themselves.  Every
+child gets its own DDS domain, localhost discovery unless the caller's
+environment says otherwise, and its ROS home and log folder under the run's
+folder; its output goes to ``<name>.log`` there.
 """
 
 from __future__ import annotations

@@ -136,7 +136,9 @@ def simulator_param_specs() -> list[ParamSpec]:
             1e-3,
             3600.0,
         ),
-        wait_for_subscribers_spec(STATE_TOPIC, "publish state 0 and start", read_only=False),
+        wait_for_subscribers_spec(
+            STATE_TOPIC, "publish state 0 and start", read_only=False, low=0
+        ),
         ParamSpec(
             "wait_for_controller",
             False,
@@ -313,6 +315,11 @@ class SimulatorNode(Node):
 
     def _on_disturbance(self, msg: TwistStamped) -> None:
         step = step_of_stamp(time_to_nanoseconds(msg.header.stamp), self.core.params.dt)
+        raw = (msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z)
+        key = (step, np.array(raw, dtype=float).tobytes())
+        if key in self._received_pushes:
+            return  # the same push again (re-sent for a re-sent state): taken, or refused, once
+        self._received_pushes.add(key)
         try:
             push = validate_disturbance(msg_to_disturbance(msg), self.cfg["max_push"])
             lead = step - self.core.step_index
@@ -327,10 +334,6 @@ class SimulatorNode(Node):
             self._refused_push_steps.add(step)  # it came: the hand-shake need not wait
             self._trigger_advance()
             return
-        key = (step, push.tobytes())
-        if key in self._received_pushes:
-            return  # the same push again (re-sent for a re-sent state): taken once
-        self._received_pushes.add(key)
         if step in self._pushes:
             self._pushes[step] = self._pushes[step] + push
         else:
@@ -525,7 +528,9 @@ class SimulatorNode(Node):
                 " and a controller" if self.cfg["wait_for_controller"] else ""
             )
         if not self.lockstep and self._waiting_for_first_command():
-            return LEVEL_OK, f"state 0 out, waiting for the first command ({age:.2f} s)"
+            # the hand-shake waits by design: WARN (not ERROR) once it takes long
+            level = LEVEL_WARN if age > self.cfg["command_warn_timeout"] else LEVEL_OK
+            return level, f"state 0 out, waiting {age:.2f} s for the controller's first command"
         push_step = self._awaited_push()
         if push_step is not None:
             # The hand-shake waits for the disturbance node by design: WARN, naming it.
