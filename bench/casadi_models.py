@@ -1,4 +1,4 @@
-"""CasADi + Ipopt models of quad2d's problems, written from SPEC §1, §2 and §4.
+"""CasADi + Ipopt models of quad2d's problems, written from design §1, §2 and §4.
 
 They read only a problem's data (weights, reference, bounds, x_init, the
 altitude constraint's numbers), never quad2d's QP assembly, so they are an
@@ -28,7 +28,7 @@ IPOPT_BASE_OPTIONS = {
 
 
 def dynamics(x, u, p: QuadrotorParams):
-    """Continuous vector field f(x, u) of SPEC §1, written from the spec."""
+    """Continuous vector field f(x, u) of design §1, written from the spec."""
     thrust = u[0] + u[1]
     return ca.vertcat(
         x[1],

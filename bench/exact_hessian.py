@@ -1,6 +1,6 @@
 """How many SQP iterations a tick needs with each Hessian (an experiment, not a product path).
 
-The MPC's SQP is Gauss-Newton (SPEC §2), whose convergence is linear here;
+The MPC's SQP is Gauss-Newton (design §2), whose convergence is linear here;
 ``theta-curvature`` adds the dynamics' curvature on the attitude diagonal.
 This script adds a third, the *exact* Lagrangian Hessian (the θθ curvature
 and the θ-thrust cross terms), which makes the stage blocks indefinite: no

@@ -1,4 +1,4 @@
-"""Receding-horizon MPC on the SQP (the report's Part 2, SPEC §4).
+"""Receding-horizon MPC on the SQP (the report's Part 2, design §4).
 
 Pure numpy: no middleware.  One :meth:`MPCController.step` per tick takes the
 measured state and the step index of the reference and returns a command that

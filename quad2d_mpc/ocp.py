@@ -1,7 +1,7 @@
 """The horizon-N optimal control problem and its QP data with a fixed sparsity.
 
 Decision vector ``z = [y; s]`` with ``y = [x0, u0, x1, u1, ..., x(N-1), u(N-1), xN]``
-(``8N + 6`` entries, SPEC §2) and, only when the altitude constraint is soft,
+(``8N + 6`` entries, design §2) and, only when the altitude constraint is soft,
 one slack ``s_j >= 0`` per constrained step (``py_k + s_j >= py_min``).
 
 Cost (the ½ applies to every term)::
@@ -48,7 +48,7 @@ from quad2d_sim.model import (
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM  # one (x_k, u_k) block of y
 
-# The report's tuned weight set (SPEC §2) and its initial identity set.
+# The report's tuned weight set (design §2) and its initial identity set.
 TUNED_STATE_WEIGHTS = (31.25, 0.03125, 31.25, 0.03125, 3.125, 0.03125)
 TUNED_CONTROL_WEIGHTS = (0.75, 0.75)
 
@@ -93,7 +93,7 @@ class CostWeights:
 
 class AltitudeMode(str, Enum):
     HARD = "hard"  # py_k >= py_min as a bound (offline planner)
-    SOFT = "soft"  # exact L1 + quadratic penalty on a slack (MPC, SPEC §4)
+    SOFT = "soft"  # exact L1 + quadratic penalty on a slack (MPC, design §4)
     OFF = "off"
 
 
@@ -205,7 +205,7 @@ def jacobian_pattern(params: QuadrotorParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 class TrajectoryProblem:
-    """The NLP of SPEC §2 (and §4 with a soft altitude constraint) for one horizon.
+    """The NLP of design §2 (and §4 with a soft altitude constraint) for one horizon.
 
     Args:
         params: model parameters (dt, mass, thrust bounds, ...).
@@ -282,7 +282,7 @@ class TrajectoryProblem:
         ub[self.control_index] = self.params.thrust_max
         lb[self.slack_index] = 0.0
         # Bounds the QP carries; the violation also counts the hard py bound
-        # at steps 0 and 1 (SPEC §2: every bound), which no step can change.
+        # at steps 0 and 1 (design §2: every bound), which no step can change.
         self.lb_qp, self.ub_qp = lb.copy(), ub
         if self.altitude.mode is AltitudeMode.HARD:
             self.lb_qp[self.state_index[self.altitude_steps, PY]] = self.altitude.py_min
@@ -436,7 +436,7 @@ class TrajectoryProblem:
         return -(z[self.state_index[self.altitude_steps, PY]] + z[self.slack_index])
 
     def violation(self, z: np.ndarray) -> float:
-        """Total violation ``||c||_1 + Σ max(0, bound excess)`` (SPEC §2)."""
+        """Total violation ``||c||_1 + Σ max(0, bound excess)`` (design §2)."""
         v = float(np.abs(self.constraints(z)).sum())
         v += float(np.maximum(0.0, self.lb_violation - z).sum())
         v += float(np.maximum(0.0, z - self.ub_qp).sum())
@@ -492,7 +492,7 @@ class TrajectoryProblem:
     def qp(self, z: np.ndarray, curvature_multipliers: Multipliers | None = None) -> QPData:
         """The SQP subproblem at z.
 
-        Gauss-Newton (SPEC §2): the Hessian is the cost's P.  With
+        Gauss-Newton (design §2): the Hessian is the cost's P.  With
         ``curvature_multipliers`` (the current multiplier estimate) the θ
         diagonal also gets :meth:`theta_curvature`.
         """

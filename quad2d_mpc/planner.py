@@ -19,7 +19,7 @@ class PlanConfig:
 
     Attributes:
         horizon: number of steps N (N controls, N+1 states).
-        weights: ``tuned`` or ``identity`` (SPEC §2).
+        weights: ``tuned`` or ``identity`` (design §2).
         initial_guess: ``zero`` (the report's y = 0) or ``hover``.
         altitude: enforce ``py >= 0`` as a hard constraint (the default) or not.
         solver: ``osqp`` (through qpsolvers, the default), any other qpsolvers
@@ -55,7 +55,7 @@ class PlanResult:
 
 
 def build_plan_problem(config: PlanConfig) -> TrajectoryProblem:
-    """The loop NLP of SPEC §2 for ``config`` (reference and x_init set)."""
+    """The loop NLP of design §2 for ``config`` (reference and x_init set)."""
     altitude = AltitudeConstraint(mode=AltitudeMode.HARD if config.altitude else AltitudeMode.OFF)
     problem = TrajectoryProblem(
         config.params, config.horizon, CostWeights.named(config.weights), altitude

@@ -1,4 +1,4 @@
-"""The looping reference of SPEC §3.
+"""The looping reference of design §3.
 
 One loop lasts ``N_WAVE = 100`` steps.  Positions follow five plateaus; the
 desired angle grows linearly, ``theta_des = 2 pi k / N_WAVE``, so one loop is
@@ -18,7 +18,7 @@ from quad2d_sim.model import PX, PY, STATE_DIM, THETA
 N_WAVE = 100
 
 # (first step of the plateau within a loop, px, py); each lasts until the next.
-# The report wrote the last segment as 80 < k < 100; SPEC §3 fixes it to 80 <= k.
+# The report wrote the last segment as 80 < k < 100; design §3 fixes it to 80 <= k.
 LOOP_CORNERS = (
     (0, 0.0, 0.0),
     (20, 1.0, 3.0),

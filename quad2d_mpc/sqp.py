@@ -1,4 +1,4 @@
-"""SQP with the filter line search of SPEC §2 (the report's Algorithm 1, fixed).
+"""SQP with the filter line search of design §2 (the report's Algorithm 1, fixed).
 
 Fixes over the report's algorithm: the step length restarts at 1 every
 iteration; the filter keeps the best cost and the best violation *seen so
@@ -45,7 +45,7 @@ class SQPSettings:
         alpha_min: smallest step tried before the line search gives up.
         time_budget: wall-clock seconds after which the SQP returns its
             current iterate (``None``: no limit).
-        hessian: the QP's Hessian: ``gauss-newton`` (SPEC §2: the cost's P)
+        hessian: the QP's Hessian: ``gauss-newton`` (design §2: the cost's P)
             or ``theta-curvature`` (P plus the dynamics' curvature on the θ
             diagonal, :meth:`TrajectoryProblem.theta_curvature`, from the
             current multipliers) or ``exact`` (the Lagrangian Hessian from the

@@ -56,7 +56,7 @@ def msg_to_thrust(msg: Float64MultiArray, require_layout: bool = True) -> np.nda
     """Control ``u = [u1, u2]`` (N), shape (2,), of a ``quad2d/thrust`` message.
 
     The layout follows ``std_msgs/MultiArrayLayout``: one dimension of
-    ``size == 2`` (SPEC: labelled ``rotor``), after ``data_offset`` padding
+    ``size == 2`` (design §6: labelled ``rotor``), after ``data_offset`` padding
     values at the front of ``data``.  What a one-dimensional array does not
     need is not checked: the label and the stride (publishers often leave it
     0).  With ``require_layout`` (the default, per the spec) a layout without

@@ -58,7 +58,7 @@ class GroundConfig:
     """The ground model's settings, validated on construction.
 
     Attributes:
-        enabled: a ground at all; off by default (SPEC §4's closed loop goes
+        enabled: a ground at all; off by default (design §4's closed loop goes
             below 0 and reports how far; the plain Euler model is the reference).
         ground_height: m, the level the body cannot go below.
         crash_speed: m/s, > 0: a touchdown faster than this is a crash.

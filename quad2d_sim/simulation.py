@@ -237,7 +237,7 @@ class PushSequence:
 def disturbance_schedule(
     steps: int, seed: int, amplitude: float = 1.0, period_steps: int = 25
 ) -> dict[int, np.ndarray]:
-    """Pushes of SPEC §4: after the step from i to i+1 with ``i % period == 0``.
+    """Pushes of design §4: after the step from i to i+1 with ``i % period == 0``.
 
     Returns {i: (dvx, dvy, domega)}; push n (at i = n * period) is the n-th
     draw of :class:`PushSequence` (U(-amplitude, amplitude) on each entry).

@@ -9,6 +9,7 @@ lower bound and ``box > 0`` only at an upper one.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse.linalg as spla
 
 
 def objective(qp, d: np.ndarray) -> float:
@@ -99,3 +100,32 @@ def assert_objective_not_above(qp, exact, other_step: np.ndarray, rtol: float = 
     bound = objective_upper_bound(qp, exact.step, exact.multipliers, other_step)
     scale = 1.0 + abs(f) + float(np.abs(qp.g).max()) * float(np.abs(exact.step).max())
     assert f <= bound + rtol * scale, (f, bound, objective(qp, other_step))
+
+
+def stationarity_and_feasibility(qp, d: np.ndarray, m) -> tuple[float, float]:
+    """The largest stationarity residual and the largest constraint violation at (d, m)."""
+    r = qp.P @ d + qp.g + qp.A.T @ m.eq + m.box
+    if qp.G is not None:
+        r += qp.G.T @ m.ineq
+    prim = max(
+        float(np.abs(qp.A @ d - qp.b).max()),
+        float(np.max(qp.lb - d)),
+        float(np.max(d - qp.ub)),
+        float(np.max(qp.G @ d - qp.h)) if qp.G is not None else 0.0,
+    )
+    return float(np.abs(r).max()), max(prim, 0.0)
+
+
+def dual_value(qp, m) -> float:
+    """The dual function at the multipliers: a lower bound on the convex QP's optimum
+    (weak duality) when they are dual feasible (``ineq >= 0``, box signs as above)."""
+    rhs = qp.g + qp.A.T @ m.eq + m.box
+    if qp.G is not None:
+        rhs = rhs + qp.G.T @ m.ineq
+    x = -spla.spsolve(qp.P.tocsc(), rhs)
+    upper, lower = np.maximum(m.box, 0.0), np.maximum(-m.box, 0.0)
+    value = 0.5 * x @ (qp.P @ x) + qp.g @ x + m.eq @ (qp.A @ x - qp.b)
+    if qp.G is not None:
+        value += m.ineq @ (qp.G @ x - qp.h)
+    value += upper[upper > 0] @ (x - qp.ub)[upper > 0] + lower[lower > 0] @ (qp.lb - x)[lower > 0]
+    return float(value)

@@ -5,7 +5,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg as sla
-import scipy.sparse.linalg as spla
 
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.newton import CONVEXIFY_SHIFT, riccati_convexify
@@ -17,6 +16,7 @@ from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.sqp import HESSIANS, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
+from tests.qp_checks import dual_value, objective, stationarity_and_feasibility
 
 STAGE = 8
 
@@ -235,37 +235,6 @@ def recorded_exact_qps(ticks=25, seed=3):
     return qps
 
 
-def kkt_residual(qp, d, m):
-    r = qp.P @ d + qp.g + qp.A.T @ m.eq + m.box
-    if qp.G is not None:
-        r += qp.G.T @ m.ineq
-    prim = max(
-        float(np.abs(qp.A @ d - qp.b).max()),
-        float(np.max(qp.lb - d)),
-        float(np.max(d - qp.ub)),
-        float(np.max(qp.G @ d - qp.h)) if qp.G is not None else 0.0,
-    )
-    return float(np.abs(r).max()), max(prim, 0.0)
-
-
-def objective(qp, d):
-    return float(0.5 * d @ (qp.P @ d) + qp.g @ d)
-
-
-def lagrangian_bound(qp, m):
-    """The dual function at the multipliers: a lower bound on the convex QP's optimum."""
-    rhs = qp.g + qp.A.T @ m.eq + m.box
-    if qp.G is not None:
-        rhs = rhs + qp.G.T @ m.ineq
-    x = -spla.spsolve(qp.P.tocsc(), rhs)
-    upper, lower = np.maximum(m.box, 0.0), np.maximum(-m.box, 0.0)
-    value = 0.5 * x @ (qp.P @ x) + qp.g @ x + m.eq @ (qp.A @ x - qp.b)
-    if qp.G is not None:
-        value += m.ineq @ (qp.G @ x - qp.h)
-    value += upper[upper > 0] @ (x - qp.ub)[upper > 0] + lower[lower > 0] @ (qp.lb - x)[lower > 0]
-    return float(value)
-
-
 def test_active_set_on_recorded_exact_qps_matches_piqp_at_the_solvers_accuracy():
     qps = recorded_exact_qps()
     assert len(qps) > 20
@@ -278,13 +247,13 @@ def test_active_set_on_recorded_exact_qps_matches_piqp_at_the_solvers_accuracy()
             continue
         solved += 1
         scale = 1.0 + np.abs(qp.g).max()
-        stat_a, prim_a = kkt_residual(qp, a.step, a.multipliers)
-        stat_b, prim_b = kkt_residual(qp, b.step, b.multipliers)
+        stat_a, prim_a = stationarity_and_feasibility(qp, a.step, a.multipliers)
+        stat_b, prim_b = stationarity_and_feasibility(qp, b.step, b.multipliers)
         assert stat_a < 1e-8 * scale and prim_a < 1e-8 * (1 + np.abs(qp.b).max())
         assert stat_b < 1e-5 * scale and prim_b < 1e-6
         # both objectives lie above each solver's Lagrangian bound (weak duality) and
         # ours is within PIQP's own duality gap of its objective
-        bound_a, bound_b = lagrangian_bound(qp, a.multipliers), lagrangian_bound(qp, b.multipliers)
+        bound_a, bound_b = dual_value(qp, a.multipliers), dual_value(qp, b.multipliers)
         f_a, f_b = objective(qp, a.step), objective(qp, b.step)
         gap_b = f_b - bound_b
         assert f_a >= bound_b - 1e-8 * (1 + abs(bound_b))  # PIQP's dual accuracy

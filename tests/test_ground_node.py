@@ -174,7 +174,7 @@ def test_after_crash_continue_steps_on_with_the_error_kept(ctx):
 def test_ground_parameters_have_descriptors_and_refuse_bad_values(ctx):
     sim = SimulatorNode(context=ctx)
     try:
-        assert sim.get_parameter("ground_enabled").value is False  # SPEC §4's model by default
+        assert sim.get_parameter("ground_enabled").value is False  # design §4's model by default
         for name in ("ground_enabled", "ground_height", "after_crash"):
             assert sim.describe_parameter(name).read_only
         tilt = sim.describe_parameter("crash_tilt").floating_point_range[0]

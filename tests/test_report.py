@@ -2,7 +2,7 @@
 
 The bags are built from arrays computed in the test (the pure simulator driven
 open loop, or states made up directly), with messages built field by field
-from the mapping of SPEC §6, so the report's readings are compared with
+from the mapping of design §6, so the report's readings are compared with
 numbers that did not go through the code under test.
 """
 
@@ -55,7 +55,7 @@ def _vec(x=0.0, y=0.0, z=0.0):
 
 
 def odometry(x: np.ndarray, stamp_ns: int):
-    """SPEC §6: position (px, py, 0), theta about z, world-frame velocities."""
+    """design §6: position (px, py, 0), theta about z, world-frame velocities."""
     pose = T["geometry_msgs/msg/Pose"](
         position=T["geometry_msgs/msg/Point"](x=float(x[PX]), y=float(x[PY]), z=0.0),
         orientation=T["geometry_msgs/msg/Quaternion"](

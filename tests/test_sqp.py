@@ -95,7 +95,7 @@ def test_loop_plan_is_a_kkt_point(loop_plan):
 
 def test_loop_plan_matches_ipopt(loop_plan):
     pytest.importorskip("casadi")
-    # the CasADi model is written from SPEC §2, not from our QP assembly
+    # the CasADi model is written from design §2, not from our QP assembly
     from bench.casadi_models import solve_plan_with_ipopt
 
     cost, z = solve_plan_with_ipopt(loop_plan.problem, np.zeros(loop_plan.problem.n_z))

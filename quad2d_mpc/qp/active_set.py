@@ -70,8 +70,7 @@ class ActiveSetBackend:
 
     # Most QPs settle in 1-2 corrections; the ones that need many are pure-state
     # (py floor) segments near the ground, where PDAS cycles.  Past this many
-    # corrections PIQP is the cheaper way to the answer (measured: RTI tick p99
-    # 2.5 ms with 6, 5 ms with 25).
+    # corrections PIQP is the cheaper way to the answer (docs/benchmarks.md).
     def __init__(self, max_iterations: int = 6, fallback=None):
         self.max_iterations = max_iterations
         self.fallback = fallback or PiqpBackend()

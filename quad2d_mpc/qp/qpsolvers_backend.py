@@ -15,7 +15,7 @@ from quad2d_sim.errors import InvalidParameterError
 # OSQP settings chosen for these SQP subproblems: tight tolerances so the
 # multipliers are good enough for a 1e-4 KKT test, polishing for an
 # active-set-accurate answer, and a fixed rho schedule (OSQP's default
-# adaptive rho stalled for thousands of iterations on the MPC QPs, SPEC §4).
+# adaptive rho stalled for thousands of iterations on the MPC QPs, design §4).
 DEFAULT_SOLVER_SETTINGS: dict[str, dict] = {
     "osqp": {
         "eps_abs": 1e-5,

@@ -134,7 +134,7 @@ def mpc_param_specs() -> list[ParamSpec]:
             "hessian",
             d.sqp.hessian,
             "QP Hessian: exact (the Lagrangian's, reduced Hessian made positive definite: "
-            "Newton steps, the default), gauss-newton (the cost's, SPEC) or theta-curvature "
+            "Newton steps, the default), gauss-newton (the cost's, design §2) or theta-curvature "
             "(plus the dynamics' curvature on the attitude diagonal)",
             choices=HESSIANS,
         ),

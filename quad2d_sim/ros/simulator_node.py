@@ -171,7 +171,7 @@ GROUND_PARAMS = {
 
 
 def ground_param_specs() -> list[ParamSpec]:
-    """The ground model's parameters (off by default: the plain Euler model of SPEC §1)."""
+    """The ground model's parameters (off by default: the plain Euler model of design §1)."""
     d = GroundConfig()
     return [
         ParamSpec(
