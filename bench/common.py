@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_plan import machine
+from quad2d_sim.ros.processes import ros_env
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -225,16 +226,12 @@ def private_ros_env(domain_id: int | None = None) -> dict[str, str]:
     """
     home = tempfile.mkdtemp(prefix="quad2d-bench-ros-")
     domain = domain_id if domain_id is not None else DOMAIN_FIRST + os.getpid() % DOMAIN_COUNT
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ["ROS_DOMAIN_ID"] = str(domain)
-    os.environ["ROS_HOME"] = home
-    os.environ["ROS_LOG_DIR"] = os.path.join(home, "log")
+    env = ros_env(domain, Path(home), python_path=[REPO])
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # also when the caller set another
+    env.setdefault("MPLBACKEND", "Agg")
+    for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_HOME", "ROS_LOG_DIR"):
+        os.environ[key] = env[key]
     os.environ.setdefault("MPLBACKEND", "Agg")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(
-        p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p
-    )
-    env["PYTHONUNBUFFERED"] = "1"
     return env
 
 
