@@ -376,10 +376,12 @@ def test_mpc_killed_and_restarted_mid_run(graph):
     # that answer -- or later by the time DDS takes to match the new MPC's command
     # writer at the simulator, which can trail the opposite direction (measured
     # here: no tick later in 11 of 12 restarts, 10 ticks in one).
+    # (first_state comes from the tick counter, so it is an upper bound on the new MPC's
+    # first answer: a state it skipped while it was starting is not in the count.)
     last_stale = int(ok.values["last_stale_step"])
-    assert first_state - 2 <= last_stale <= first_state + DDS_MATCH_SKEW_STEPS, (
+    assert k_kill <= last_stale <= first_state + DDS_MATCH_SKEW_STEPS, (
         f"the simulator had no command until after state {last_stale}, "
-        f"the new MPC's first state was {first_state}"
+        f"the new MPC's first state was {first_state} (killed at {k_kill})"
     )
     last = new[-1]
     assert last["time_jumps"] == "0" and last["rejected_states"] == "0"
