@@ -33,6 +33,7 @@ __all__ = [
     "THRUST_LABEL",
     "disturbance_to_msg",
     "msg_to_disturbance",
+    "disturbance_values",
     "msg_to_thrust",
     "thrust_to_msg",
 ]
@@ -118,6 +119,12 @@ def disturbance_to_msg(dv: np.ndarray, stamp_s: float, frame_id: str = WORLD_FRA
     return msg
 
 
+def disturbance_values(msg: TwistStamped) -> np.ndarray:
+    """``(twist.linear.x, twist.linear.y, twist.angular.z)`` as read, shape (3,), unchecked."""
+    tw = msg.twist
+    return np.array([tw.linear.x, tw.linear.y, tw.angular.z], dtype=float)
+
+
 def msg_to_disturbance(msg: TwistStamped) -> np.ndarray:
     """Velocity kick ``(dvx, dvy, domega)`` (m/s, m/s, rad/s), shape (3,), of a message.
 
@@ -126,7 +133,6 @@ def msg_to_disturbance(msg: TwistStamped) -> np.ndarray:
     Raises:
         InvalidInputError: one of those is NaN/inf.
     """
-    tw = msg.twist
-    dv = np.array([tw.linear.x, tw.linear.y, tw.angular.z], dtype=float)
+    dv = disturbance_values(msg)
     check_finite(dv, "disturbance message", ("twist.linear.x", "twist.linear.y", "twist.angular.z"))
     return dv

@@ -168,7 +168,9 @@ def sim_diag_with(tester: Prober, **expected) -> bool:
 
 
 # ------------------------------------------------------------------ simulator: thrust
-def test_simulator_refuses_malformed_thrust_and_clamps_out_of_bounds(ctx):
+# The simulator's logic (holds, clamping, hand-shakes, push rules) is tested without
+# ROS in test_stepper.py; here the node's side: what a malformed message does on the wire.
+def test_simulator_refuses_malformed_thrust_and_steps_on_a_valid_one(ctx):
     sim = make_simulator(ctx, "lockstep")
     g = Graph(ctx, sim)
     t = g.tester
@@ -184,140 +186,41 @@ def test_simulator_refuses_malformed_thrust_and_clamps_out_of_bounds(ctx):
         g.until(lambda: sim.core.counters.rejected_commands == n_bad, "all refusals")
         assert sim.core.step_index == 0 and sim.core.counters.steps == 0
         np.testing.assert_array_equal(sim.core.state, x0)
-        assert sim.unexpected_commands == 0
         g.until(lambda: sim_diag_with(t, rejected_commands=n_bad, step=0), "diagnostics")
 
-        # A valid command still works, and steps exactly once.
-        def command_and_expect(data, expected_input, step):
-            before = sim.core.state.copy()
-            t.thrust_pub.publish(thrust_to_msg(np.array(data)))
-            g.until(lambda: step in t.steps_seen(), f"state {step}")
-            expected = euler_step(before, np.array(expected_input), PARAMS)
-            np.testing.assert_array_equal(sim.core.state, expected)
-            published = [
-                m for m in t.states if time_to_nanoseconds(m.header.stamp) // DT_NS == step
-            ]
-            assert len(published) == 1
-            assert published[0] == state_to_odometry(expected, step * PARAMS.dt)
-
-        command_and_expect([3.0, 2.0], [3.0, 2.0], 1)
-
-        # A refused command between valid ones changes nothing: the next valid one steps.
-        before = sim.core.state.copy()
+        # A refused command before a valid one changes nothing: the valid one steps,
+        # out of bounds it is clamped, and the state published is the core's, exactly.
         t.thrust_pub.publish(BAD_THRUSTS["nan"])
-        t.thrust_pub.publish(thrust_to_msg(np.array([4.0, 4.0])))
-        g.until(lambda: 2 in t.steps_seen(), "state 2")
-        np.testing.assert_array_equal(
-            sim.core.state, euler_step(before, np.array([4.0, 4.0]), PARAMS)
-        )
-        assert sim.core.counters.rejected_commands == n_bad + 1
-
-        # Out of bounds: clamped into [0, 10] (rotor saturation), counted, stepped with.
-        assert sim.core.counters.clamped_commands == 0
-        command_and_expect([-1.0, 15.0], [0.0, 10.0], 3)
-        assert sim.core.counters.clamped_commands == 1
-        command_and_expect([1e300, -1e300], [10.0, 0.0], 4)
-        assert sim.core.counters.clamped_commands == 2
-        command_and_expect([0.0, 10.0], [0.0, 10.0], 5)  # on the bounds: not clamped
-        assert sim.core.counters.clamped_commands == 2
-
+        t.thrust_pub.publish(thrust_to_msg(np.array([-1.0, 15.0])))
+        g.until(lambda: 1 in t.steps_seen(), "state 1")
+        expected = euler_step(x0, np.array([0.0, 10.0]), PARAMS)
+        published = [m for m in t.states if time_to_nanoseconds(m.header.stamp) // DT_NS == 1]
+        assert published == [state_to_odometry(expected, PARAMS.dt)]
         g.until(
-            lambda: sim_diag_with(t, step=5, clamped_commands=2, rejected_commands=n_bad + 1),
+            lambda: sim_diag_with(t, step=1, clamped_commands=1, rejected_commands=n_bad + 1),
             "diagnostics after clamping",
         )
-        level, values = next(d for d in t.diag["simulator"] if d[1]["step"] == "5")
+        level, values = next(d for d in t.diag["simulator"] if d[1]["step"] == "1")
         assert level == LEVEL_OK and values["unexpected_commands"] == "0"
-        assert values["stale_ticks"] == "0"
-    finally:
-        g.close()
-
-
-def test_realtime_simulator_keeps_the_last_valid_command(ctx):
-    """Realtime: refused commands leave the held command in place; every step uses it."""
-    sim = make_simulator(ctx, "realtime", command_warn_timeout=0.3, command_error_timeout=30.0)
-    g = Graph(ctx, sim)
-    t = g.tester
-    try:
-        g.until(lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
-        g.until(lambda: sim.started, "simulator start")
-        u_a = np.array([2.5, 2.4])
-        t.thrust_pub.publish(thrust_to_msg(u_a))
-        g.until(lambda: np.array_equal(sim.held_command, u_a), "first command held")
-        k_held = sim.core.step_index  # every step from this state on uses u_a
-        for msg in BAD_THRUSTS.values():
-            t.thrust_pub.publish(msg)
-        n_bad = len(BAD_THRUSTS)
-        g.until(lambda: sim.core.counters.rejected_commands == n_bad, "all refusals")
-        np.testing.assert_array_equal(sim.held_command, u_a)
-
-        # From here no valid command comes: the next steps all hold u_a.
-        stale0, k_rejected = sim.stale_ticks, sim.core.step_index
-        g.until(lambda: set(range(k_held, k_rejected + 7)) <= t.steps_seen(), "six more states")
-        by_step = {time_to_nanoseconds(m.header.stamp) // DT_NS: m for m in t.states}
-        for k in range(k_held, k_rejected + 6):
-            a, b = (odometry_to_state(by_step[j], theta_hint=0.0) for j in (k, k + 1))
-            np.testing.assert_allclose(b, euler_step(a, u_a, PARAMS), rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(sim._applied, u_a)
-        assert sim.stale_ticks >= stale0 + 5  # refused commands are not fresh ones
-        # ... nor do they count as commands for the timeout: WARN, with the counters.
-        g.until(
-            lambda: any(
-                lvl == LEVEL_WARN and v["rejected_commands"] == str(n_bad)
-                for lvl, v in t.diag["simulator"]
-            ),
-            "WARN without a valid command",
-        )
-
-        # A valid command takes over again and the level returns to OK.
-        u_b = np.array([2.45, 2.45])
-        t.thrust_pub.publish(thrust_to_msg(u_b))
-        g.until(lambda: np.array_equal(sim._applied, u_b), "second command applied")
-        n_diag = len(t.diag["simulator"])
-        g.until(lambda: any(lvl == LEVEL_OK for lvl, _ in t.diag["simulator"][n_diag:]), "OK again")
-        assert sim.core.counters.rejected_commands == n_bad
-        assert np.all(np.isfinite(sim.core.state))
         # every status names the model stepped (a bag's reader needs no defaults)
-        _, values = t.diag["simulator"][-1]
         assert {k: float(values[f"model.{k}"]) for k in asdict(PARAMS)} == asdict(PARAMS)
     finally:
         g.close()
 
 
-@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
-def test_steps_lowered_below_the_current_step_finishes_the_run(ctx, mode):
-    """`steps` set at run time below the step reached: the run finishes where it is
-    (no further step, a finished status), and its real_time_factor is frozen."""
-    sim = make_simulator(ctx, mode, command_error_timeout=30.0)
-    assert math.isnan(sim.real_time_factor())  # not started
+def test_steps_lowered_at_run_time_finishes_the_realtime_run(ctx):
+    """`steps` set through ROS below the step reached: the run finishes where it is."""
+    sim = make_simulator(ctx, "realtime", command_error_timeout=30.0)
     g = Graph(ctx, sim)
     t = g.tester
     try:
-        g.until(lambda: t.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
-        hover = thrust_to_msg(np.full(2, PARAMS.hover_thrust))
-        answered: set[int] = set()
-
-        def answer_and_count() -> int:
-            # lockstep steps on answers; realtime steps anyway (hover held)
-            if mode == "lockstep" and sim.core.step_index not in answered and sim.started:
-                answered.add(sim.core.step_index)
-                t.thrust_pub.publish(hover)
-            return sim.core.step_index
-
-        g.until(lambda: answer_and_count() >= 8, "eight steps")
+        g.until(lambda: sim.core.step_index >= 8, "eight steps")
         k_set = sim.core.step_index  # (nothing spins during the call below)
         assert sim.set_parameters([Parameter("steps", value=3)])[0].successful
-        t.thrust_pub.publish(hover)  # (lockstep: an answer that must not step it)
-        g.until(lambda: sim.finished, "finished")
-        k_end = sim.core.step_index
-        assert k_end == k_set  # not one step more
-        rtf = sim.real_time_factor()
-        assert 0.0 < rtf and math.isfinite(rtf)
-        spin_until(g.executor, lambda: False, 0.3)  # (no condition: time passes)
-        assert sim.core.step_index == k_end  # no further step
-        assert sim.real_time_factor() == rtf  # frozen at the finish
-        g.until(lambda: sim_diag_with(t, finished=True, step=k_end), "the finished status")
-        if mode == "realtime":  # stepping at 1/dt until then
-            assert abs(rtf - 1.0) < 0.25
+        g.until(lambda: sim.stepper.finished, "finished")
+        assert sim.core.step_index == k_set  # not one step more
+        g.until(lambda: sim_diag_with(t, finished=True, step=k_set), "the finished status")
+        assert abs(sim.stepper.real_time_factor() - 1.0) < 0.25  # stepping at 1/dt until then
     finally:
         g.close()
 
@@ -339,11 +242,12 @@ def test_wait_for_controller_holds_state_0_until_a_thrust_writer_and_its_command
     try:
         assert spin_until(executor, lambda: sim.state_pub.get_subscription_count() >= 1, 15.0)
         spin_until(executor, lambda: False, 0.5)  # state readers are matched: still nothing
-        assert not sim.started and states == []
+        assert not sim.stepper.started and states == []
         thrust_pub = listener.create_publisher(Float64MultiArray, THRUST_TOPIC, CONTROL_QOS)
         assert spin_until(executor, lambda: len(states) >= 3, 15.0)  # state 0, re-sent
         assert {time_to_nanoseconds(m.header.stamp) for m in states} == {0}
-        assert sim.core.step_index == 0 and sim.stale_ticks == 0 and sim.resent_states >= 2
+        assert sim.core.step_index == 0 and sim.stepper.stale_ticks == 0
+        assert sim.stepper.resent_states >= 2
         assert spin_until(executor, lambda: thrust_pub.get_subscription_count() >= 1, 15.0)
         u = np.array([3.0, 2.0])
         thrust_pub.publish(thrust_to_msg(u))
@@ -369,7 +273,7 @@ def raw_push(dv, step: int) -> TwistStamped:
     return msg
 
 
-def test_simulator_refuses_bad_pushes(ctx):
+def test_simulator_refuses_bad_push_messages_and_applies_a_stamped_one(ctx):
     max_push = 2.0
     sim = make_simulator(ctx, "lockstep", max_push=max_push)
     g = Graph(ctx, sim)
@@ -388,109 +292,23 @@ def test_simulator_refuses_bad_pushes(ctx):
             np.testing.assert_array_equal(sim.core.state, expected)
 
         bad = [
-            (math.nan, 0.0, 0.0),
-            (0.0, math.inf, 0.0),
-            (0.0, 0.0, -math.inf),
-            (0.0, 0.0, 2.5),  # beyond max_push
-            (-1e300, 0.0, 0.0),
+            raw_push((math.nan, 0.0, 0.0), 0),
+            raw_push((0.0, math.inf, 0.0), 0),
+            raw_push((0.0, 0.0, 2.5), 0),  # beyond max_push
+            disturbance_to_msg(np.array([0.0, 0.1, 0.0]), 1.7e9),  # a wall-clock stamp
         ]
-        for dv in bad:
-            t.push_pub.publish(raw_push(dv, 0))
+        for msg in bad:
+            t.push_pub.publish(msg)
         g.until(lambda: sim.core.counters.rejected_disturbances == len(bad), "push refusals")
-        assert not sim._pushes  # nothing queued
         step_with(hover, 1)  # the state is not pushed
-        assert sim.core.counters.disturbances_applied == 0
         g.until(lambda: sim_diag_with(t, step=1, rejected_disturbances=len(bad)), "diagnostics")
 
-        # A valid push (on the bound) is applied after the step it is stamped with.
+        # A valid push is applied after the step its stamp (sim time) names.
         good = np.array([0.5, -2.0, 1.0])
         t.push_pub.publish(disturbance_to_msg(good, PARAMS.dt))
-        g.until(lambda: 1 in sim._pushes, "valid push queued")
+        g.until(lambda: 1 in sim.stepper.pushes, "valid push queued")
         step_with(hover, 2, good)
-        assert sim.core.counters.disturbances_applied == 1
-
-        # Two different valid pushes for the same step add up beyond max_push: both
-        # were accepted, so both are applied (this used to raise inside the callback).
-        t.push_pub.publish(disturbance_to_msg(np.array([1.5, 0.0, 0.0]), 2 * PARAMS.dt))
-        t.push_pub.publish(disturbance_to_msg(np.array([1.25, 0.0, 0.0]), 2 * PARAMS.dt))
-        g.until(lambda: np.array_equal(sim._pushes.get(2, 0.0), [2.75, 0.0, 0.0]), "two pushes")
-        step_with(hover, 3, np.array([2.75, 0.0, 0.0]))
-
-        # max_push lowered after a push was accepted: the queued push still applies.
-        t.push_pub.publish(disturbance_to_msg(np.array([0.0, 1.0, 0.0]), 3 * PARAMS.dt))
-        g.until(lambda: 3 in sim._pushes, "push queued")
-        assert sim.set_parameters([Parameter("max_push", value=0.5)])[0].successful
-        step_with(hover, 4, np.array([0.0, 1.0, 0.0]))
-        t.push_pub.publish(disturbance_to_msg(np.array([0.0, 1.0, 0.0]), 4 * PARAMS.dt))
-        g.until(lambda: sim.core.counters.rejected_disturbances == len(bad) + 1, "new bound")
-        step_with(hover, 5)
-        assert sim.core.counters.disturbances_applied == 3
-        g.until(
-            lambda: sim_diag_with(
-                t, step=5, rejected_disturbances=len(bad) + 1, disturbances_applied=3
-            ),
-            "diagnostics after the pushes",
-        )
-
-        # A push stamped ahead waits for its step; one for a step already taken
-        # is applied after the next step and counted as late.
-        ahead = np.array([0.0, 0.0, 0.3])
-        t.push_pub.publish(disturbance_to_msg(ahead, 7 * PARAMS.dt))
-        g.until(lambda: 7 in sim._pushes, "push for step 7 queued")
-        step_with(hover, 6)  # 5 -> 6: not yet
-        step_with(hover, 7)
-        step_with(hover, 8, ahead)  # 7 -> 8: now
-        late = np.array([0.2, 0.0, 0.0])
-        t.push_pub.publish(disturbance_to_msg(late, 4 * PARAMS.dt))
-        g.until(lambda: 4 in sim._pushes, "late push queued")
-        step_with(hover, 9, late)
-        assert sim.late_disturbances == 1 and sim.core.counters.disturbances_applied == 5
-        g.until(lambda: sim_diag_with(t, step=9, late_disturbances=1), "late push counted")
-
-        # The same push again (re-sent for a re-sent state) is taken once; a push
-        # stamped more than 10 s of sim time ahead (a wall-clock stamp) is refused.
-        again = np.array([0.0, 0.1, 0.0])
-        t.push_pub.publish(disturbance_to_msg(again, 9 * PARAMS.dt))
-        t.push_pub.publish(disturbance_to_msg(again, 9 * PARAMS.dt))
-        t.push_pub.publish(disturbance_to_msg(again, 1.7e9))
-        n_rejected = len(bad) + 2
-        g.until(lambda: sim.core.counters.rejected_disturbances == n_rejected, "far stamp refused")
-        step_with(hover, 10, again)  # once, not twice
-        assert not sim._pushes
-        assert np.all(np.isfinite(sim.core.state))
-    finally:
-        g.close()
-
-
-def test_lockstep_hand_shake_takes_a_refused_or_re_sent_push_as_arrived(ctx):
-    """With lockstep_disturbance_period the simulator waits for each period step's push;
-    a refused one also ends the wait (nothing would ever come), applied as nothing."""
-    sim = make_simulator(ctx, "lockstep", max_push=1.0, lockstep_disturbance_period=2)
-    g = Graph(ctx, sim)
-    t = g.tester
-    hover = np.full(2, PARAMS.hover_thrust)
-    try:
-        g.simulator_at_state_0()
-        x0 = sim.core.state.copy()
-        t.thrust_pub.publish(thrust_to_msg(hover))
-        g.until(lambda: sim._answer is not None, "the command for state 0")
-        assert sim.core.step_index == 0  # holding it: push 0 has not come
-        t.push_pub.publish(disturbance_to_msg(np.array([5.0, 0.0, 0.0]), 0.0))  # > max_push
-        g.until(lambda: 1 in t.steps_seen(), "state 1 after the refused push")
-        np.testing.assert_array_equal(sim.core.state, euler_step(x0, hover, PARAMS))
-        t.thrust_pub.publish(thrust_to_msg(hover))  # step 1 is no period step
-        g.until(lambda: 2 in t.steps_seen(), "state 2")
-        x2 = sim.core.state.copy()
-        t.thrust_pub.publish(thrust_to_msg(hover))
-        push = np.array([0.0, 0.5, 0.0])
-        for _ in range(2):  # a re-send of the same push counts once
-            t.push_pub.publish(disturbance_to_msg(push, 2 * PARAMS.dt))
-        g.until(lambda: 3 in t.steps_seen(), "state 3")
-        expected = euler_step(x2, hover, PARAMS)
-        expected[[VX, VY, OMEGA]] += push
-        np.testing.assert_array_equal(sim.core.state, expected)
-        assert sim.core.counters.rejected_disturbances == 1
-        assert sim.core.counters.disturbances_applied == 1
+        g.until(lambda: sim_diag_with(t, step=2, disturbances_applied=1), "push counted")
     finally:
         g.close()
 

@@ -105,7 +105,7 @@ def run_graph(
             done = spin_until(
                 executor,
                 # a crash with after_crash stop finishes the run early
-                lambda: sim.finished and len(recorder.thrusts) >= sim.core.step_index + 1,
+                lambda: sim.stepper.finished and len(recorder.thrusts) >= sim.core.step_index + 1,
                 timeout=600.0,
             )
             assert done, f"lockstep run stalled at step {sim.core.step_index}"
@@ -119,7 +119,7 @@ def run_graph(
                 "sim_state": sim.core.state.copy(),
                 "sim_counters": sim.core.counters,
                 "sim_ground_state": sim.core.ground_state,
-                "unexpected": sim.unexpected_commands,
+                "unexpected": sim.stepper.unexpected_commands,
                 "mpc_counters": counters,
                 "markers": list(recorder.markers),
             }

@@ -141,7 +141,7 @@ def test_a_crash_is_an_error_in_diagnostics_and_stop_stops_stepping(ctx):
 
         # A further command is taken in, but nothing steps any more.
         tester.hover()
-        until(lambda: sim._answer is not None, "the second command")
+        until(lambda: sim.stepper.answer is not None, "the second command")
         spin_until(executor, lambda: 2 in tester.states, timeout=0.5)
         assert 2 not in tester.states and sim.core.step_index == 1
         # The 1 Hz status keeps saying so for a late subscriber.
@@ -203,7 +203,7 @@ def test_realtime_stops_stepping_after_a_crash_too(ctx):
     """Realtime steps on its own (hover held): the first step crashes, then the timer stops."""
     sim, tester, executor, until = start(ctx, mode="realtime", after_crash="stop")
     try:
-        until(lambda: sim.finished, "the crash to stop the simulator")
+        until(lambda: sim.stepper.finished, "the crash to stop the simulator")
         assert sim.core.step_index == 1 and sim.core.counters.crashes == 1
         until(lambda: tester.statuses and tester.statuses[-1][2]["finished"] == "True", "status")
         assert tester.statuses[-1][0] == LEVEL_ERROR

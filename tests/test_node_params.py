@@ -195,7 +195,7 @@ def bad_values(spec) -> list:
 def _sweep():
     from quad2d_mpc.ros.mpc_node import mpc_param_specs
     from quad2d_sim.ros.disturbance_node import disturbance_param_specs
-    from quad2d_sim.ros.simulator_node import simulator_param_specs
+    from quad2d_sim.simulator_params import simulator_param_specs
 
     for node_cls, specs in (
         (SimulatorNode, simulator_param_specs()),

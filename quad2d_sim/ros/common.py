@@ -10,7 +10,6 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import rclpy
@@ -39,6 +38,12 @@ from quad2d_msgs_util.topics import (  # noqa: F401 - the nodes take the names f
     THRUST_TOPIC,
 )
 from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.params import (  # noqa: F401 - the nodes take them from here
+    ParamSpec,
+    model_param_specs,
+    params_from,
+    wait_for_subscribers_spec,
+)
 
 # State, thrust and disturbance: reliable and deep enough that a lockstep
 # hand-shake never loses a message and a recorder keeps up; volatile, since a
@@ -54,87 +59,33 @@ CONTROL_QOS = QoSProfile(
 DEFAULT_QOS = QoSProfile(depth=10)
 
 
-@dataclass(frozen=True)
-class ParamSpec:
-    """One ROS parameter: default (its Python type is the parameter type), range, doc.
-
-    Use float literals for double parameters: an int default makes an integer
-    parameter and a float range would not apply.
-    """
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    read_only: bool = False
-    choices: tuple[str, ...] | None = None
-    length: int | None = None  # exact length of an array parameter
-
-    def descriptor(self) -> ParameterDescriptor:
-        d = ParameterDescriptor(description=self.description, read_only=self.read_only)
-        constraints = []
-        if self.low is not None or self.high is not None:
-            low = -math.inf if self.low is None else self.low
-            high = math.inf if self.high is None else self.high
-            if isinstance(self.default, bool):
-                pass
-            elif isinstance(self.default, int):
-                d.integer_range = [
-                    IntegerRange(
-                        from_value=int(max(low, -(2**62))), to_value=int(min(high, 2**62)), step=0
-                    )
-                ]
-            elif isinstance(self.default, float):
-                d.floating_point_range = [
-                    FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
-                ]
-            else:  # arrays: the range applies to every element
-                constraints.append(f"every element in [{low}, {high}]")
-        if self.choices:
-            constraints.append("one of " + ", ".join(self.choices))
-        if self.length is not None:
-            constraints.append(f"exactly {self.length} values")
-        d.additional_constraints = "; ".join(constraints)
-        return d
-
-    def check(self, value: Any) -> Any:
-        """The value as a plain Python object, or InvalidParameterError naming the field."""
-        if isinstance(self.default, bool):
-            if not isinstance(value, bool):
-                raise InvalidParameterError(self.name, f"expected a bool, got {value!r}")
-            return value
-        if isinstance(self.default, str):
-            if not isinstance(value, str):
-                raise InvalidParameterError(self.name, f"expected a string, got {value!r}")
-            if self.choices and value not in self.choices:
-                raise InvalidParameterError(
-                    self.name, f"{value!r} is not one of {', '.join(self.choices)}"
+def descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """The ROS parameter descriptor of ``spec``: its description, range and constraints."""
+    d = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    constraints = []
+    if spec.low is not None or spec.high is not None:
+        low = -math.inf if spec.low is None else spec.low
+        high = math.inf if spec.high is None else spec.high
+        if isinstance(spec.default, bool):
+            pass
+        elif isinstance(spec.default, int):
+            d.integer_range = [
+                IntegerRange(
+                    from_value=int(max(low, -(2**62))), to_value=int(min(high, 2**62)), step=0
                 )
-            return value
-        if isinstance(self.default, (int, float)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise InvalidParameterError(self.name, f"expected a number, got {value!r}")
-            if isinstance(self.default, int) and not isinstance(value, int):
-                raise InvalidParameterError(self.name, f"expected an integer, got {value!r}")
-            self._check_range(float(value))
-            return value
-        values = [float(v) for v in value]  # double arrays
-        if self.length is not None and len(values) != self.length:
-            raise InvalidParameterError(
-                self.name, f"expected {self.length} values, got {len(values)}"
-            )
-        for v in values:
-            self._check_range(v)
-        return values
-
-    def _check_range(self, v: float) -> None:
-        if not math.isfinite(v):
-            raise InvalidParameterError(self.name, f"must be finite, got {v!r}")
-        if self.low is not None and v < self.low:
-            raise InvalidParameterError(self.name, f"must be >= {self.low}, got {v!r}")
-        if self.high is not None and v > self.high:
-            raise InvalidParameterError(self.name, f"must be <= {self.high}, got {v!r}")
+            ]
+        elif isinstance(spec.default, float):
+            d.floating_point_range = [
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
+            ]
+        else:  # arrays: the range applies to every element
+            constraints.append(f"every element in [{low}, {high}]")
+    if spec.choices:
+        constraints.append("one of " + ", ".join(spec.choices))
+    if spec.length is not None:
+        constraints.append(f"exactly {spec.length} values")
+    d.additional_constraints = "; ".join(constraints)
+    return d
 
 
 class ParameterSet:
@@ -159,7 +110,7 @@ class ParameterSet:
         self.values: dict[str, Any] = {s.name: s.default for s in specs}
         node.add_on_set_parameters_callback(self._on_set)
         for spec in specs:
-            node.declare_parameter(spec.name, spec.default, spec.descriptor())
+            node.declare_parameter(spec.name, spec.default, descriptor(spec))
         self.config = build(self.values)
         self._on_change = on_change
 
@@ -279,54 +230,8 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
     return code
 
 
-def params_from(values: dict[str, Any]):
-    """The model parameters among a node's parameter values."""
-    from quad2d_sim.model import QuadrotorParams
-
-    return QuadrotorParams(
-        mass=values["mass"],
-        inertia=values["inertia"],
-        arm_length=values["arm_length"],
-        gravity=values["gravity"],
-        dt=values["dt"],
-        thrust_min=values["thrust_min"],
-        thrust_max=values["thrust_max"],
-    )
-
-
-def wait_for_subscribers_spec(
-    topic: str, what: str, read_only: bool = True, low: int = 1
-) -> ParamSpec:
-    """``wait_for_subscribers``: publish on ``topic`` only once it has this many matched
-    subscribers (the writer's side of the match: a sample written then reaches them)."""
-    return ParamSpec(
-        "wait_for_subscribers",
-        1,
-        f"{what} only once {topic} has this many matched subscribers",
-        low,
-        1000,
-        read_only=read_only,
-    )
-
-
 def enough_subscribers(publisher, wanted: int, published_before: bool) -> bool:
     """Whether ``publisher`` may publish: ``wanted`` matched readers before its first
     message (the start hand-shake), one afterwards (a reader that leaves later, e.g.
     a recorder, must not stop the control loop)."""
     return publisher.get_subscription_count() >= (1 if published_before else wanted)
-
-
-def model_param_specs() -> list[ParamSpec]:
-    """The physical parameters every node that models the quadrotor declares."""
-    from quad2d_sim.model import QuadrotorParams
-
-    d = QuadrotorParams()
-    return [
-        ParamSpec("mass", d.mass, "mass, kg", low=1e-6),
-        ParamSpec("inertia", d.inertia, "moment of inertia, kg m^2", low=1e-9),
-        ParamSpec("arm_length", d.arm_length, "centre of mass to rotor, m", low=1e-6),
-        ParamSpec("gravity", d.gravity, "gravity, m/s^2", low=0.0),
-        ParamSpec("dt", d.dt, "time step, s (structural)", low=1e-4, high=1.0, read_only=True),
-        ParamSpec("thrust_min", d.thrust_min, "lower rotor thrust bound, N"),
-        ParamSpec("thrust_max", d.thrust_max, "upper rotor thrust bound, N"),
-    ]
