@@ -22,7 +22,6 @@ pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips th
 pytest.importorskip("rclpy")
 
 from builtin_interfaces.msg import Time  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import TwistStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -35,8 +34,6 @@ from quad2d_msgs_util import (  # noqa: E402
     LEVEL_ERROR,
     LEVEL_OK,
     LEVEL_WARN,
-    diagnostic_level,
-    diagnostic_values,
     disturbance_to_msg,
     msg_to_thrust,
     nanoseconds_to_time,
@@ -48,42 +45,16 @@ from quad2d_msgs_util import (  # noqa: E402
 from quad2d_sim.model import OMEGA, VX, VY, QuadrotorParams, euler_step, hover_state  # noqa: E402
 from quad2d_sim.ros.common import (  # noqa: E402
     CONTROL_QOS,
-    DEFAULT_QOS,
-    DIAGNOSTICS_TOPIC,
-    DISTURBANCE_TOPIC,
     STATE_TOPIC,
     THRUST_TOPIC,
 )
 from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
-from tests.ros_helpers import ros_context, spin_until  # noqa: E402
+from tests.ros_helpers import Observer, ros_context, spin_until  # noqa: E402
 
 PARAMS = QuadrotorParams()
 DT_NS = 40_000_000
 MATCH_TIMEOUT = 15.0
 WAIT = 10.0
-
-
-class Prober(Node):
-    """Publishes raw states, thrusts and pushes; records states, thrusts and diagnostics."""
-
-    def __init__(self, **kwargs):
-        super().__init__("bad_input_tester", **kwargs)
-        self.states: list[Odometry] = []
-        self.thrusts: list[Float64MultiArray] = []
-        self.diag: dict[str, list] = {"simulator": [], "mpc": []}
-        self.state_pub = self.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
-        self.thrust_pub = self.create_publisher(Float64MultiArray, THRUST_TOPIC, CONTROL_QOS)
-        self.push_pub = self.create_publisher(TwistStamped, DISTURBANCE_TOPIC, CONTROL_QOS)
-        self.create_subscription(Odometry, STATE_TOPIC, self.states.append, CONTROL_QOS)
-        self.create_subscription(Float64MultiArray, THRUST_TOPIC, self.thrusts.append, CONTROL_QOS)
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, DEFAULT_QOS)
-
-    def _diag(self, msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            self.diag[status.name].append((diagnostic_level(status), diagnostic_values(status)))
-
-    def steps_seen(self) -> set[int]:
-        return {time_to_nanoseconds(m.header.stamp) // DT_NS for m in self.states}
 
 
 def raw_thrust(data, dims=((2, 2),), offset: int = 0) -> Float64MultiArray:
@@ -129,7 +100,7 @@ class Graph:
     """Executor with the tester and the nodes under test; spin helpers that fail loudly."""
 
     def __init__(self, ctx, *nodes: Node):
-        self.tester = Prober(context=ctx)
+        self.tester = Observer("bad_input_tester", publishers=True, context=ctx)
         self.nodes = (self.tester, *nodes)
         self.executor = SingleThreadedExecutor(context=ctx)
         for node in self.nodes:
@@ -160,10 +131,10 @@ def ctx():
         yield context
 
 
-def sim_diag_with(tester: Prober, **expected) -> bool:
+def sim_diag_with(tester: Observer, **expected) -> bool:
     return any(
         all(values.get(k) == str(v) for k, v in expected.items())
-        for _, values in tester.diag["simulator"]
+        for values in (d.values for d in tester.sim_diag)
     )
 
 
@@ -194,13 +165,14 @@ def test_simulator_refuses_malformed_thrust_and_steps_on_a_valid_one(ctx):
         t.thrust_pub.publish(thrust_to_msg(np.array([-1.0, 15.0])))
         g.until(lambda: 1 in t.steps_seen(), "state 1")
         expected = euler_step(x0, np.array([0.0, 10.0]), PARAMS)
-        published = [m for m in t.states if time_to_nanoseconds(m.header.stamp) // DT_NS == 1]
+        published = [m for m in t.state_log if t.step_of(m.header.stamp) == 1]
         assert published == [state_to_odometry(expected, PARAMS.dt)]
         g.until(
             lambda: sim_diag_with(t, step=1, clamped_commands=1, rejected_commands=n_bad + 1),
             "diagnostics after clamping",
         )
-        level, values = next(d for d in t.diag["simulator"] if d[1]["step"] == "1")
+        first = next(d for d in t.sim_diag if d.values["step"] == "1")
+        level, values = first.level, first.values
         assert level == LEVEL_OK and values["unexpected_commands"] == "0"
         # every status names the model stepped (a bag's reader needs no defaults)
         assert {k: float(values[f"model.{k}"]) for k in asdict(PARAMS)} == asdict(PARAMS)
@@ -337,7 +309,7 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
     try:
         g.until(lambda: t.state_pub.get_subscription_count() >= 1, "state match", MATCH_TIMEOUT)
         g.until(lambda: mpc.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
-        mpc_diag = t.diag["mpc"]
+        mpc_diag = t.mpc_diag
 
         def send_and_expect_answer(msg, what):
             n_thrust, n_diag = len(t.thrusts), len(mpc_diag)
@@ -345,7 +317,7 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
             g.until(lambda: len(t.thrusts) == n_thrust + 1 and len(mpc_diag) > n_diag, what)
             u = msg_to_thrust(t.thrusts[-1])
             assert np.all(np.isfinite(u)) and u.min() >= 0.0 and u.max() <= 10.0
-            return u, mpc_diag[-1]
+            return u, (mpc_diag[-1].level, mpc_diag[-1].values)
 
         send_and_expect_answer(odometry(x, 0), "answer to state 0")
 
@@ -361,7 +333,7 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
             n_thrust, n_diag = len(t.thrusts), len(mpc_diag)
             t.state_pub.publish(with_field(odometry(x, i), path, value))
             g.until(lambda n=n_diag: len(mpc_diag) > n, f"diagnostics for bad state {i}")
-            level, values = mpc_diag[-1]
+            level, values = mpc_diag[-1].level, mpc_diag[-1].values
             assert level == LEVEL_ERROR, (path, values)
             assert values["rejected_states"] == str(i)
             assert values["ticks"] == "1"
@@ -374,7 +346,7 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
             n_thrust, n_diag = len(t.thrusts), len(mpc_diag)
             t.state_pub.publish(msg)
             g.until(lambda n=n_diag: len(mpc_diag) > n, "diagnostics for a bad state")
-            level, values = mpc_diag[-1]
+            level, values = mpc_diag[-1].level, mpc_diag[-1].values
             assert level == LEVEL_ERROR
             assert values["rejected_states"] == str(len(bad) + 1 + i)
             assert len(t.thrusts) == n_thrust

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import signal
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -20,27 +19,20 @@ pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips th
 
 pytest.importorskip("rclpy")
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from geometry_msgs.msg import TwistStamped  # noqa: E402
-from nav_msgs.msg import Odometry, Path  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rclpy.qos import QoSProfile  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from quad2d_msgs_util import (  # noqa: E402
     LEVEL_ERROR,
     LEVEL_OK,
     LEVEL_WARN,
-    diagnostic_level,
-    diagnostic_values,
-    msg_to_disturbance,
     odometry_to_state,
     path_to_states,
     state_to_odometry,
-    time_to_nanoseconds,
 )
 from quad2d_msgs_util.markers import THRUST1_ID, THRUST2_ID  # noqa: E402
 from quad2d_sim.geometry import THRUST_ARROW_SCALE  # noqa: E402
@@ -57,23 +49,22 @@ from quad2d_sim.model import (  # noqa: E402
 )
 from quad2d_sim.ros.common import (  # noqa: E402
     CONTROL_QOS,
-    DIAGNOSTICS_TOPIC,
     DISTURBANCE_TOPIC,
     FLUSH_TIMEOUT,
-    MARKER_TOPIC,
-    PLAN_TOPIC,
     STATE_TOPIC,
     flush_publishers,
 )
 from quad2d_sim.ros.processes import NodeProcess, ProcessGroup, ros_env  # noqa: E402
 from quad2d_sim.simulation import PushSequence  # noqa: E402
 from tests.ros_helpers import (  # noqa: E402
+    Diag,
+    Observer,
     arrival_rate_hz,
     fresh_domain_id,
     ros_context,
     spin_until,
 )
-from tests.test_graph_lockstep import offline_run  # noqa: E402
+from tests.scenarios import offline_run  # noqa: E402
 
 DT = 0.04
 # This VM stalls for 20-90 ms a few times in 10 s, and other work may share its two
@@ -88,86 +79,15 @@ START_TIMEOUT = 60.0  # a process importing rclpy and building the MPC, on a loa
 WARN_TIMEOUT, ERROR_TIMEOUT = 0.2, 0.6
 
 
-@dataclass
-class Diag:
-    wall: float
-    level: int
-    values: dict[str, str]
-    message: str = ""
-
-
-class Observer(Node):
-    def __init__(self, **kwargs):
-        super().__init__("fault_observer", **kwargs)
-        self.states: list[tuple[float, int]] = []  # (wall time, step)
-        self.sim_diag: list[Diag] = []
-        self.mpc_diag: list[Diag] = []
-        self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
-        # No thrust subscription here: the MPC holds a state until its thrust
-        # publisher has matched a subscriber, meant to be the simulator.
-        # Deep readers: a keep-last-10 reader that falls behind fast fallback ticks
-        # overwrites what the tests count (DEFAULT_QOS writers match them).
-        deep = QoSProfile(depth=1000)
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, deep)
-        # What the solver-failure and late-disturbance tests look at.
-        self.state_msgs: dict[int, Odometry] = {}  # step -> its (last) state message
-        self.plans: dict[int, Path] = {}  # step of the state answered -> the plan
-        self.pushes: list[tuple[int, np.ndarray]] = []  # (step of the stamp, push)
-        self.markers: dict[int, MarkerArray] = {}  # step -> markers published with that state
-        self.create_subscription(Path, PLAN_TOPIC, self._plan, deep)
-        self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._push, CONTROL_QOS)
-        self.create_subscription(MarkerArray, MARKER_TOPIC, self._markers, CONTROL_QOS)
-
-    def _state(self, msg: Odometry) -> None:
-        step = round(time_to_nanoseconds(msg.header.stamp) / 4e7)
-        self.states.append((time.monotonic(), step))
-        self.state_msgs[step] = msg
-
-    def _plan(self, msg: Path) -> None:
-        self.plans[round(time_to_nanoseconds(msg.header.stamp) / 4e7)] = msg
-
-    def _push(self, msg: TwistStamped) -> None:
-        step = round(time_to_nanoseconds(msg.header.stamp) / 4e7)
-        self.pushes.append((step, msg_to_disturbance(msg)))
-
-    def _markers(self, msg: MarkerArray) -> None:
-        self.markers[round(time_to_nanoseconds(msg.markers[0].header.stamp) / 4e7)] = msg
-
-    def _diag(self, msg: DiagnosticArray) -> None:
-        now = time.monotonic()
-        for status in msg.status:
-            target = self.mpc_diag if status.name == "mpc" else self.sim_diag
-            target.append(
-                Diag(now, diagnostic_level(status), diagnostic_values(status), status.message)
-            )
-
-    def last_step(self) -> int:
-        return self.states[-1][1] if self.states else -1
-
-    def answered(self, since: int = 0) -> list[int]:
-        """Steps the MPC answered, from its diagnostics (index ``since`` on)."""
-        return [int(d.values["step"]) for d in self.mpc_diag[since:] if "step" in d.values]
-
-    def has_last(self, step: int) -> bool:
-        """State ``step`` and the MPC's answer to it both arrived here.
-
-        They come over different paths (simulator -> here, simulator -> MPC -> here),
-        and a reliable sample lost once is repaired only later (CI once saw the
-        answer to the last state while the state itself had not yet arrived here).
-        """
-        return step in self.answered() and self.has_state(step)
-
-    def has_state(self, step: int) -> bool:
-        return any(k == step for _, k in reversed(self.states))
-
-
 class Graph:
     """The observer on a private context plus the processes of one test."""
 
     def __init__(self, ctx, tmp_path, domain: int):
         self.env = ros_env(domain, tmp_path)
         self.tmp_path = tmp_path
-        self.obs = Observer(context=ctx)
+        self.obs = Observer(
+            "fault_observer", thrusts=False, pushes=True, markers=True, plans=True, context=ctx
+        )
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.obs)
         self.procs = ProcessGroup(self.env, tmp_path)

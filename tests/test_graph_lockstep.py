@@ -14,71 +14,29 @@ pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips th
 
 pytest.importorskip("rclpy")
 
-from geometry_msgs.msg import TwistStamped  # noqa: E402
-from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
-from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from quad2d_mpc.closed_loop import tracking_rmse  # noqa: E402
 from quad2d_mpc.reference import loop_reference  # noqa: E402
-from quad2d_mpc.ros.mpc_node import MpcNode, build_ticker, mpc_param_specs  # noqa: E402
+from quad2d_mpc.ros.mpc_node import MpcNode  # noqa: E402
 from quad2d_msgs_util import (  # noqa: E402
-    msg_to_disturbance,
     msg_to_thrust,
-    odometry_to_state,
-    state_to_odometry,
     time_to_nanoseconds,
 )
-from quad2d_sim.ground import CrashedError, GroundConfig  # noqa: E402
+from quad2d_sim.ground import GroundConfig  # noqa: E402
 from quad2d_sim.model import PY, THETA  # noqa: E402
-from quad2d_sim.ros.common import (  # noqa: E402
-    CONTROL_QOS,
-    DISTURBANCE_TOPIC,
-    MARKER_TOPIC,
-    STATE_TOPIC,
-    THRUST_TOPIC,
-)
 from quad2d_sim.ros.disturbance_node import DisturbanceNode  # noqa: E402
 from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
-from quad2d_sim.simulation import SimulatorCore, disturbance_schedule  # noqa: E402
-from tests.ros_helpers import ros_context, spin_until  # noqa: E402
-
-STEPS = 300
-SEED = 3
-
-
-class Recorder(Node):
-    """Collects what goes over the wire."""
-
-    def __init__(self, **kwargs):
-        super().__init__("test_recorder", **kwargs)
-        self.states: list[tuple[int, np.ndarray]] = []
-        self.thrusts: list[np.ndarray] = []
-        self.pushes: list[tuple[int, np.ndarray]] = []
-        self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
-        self.create_subscription(Float64MultiArray, THRUST_TOPIC, self._thrust, CONTROL_QOS)
-        self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._push, CONTROL_QOS)
-        self.markers: list = []
-        self.create_subscription(MarkerArray, MARKER_TOPIC, self.markers.append, 400)
-
-    def _state(self, msg):
-        self.states.append((time_to_nanoseconds(msg.header.stamp), msg))
-
-    def _thrust(self, msg):
-        self.thrusts.append(msg_to_thrust(msg))
-
-    def _push(self, msg):
-        self.pushes.append((time_to_nanoseconds(msg.header.stamp), msg_to_disturbance(msg)))
+from tests.ros_helpers import Observer, ros_context, spin_until  # noqa: E402
+from tests.scenarios import SEED, STEPS, offline_run, unwrapped_states  # noqa: E402
 
 
 def run_graph(
     seed: int = SEED, steps: int = STEPS, amplitude: float = 1.0, sim_params: dict | None = None
 ):
     with ros_context() as ctx:
-        recorder = Recorder(context=ctx)
+        recorder = Observer(pushes=True, markers=True, context=ctx)
         mpc = MpcNode(context=ctx, parameter_overrides=[Parameter("lockstep", value=True)])
         dist = DisturbanceNode(
             context=ctx,
@@ -112,16 +70,16 @@ def run_graph(
             spin_until(executor, lambda: False, timeout=0.3)  # let stragglers arrive
             counters = mpc.ticker.counters
             result = {
-                "stamps": [s for s, _ in recorder.states],
-                "states": [m for _, m in recorder.states],
-                "thrusts": np.array(recorder.thrusts),
+                "stamps": [time_to_nanoseconds(m.header.stamp) for m in recorder.state_log],
+                "states": list(recorder.state_log),
+                "thrusts": np.array([msg_to_thrust(m) for m in recorder.thrusts]),
                 "pushes": recorder.pushes,
                 "sim_state": sim.core.state.copy(),
                 "sim_counters": sim.core.counters,
                 "sim_ground_state": sim.core.ground_state,
                 "unexpected": sim.stepper.unexpected_commands,
                 "mpc_counters": counters,
-                "markers": list(recorder.markers),
+                "markers": dict(recorder.markers),
             }
         finally:
             executor.shutdown()
@@ -130,55 +88,9 @@ def run_graph(
     return result
 
 
-def offline_run(
-    seed: int = SEED,
-    steps: int = STEPS,
-    amplitude: float = 1.0,
-    ground: GroundConfig | None = None,
-    core: list | None = None,
-):
-    """The same scenario with the pure library: same ticker, same pushes, same conversions.
-
-    ``core``, if given, receives the SimulatorCore at the end (its counters)."""
-    values = {s.name: s.default for s in mpc_param_specs()}
-    values["lockstep"] = True
-    ticker = build_ticker(values)
-    params = ticker.controller.params
-    sim = SimulatorCore(params, ground=ground or GroundConfig())
-    pushes = disturbance_schedule(steps, seed, amplitude)
-    xs, us = [sim.state.copy()], []
-    for k in range(steps + 1):
-        stamp_ns = int(round(k * params.dt * 1e9))
-        msg = state_to_odometry(sim.state, stamp_ns * 1e-9)
-        x = odometry_to_state(msg, theta_hint=ticker.theta_hint(k))
-        u = ticker.on_state(stamp_ns, x).output.command
-        us.append(u)
-        if k == steps or sim.stopped:  # the MPC answers the crashed state too
-            break
-        sim.step(u)
-        if k in pushes:
-            try:
-                sim.apply_disturbance(pushes[k])
-            except CrashedError:
-                pass  # refused and counted, as the node does
-        xs.append(sim.state.copy())
-    if core is not None:
-        core.append(sim)
-    return np.array(xs), np.array(us)
-
-
 @pytest.fixture(scope="module")
 def graph_run():
     return run_graph()
-
-
-def unwrapped_states(states):
-    out, hint = [], 0.0
-    for msg in states:
-        x = odometry_to_state(msg, theta_hint=hint)
-        hint = x[THETA]
-        out.append(x)
-    return np.array(out)
 
 
 def test_every_state_answered_once_and_commands_in_bounds(graph_run):
@@ -190,8 +102,7 @@ def test_every_state_answered_once_and_commands_in_bounds(graph_run):
     assert graph_run["unexpected"] == 0 and graph_run["mpc_counters"].duplicates == 0
     assert np.all(np.isfinite(u)) and u.min() >= 0.0 and u.max() <= 10.0
     # The disturbance node answers state 300 too; that push is never applied.
-    expected = [int(round(k * 0.04e9)) for k in range(0, STEPS + 1, 25)]
-    assert [s for s, _ in graph_run["pushes"]] == expected
+    assert [step for step, _ in graph_run["pushes"]] == list(range(0, STEPS + 1, 25))
     assert graph_run["sim_counters"].disturbances_applied == STEPS // 25
 
 
@@ -226,7 +137,7 @@ def test_markers_show_the_applied_thrusts(graph_run):
     from quad2d_sim.geometry import THRUST_ARROW_SCALE
 
     markers, u = graph_run["markers"], graph_run["thrusts"]
-    assert len(markers) == STEPS + 1  # one array per state
+    assert sorted(markers) == list(range(STEPS + 1))  # one array per state
     for k in (1, 57, 200):  # the markers of state k show the command from state k-1
         arrows = {m.id: m for m in markers[k].markers}
         for marker_id, thrust in ((THRUST1_ID, u[k - 1, 0]), (THRUST2_ID, u[k - 1, 1])):

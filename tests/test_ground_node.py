@@ -18,31 +18,17 @@ pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips th
 
 pytest.importorskip("rclpy")
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from quad2d_msgs_util import (  # noqa: E402
     LEVEL_ERROR,
-    diagnostic_level,
-    diagnostic_values,
     odometry_to_state,
     thrust_to_msg,
-    time_to_nanoseconds,
 )
 from quad2d_sim.model import PY, VY, QuadrotorParams  # noqa: E402
-from quad2d_sim.ros.common import (  # noqa: E402
-    CONTROL_QOS,
-    DEFAULT_QOS,
-    DIAGNOSTICS_TOPIC,
-    STATE_TOPIC,
-    THRUST_TOPIC,
-)
 from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
-from tests.ros_helpers import ros_context, spin_until  # noqa: E402
+from tests.ros_helpers import Observer, ros_context, spin_until  # noqa: E402
 
 PARAMS = QuadrotorParams()
 DT_NS = 40_000_000
@@ -51,27 +37,8 @@ WAIT = 10.0
 FALLING = [0.0, 0.0, 0.05, -3.0, 0.0, 0.0]  # 5 cm up, 3 m/s down
 
 
-class GroundProber(Node):
-    """Sends thrust commands; records states and the simulator's (level, message, values)."""
-
-    def __init__(self, **kwargs):
-        super().__init__("ground_tester", **kwargs)
-        self.states: dict[int, Odometry] = {}
-        self.statuses: list[tuple[int, str, dict[str, str]]] = []
-        self.thrust_pub = self.create_publisher(Float64MultiArray, THRUST_TOPIC, CONTROL_QOS)
-        self.create_subscription(Odometry, STATE_TOPIC, self._state, CONTROL_QOS)
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._diag, DEFAULT_QOS)
-
-    def _state(self, msg: Odometry) -> None:
-        self.states.setdefault(time_to_nanoseconds(msg.header.stamp) // DT_NS, msg)
-
-    def _diag(self, msg: DiagnosticArray) -> None:
-        for s in msg.status:
-            if s.name == "simulator":
-                self.statuses.append((diagnostic_level(s), s.message, diagnostic_values(s)))
-
-    def hover(self, scale: float = 1.0) -> None:
-        self.thrust_pub.publish(thrust_to_msg(np.full(2, scale * PARAMS.hover_thrust)))
+def hover(tester: Observer, scale: float = 1.0) -> None:
+    tester.thrust_pub.publish(thrust_to_msg(np.full(2, scale * PARAMS.hover_thrust)))
 
 
 def start(ctx, **params):
@@ -89,7 +56,7 @@ def start(ctx, **params):
     sim = SimulatorNode(
         context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()]
     )
-    tester = GroundProber(context=ctx)
+    tester = Observer("ground_tester", thrusts=False, publishers=True, context=ctx)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(sim)
     executor.add_node(tester)
@@ -98,7 +65,7 @@ def start(ctx, **params):
         assert spin_until(executor, condition, timeout), f"timed out waiting for {what}"
 
     until(lambda: tester.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
-    until(lambda: 0 in tester.states, "state 0")
+    until(lambda: 0 in tester.state_msgs, "state 0")
     return sim, tester, executor, until
 
 
@@ -108,8 +75,11 @@ def close(executor, *nodes) -> None:
         node.destroy_node()
 
 
-def crash_status(tester: GroundProber):
-    return next(((lvl, m, v) for lvl, m, v in tester.statuses if v.get("crashes") == "1"), None)
+def crash_status(tester: Observer):
+    return next(
+        ((d.level, d.message, d.values) for d in tester.sim_diag if d.values.get("crashes") == "1"),
+        None,
+    )
 
 
 @pytest.fixture
@@ -121,9 +91,9 @@ def ctx():
 def test_a_crash_is_an_error_in_diagnostics_and_stop_stops_stepping(ctx):
     sim, tester, executor, until = start(ctx, after_crash="stop")
     try:
-        tester.hover()
-        until(lambda: 1 in tester.states, "state 1")
-        x1 = odometry_to_state(tester.states[1], theta_hint=0.0)
+        hover(tester)
+        until(lambda: 1 in tester.state_msgs, "state 1")
+        x1 = odometry_to_state(tester.state_msgs[1], theta_hint=0.0)
         assert x1[PY] == 0.0 and x1[VY] == 0.0  # on the ground, not in it
         until(lambda: crash_status(tester) is not None, "the crash in /diagnostics")
         level, message, values = crash_status(tester)
@@ -133,21 +103,22 @@ def test_a_crash_is_an_error_in_diagnostics_and_stop_stops_stepping(ctx):
         assert values["touchdowns"] == "1" and values["crashed"] == "True"
         assert values["crash_step"] == "1" and values["stopped_by_crash"] == "True"
         # finished-like (a demo or bench stops waiting): the status of the stop says so
-        until(lambda: tester.statuses[-1][2]["finished"] == "True", "the finished status")
-        level, message, values = tester.statuses[-1]
+        until(lambda: tester.sim_diag[-1].values["finished"] == "True", "the finished status")
+        last = tester.sim_diag[-1]
+        level, message, values = last.level, last.message, last.values
         assert level == LEVEL_ERROR and "stepping stopped after 1 steps" in message
         assert values["ground.enabled"] == "True" and values["ground.after_crash"] == "stop"
         assert float(values["max_touchdown_speed"]) == pytest.approx(3.0, abs=1e-9)
 
         # A further command is taken in, but nothing steps any more.
-        tester.hover()
+        hover(tester)
         until(lambda: sim.stepper.answer is not None, "the second command")
-        spin_until(executor, lambda: 2 in tester.states, timeout=0.5)
-        assert 2 not in tester.states and sim.core.step_index == 1
+        spin_until(executor, lambda: 2 in tester.state_msgs, timeout=0.5)
+        assert 2 not in tester.state_msgs and sim.core.step_index == 1
         # The 1 Hz status keeps saying so for a late subscriber.
-        n = len(tester.statuses)
-        until(lambda: len(tester.statuses) > n, "the periodic status", timeout=3.0)
-        assert tester.statuses[-1][0] == LEVEL_ERROR
+        n = len(tester.sim_diag)
+        until(lambda: len(tester.sim_diag) > n, "the periodic status", timeout=3.0)
+        assert tester.sim_diag[-1].level == LEVEL_ERROR
     finally:
         close(executor, sim, tester)
 
@@ -155,16 +126,17 @@ def test_a_crash_is_an_error_in_diagnostics_and_stop_stops_stepping(ctx):
 def test_after_crash_continue_steps_on_with_the_error_kept(ctx):
     sim, tester, executor, until = start(ctx, after_crash="continue")
     try:
-        tester.hover()
-        until(lambda: 1 in tester.states, "state 1")
+        hover(tester)
+        until(lambda: 1 in tester.state_msgs, "state 1")
         until(lambda: crash_status(tester) is not None, "the crash in /diagnostics")
         level, message, values = crash_status(tester)
         assert level == LEVEL_ERROR and values["finished"] == "False"
         assert values["stopped_by_crash"] == "False"
-        tester.hover(0.9)  # too little to lift it: it rests
-        until(lambda: 2 in tester.states, "state 2")
-        until(lambda: any(v["step"] == "2" for _, _, v in tester.statuses), "status of step 2")
-        level, message, values = next(s for s in tester.statuses if s[2]["step"] == "2")
+        hover(tester, 0.9)  # too little to lift it: it rests
+        until(lambda: 2 in tester.state_msgs, "state 2")
+        until(lambda: any(d.values["step"] == "2" for d in tester.sim_diag), "status of step 2")
+        two = next(d for d in tester.sim_diag if d.values["step"] == "2")
+        level, message, values = two.level, two.message, two.values
         assert level == LEVEL_ERROR and message.startswith("crashed at step 1")
         assert values["crashes"] == "1" and values["touching_ground"] == "True"
     finally:
@@ -205,9 +177,11 @@ def test_realtime_stops_stepping_after_a_crash_too(ctx):
     try:
         until(lambda: sim.stepper.finished, "the crash to stop the simulator")
         assert sim.core.step_index == 1 and sim.core.counters.crashes == 1
-        until(lambda: tester.statuses and tester.statuses[-1][2]["finished"] == "True", "status")
-        assert tester.statuses[-1][0] == LEVEL_ERROR
-        spin_until(executor, lambda: 2 in tester.states, timeout=0.3)  # ~7 timer periods
-        assert 2 not in tester.states and sim.core.step_index == 1
+        until(
+            lambda: tester.sim_diag and tester.sim_diag[-1].values["finished"] == "True", "status"
+        )
+        assert tester.sim_diag[-1].level == LEVEL_ERROR
+        spin_until(executor, lambda: 2 in tester.state_msgs, timeout=0.3)  # ~7 timer periods
+        assert 2 not in tester.state_msgs and sim.core.step_index == 1
     finally:
         close(executor, sim, tester)
