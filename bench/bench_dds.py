@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -44,7 +42,9 @@ from bench.common import (
     DOMAIN_COUNT,
     DOMAIN_FIRST,
     MONITOR,
+    REPO,
     SpinningNode,
+    exit_report,
     fmt,
     header_lines,
     output_dir,
@@ -53,6 +53,7 @@ from bench.common import (
     table,
     write_outputs,
 )
+from quad2d_sim.ros.processes import ProcessGroup
 
 DT = 0.04
 PING_TOPIC = "bench/ping"
@@ -60,41 +61,6 @@ PONG_TOPIC = "bench/pong"
 
 
 # ------------------------------------------------------------------- children
-def start_child(args: list[str], env: dict, log: Path) -> subprocess.Popen:
-    f = open(log, "w")  # noqa: SIM115 - closed in stop_child
-    proc = subprocess.Popen(
-        [sys.executable, *args],
-        env=env,
-        cwd=env.get("PYTHONPATH", ".").split(os.pathsep)[0],
-        stdout=f,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    proc._bench_log = f  # type: ignore[attr-defined]
-    return proc
-
-
-def stop_child(proc: subprocess.Popen, timeout: float = 20.0) -> dict:
-    """SIGINT, wait; SIGKILL only if it does not exit (reported)."""
-    sent = proc.poll() is None
-    if sent:
-        proc.send_signal(signal.SIGINT)
-    killed = False
-    try:
-        proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        killed = True
-    proc._bench_log.close()  # type: ignore[attr-defined]
-    return {
-        "sigint_sent": sent,
-        "returncode": proc.returncode,
-        "exited_cleanly": (not killed) and proc.returncode == 0,
-        "killed": killed,
-    }
-
-
 def echo_child_main() -> int:
     """The echo node (runs in the child): answers each ping with its own arrival times.
 
@@ -238,10 +204,9 @@ def ping_pong(ros, env, out: Path, n: int, payload: int, period: float, base_ns:
     )
     node.clear()
     node.expect("bench_echo")
-    proc = start_child(
-        ["-m", "bench.bench_dds", "--echo-child", "--base-ns", str(base_ns)],
-        env,
-        out / f"echo_{payload}.log",
+    procs = ProcessGroup(env, out, cwd=REPO)
+    proc = procs.start(
+        f"echo_{payload}", "bench.bench_dds", "--echo-child", "--base-ns", str(base_ns)
     )
     try:
         ok = spin_until(
@@ -270,7 +235,7 @@ def ping_pong(ros, env, out: Path, n: int, payload: int, period: float, base_ns:
             while time.monotonic() < next_at:
                 time.sleep(max(0.0, next_at - time.monotonic()))
     finally:
-        exit_info = stop_child(proc)
+        exit_info = exit_report(proc.stop(20.0))
     app, rmw, out_way, turn, in_way = [], [], [], [], []
     for seq in range(n):
         if seq not in node.pongs:
@@ -307,13 +272,11 @@ def closed_loop(ros, env, out: Path, mode: str, steps: int, extra: list[str]) ->
     node.clear()
     node.expect("mpc", "simulator")
     MONITOR.sample()
-    procs = {}
+    procs = ProcessGroup(env, out, cwd=REPO)
     exits = {}
     try:
-        procs["mpc"] = start_child(
-            ["-m", "quad2d_mpc.ros.mpc_node", "--ros-args", "-p", f"mode:={mode}", *extra],
-            env,
-            out / f"mpc_{mode}.log",
+        procs.start(
+            f"mpc_{mode}", "quad2d_mpc.ros.mpc_node", "--ros-args", "-p", f"mode:={mode}", *extra
         )
         if not spin_until(
             lambda: (
@@ -324,20 +287,16 @@ def closed_loop(ros, env, out: Path, mode: str, steps: int, extra: list[str]) ->
         ):
             raise RuntimeError(f"mpc ({mode}) did not come up; see {out / f'mpc_{mode}.log'}")
         t_start = time.monotonic()
-        procs["simulator"] = start_child(
-            [
-                "-m",
-                "quad2d_sim.ros.simulator_node",
-                "--ros-args",
-                "-p",
-                "mode:=realtime",
-                "-p",
-                f"steps:={steps}",
-                "-p",
-                "wait_for_subscribers:=2",
-            ],
-            env,
-            out / f"simulator_{mode}.log",
+        procs.start(
+            f"simulator_{mode}",
+            "quad2d_sim.ros.simulator_node",
+            "--ros-args",
+            "-p",
+            "mode:=realtime",
+            "-p",
+            f"steps:={steps}",
+            "-p",
+            "wait_for_subscribers:=2",
         )
         finished = spin_until(
             lambda: any(d.get("finished") == "True" for d in node.sim_diag),
@@ -347,9 +306,8 @@ def closed_loop(ros, env, out: Path, mode: str, steps: int, extra: list[str]) ->
         wall = time.monotonic() - t_start
         MONITOR.sample()
     finally:
-        for name in ("simulator", "mpc"):
-            if name in procs:
-                exits[name] = stop_child(procs[name])
+        for name, code in procs.stop_all([f"simulator_{mode}", f"mpc_{mode}"], 20.0).items():
+            exits[name.rsplit("_", 1)[0]] = exit_report(code)
         spin_until(lambda: False, 0.3)
     return analyse(node, mode, steps, finished, wall, exits)
 

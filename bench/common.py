@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_plan import machine
-from quad2d_sim.ros.processes import ros_env
+from quad2d_sim.ros.processes import KILLED, ros_env
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -233,6 +233,11 @@ def private_ros_env(domain_id: int | None = None) -> dict[str, str]:
         os.environ[key] = env[key]
     os.environ.setdefault("MPLBACKEND", "Agg")
     return env
+
+
+def exit_report(code: int) -> dict:
+    """A child's exit for the results: its status, and whether it had to be killed."""
+    return {"returncode": code, "killed": code == KILLED, "exited_cleanly": code == 0}
 
 
 class SpinningNode:

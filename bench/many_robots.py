@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -50,7 +49,9 @@ import numpy as np
 
 from bench.common import (
     MONITOR,
+    REPO,
     SpinningNode,
+    exit_report,
     fmt,
     header_lines,
     other_quad2d_processes,
@@ -61,6 +62,7 @@ from bench.common import (
     write_outputs,
 )
 from quad2d_mpc.mpc import MPCConfig
+from quad2d_sim.ros.processes import ProcessGroup
 
 DT = 0.04
 # The simulators publish diagnostics every this many steps (default 25): the
@@ -95,35 +97,6 @@ def machine_cpu() -> tuple[float, float]:
         values = [int(v) for v in f.readline().split()[1:]]
     idle = values[3] + (values[4] if len(values) > 4 else 0)  # idle + iowait
     return float(sum(values) - idle), float(sum(values))
-
-
-def start_child(args: list[str], env: dict, log: Path) -> subprocess.Popen:
-    f = open(log, "w")  # noqa: SIM115 - closed in stop_child
-    proc = subprocess.Popen(
-        [sys.executable, *args], env=env, stdout=f, stderr=subprocess.STDOUT, text=True
-    )
-    proc._bench_log = f  # type: ignore[attr-defined]
-    return proc
-
-
-def stop_children(procs: dict[str, subprocess.Popen], timeout: float = 20.0) -> dict:
-    """SIGINT to all at once, then wait; SIGKILL (reported) only for one that hangs."""
-    for proc in procs.values():
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-    deadline = time.monotonic() + timeout
-    exits = {}
-    for name, proc in procs.items():
-        killed = False
-        try:
-            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            killed = True
-        proc._bench_log.close()  # type: ignore[attr-defined]
-        exits[name] = {"returncode": proc.returncode, "killed": killed}
-    return exits
 
 
 # ------------------------------------------------------------------ the observer
@@ -189,15 +162,14 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
     foreign_before = obs.foreign_nodes(set())
     obs.diag.clear()
     MONITOR.sample()
-    procs: dict[str, subprocess.Popen] = {}
+    procs = ProcessGroup(env, logs, cwd=REPO)
     result: dict = {"mode": mode, "K": k, "foreign_nodes_before": foreign_before}
     try:
         for ns in names:
-            procs[f"{ns}/mpc"] = start_child(
-                ["-m", "quad2d_mpc.ros.mpc_node", "--ros-args", "-r", f"__ns:=/{ns}"]
-                + ["-p", f"mode:={mode}"],
-                env,
-                logs / f"{ns}_mpc.log",
+            procs.start(
+                f"{ns}/mpc",
+                "quad2d_mpc.ros.mpc_node",
+                *("--ros-args", "-r", f"__ns:=/{ns}", "-p", f"mode:={mode}"),
             )
         up = spin_until(
             lambda: all(obs.count_subscribers(f"/{ns}/quad2d/state") >= 1 for ns in names),
@@ -206,12 +178,11 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
         if not up:
             raise RuntimeError(f"K={k}: not every MPC came up; logs in {logs}")
         for ns in names:
-            procs[f"{ns}/simulator"] = start_child(
-                ["-m", "quad2d_sim.ros.simulator_node", "--ros-args", "-r", f"__ns:=/{ns}"]
-                + ["-p", "mode:=realtime", "-p", "wait_for_subscribers:=1"]
-                + ["-p", f"diagnostics_period:={SIM_DIAG_PERIOD}"],
-                env,
-                logs / f"{ns}_simulator.log",
+            procs.start(
+                f"{ns}/simulator",
+                "quad2d_sim.ros.simulator_node",
+                *("--ros-args", "-r", f"__ns:=/{ns}", "-p", "mode:=realtime"),
+                *("-p", "wait_for_subscribers:=1", "-p", f"diagnostics_period:={SIM_DIAG_PERIOD}"),
             )
 
         def steady() -> bool:
@@ -223,7 +194,7 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
             return True
 
         if not spin_until(steady, 60.0 + 15.0 * k):
-            dead = [n for n, p in procs.items() if p.poll() is not None]
+            dead = [n for n, p in procs.children.items() if not p.running]
             raise RuntimeError(f"K={k}: the robots did not all start (exited: {dead})")
         a = snapshot(obs, procs, names)
         spin_until(lambda: False, args.seconds)
@@ -231,17 +202,18 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
         result["foreign_nodes_during"] = obs.foreign_nodes(expected)
         MONITOR.sample()
     finally:
-        result["exits"] = stop_children(procs)
+        codes = procs.stop_all(timeout=20.0, together=True)
+        result["exits"] = {n: exit_report(c) for n, c in codes.items()}
     spin_until(lambda: False, 0.5)
     result.update(analyse(obs, a, b, names, args))
     return result
 
 
-def snapshot(obs, procs: dict[str, subprocess.Popen], names: list[str]) -> dict:
+def snapshot(obs, procs: ProcessGroup, names: list[str]) -> dict:
     return {
         "wall_ns": time.time_ns(),
-        "cpu": {n: cpu_seconds(p.pid) for n, p in procs.items()},
-        "rss_mb": {n: rss_mb(p.pid) for n, p in procs.items()},
+        "cpu": {n: cpu_seconds(p.pid) for n, p in procs.children.items()},
+        "rss_mb": {n: rss_mb(p.pid) for n, p in procs.children.items()},
         "self_cpu": sum(os.times()[:2]),
         "machine": machine_cpu(),
         "sim": {ns: obs.latest_step_diag(f"{ns}/simulator", SIM_DIAG_PERIOD) for ns in names},

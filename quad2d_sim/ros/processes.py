@@ -1,7 +1,7 @@
 """Nodes as OS processes: one ROS environment builder and one process runner.
 
-Used by ``quad2d-demo`` and the process tests (no rclpy here: the children
-import it); the benchmarks still start their children themselves.  Every
+Used by ``quad2d-demo``, the process tests and the benchmarks (no rclpy
+here: the children import it).  Every
 child gets its own DDS domain, localhost discovery unless the caller's
 environment says otherwise, and its ROS home and log folder under the run's
 folder; its output goes to ``<name>.log`` there.
@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -53,7 +54,7 @@ class NodeProcess:
         cwd: Path | None = None,
     ):
         self.name = name
-        self.log_path = Path(log_dir) / f"{name}.log"
+        self.log_path = Path(log_dir) / f"{name.strip('/').replace('/', '_')}.log"  # ns/node
         with open(self.log_path, "w") as log:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", module, *args],
@@ -62,6 +63,10 @@ class NodeProcess:
                 stderr=subprocess.STDOUT,
                 cwd=cwd,
             )
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
 
     @property
     def running(self) -> bool:
@@ -127,7 +132,20 @@ class ProcessGroup:
                 return child
         return None
 
-    def stop_all(self, order: Iterable[str] | None = None, timeout: float = 15.0) -> dict:
-        """Stop every child (in ``order`` first, then the rest); name -> exit status."""
+    def stop_all(
+        self, order: Iterable[str] | None = None, timeout: float = 15.0, together: bool = False
+    ) -> dict:
+        """Stop every child (in ``order`` first, then the rest); name -> exit status.
+
+        One after the other by default (a recorder stopped last keeps what the
+        others sent while they stopped); ``together``: SIGINT to all at once, then
+        wait for each within the one ``timeout``.
+        """
         names = list(order or ()) + [n for n in self.children if n not in set(order or ())]
-        return {n: self.children[n].stop(timeout) for n in names if n in self.children}
+        names = [n for n in names if n in self.children]
+        if not together:
+            return {n: self.children[n].stop(timeout) for n in names}
+        for n in names:
+            self.children[n].send()
+        deadline = time.monotonic() + timeout
+        return {n: self.children[n].wait(max(0.1, deadline - time.monotonic())) for n in names}
