@@ -22,7 +22,8 @@ from rosbags.typesys import Stores, get_typestore
 from quad2d_mpc.cli import report as report_main
 from quad2d_mpc.closed_loop import loop_metrics, tracking_rmse
 from quad2d_mpc.reference import loop_reference
-from quad2d_mpc.report import bag_report as bag_report
+from quad2d_mpc.report.bag import read_run
+from quad2d_mpc.report.summary import build_report
 from quad2d_sim.model import PX, PY, STATE_DIM, STATE_NAMES, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore
 
@@ -279,7 +280,7 @@ def sim_bag(request, tmp_path_factory, sim_run):
 
 def test_read_run_returns_the_recorded_arrays(sim_bag) -> None:
     path, run, storage = sim_bag
-    r = bag_report.read_run(path)
+    r = read_run(path)
     assert r.storage == {StoragePlugin.MCAP: "mcap", StoragePlugin.SQLITE3: "sqlite3"}[storage]
     assert r.namespace == ""
     assert r.topics["state"] == "/quad2d/state"
@@ -304,7 +305,7 @@ def test_read_run_returns_the_recorded_arrays(sim_bag) -> None:
 def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path) -> None:
     path, run, _ = sim_bag
     out = tmp_path / "report"
-    s = bag_report.build_report(path, out, animation=False)
+    s = build_report(path, out, animation=False)
 
     expected = {f"state_{n}.png" for n in STATE_NAMES} | {
         "controls.png",
@@ -389,14 +390,14 @@ def test_the_model_comes_from_the_simulator_diagnostics(tmp_path, sim_run) -> No
     path = tmp_path / "bag"
     model = {"mass": 0.6, "arm_length": 0.2, "thrust_min": 0.5, "thrust_max": 3.0, "dt": 0.04}
     write_bag(path, sim_run, sim_model=model)
-    s = bag_report.build_report(path, tmp_path / "report", animation=False)
+    s = build_report(path, tmp_path / "report", animation=False)
     assert s["model_source"] == "simulator diagnostics"
     assert {k: s["model"][k] for k in model} == model
     assert s["thrust_bounds_N"] == [0.5, 3.0] and s["dt_source"] == "simulator diagnostics"
     u = sim_run.u
     assert s["thrust_bound_violations"] == int(np.sum((u < 0.5) | (u > 3.0))) > 2
     # an option still wins over the recording
-    s = bag_report.build_report(
+    s = build_report(
         path, tmp_path / "report2", animation=False, thrust_bounds=(0.0, 10.0)
     )
     assert s["thrust_bounds_N"] == [0.0, 10.0] and s["thrust_bound_violations"] == 2
@@ -420,7 +421,7 @@ def test_crashes_and_touchdowns_come_from_the_simulators_last_diagnostics(tmp_pa
             "max_touchdown_speed": lambda k: 3.1 if k >= 125 else 0.25,
         },
     )
-    s = bag_report.build_report(path, tmp_path / "report", animation=False)
+    s = build_report(path, tmp_path / "report", animation=False)
     assert s["ground_enabled"] is True and s["crashed"] is True
     assert s["touchdowns"] == 3 and s["crashes"] == 1 and s["crash_step"] == 120
     assert s["crash_reason"] == reason and s["stopped_by_crash"] is False
@@ -444,15 +445,15 @@ def test_crashes_and_touchdowns_come_from_the_simulators_last_diagnostics(tmp_pa
             "max_touchdown_speed": 0.4,
         },
     )
-    s = bag_report.build_report(tmp_path / "soft", tmp_path / "r2", animation=False)
+    s = build_report(tmp_path / "soft", tmp_path / "r2", animation=False)
     assert s["crashed"] is False and s["crashes"] == 0 and s["crash_step"] is None
     assert s["crash_reason"] is None and s["touchdowns"] == 2
     write_bag(tmp_path / "off", sim_run, sim_extra={"ground.enabled": "False", "crashes": 0})
-    s = bag_report.build_report(tmp_path / "off", tmp_path / "r3", animation=False)
+    s = build_report(tmp_path / "off", tmp_path / "r3", animation=False)
     assert s["ground_enabled"] is False
     assert "off (py may go below the ground" in (tmp_path / "r3" / "summary.md").read_text()
     write_bag(tmp_path / "old", sim_run)
-    s = bag_report.build_report(tmp_path / "old", tmp_path / "r5", animation=False)
+    s = build_report(tmp_path / "old", tmp_path / "r5", animation=False)
     assert s["ground_enabled"] is None and s["crashes"] is None and s["touchdowns"] is None
     assert "| ground: touchdowns, crashes | n/a" in (tmp_path / "r5" / "summary.md").read_text()
 
@@ -462,10 +463,10 @@ def test_both_storages_and_a_bare_mcap_file_read_the_same(tmp_path, sim_run) -> 
     for storage in (StoragePlugin.MCAP, StoragePlugin.SQLITE3):
         bag = tmp_path / storage.name.lower()
         write_bag(bag, Recorded(**{**sim_run.__dict__, "counts": {}}), storage=storage)
-        runs.append(bag_report.read_run(bag))
+        runs.append(read_run(bag))
     bare = tmp_path / "bare.mcap"  # rosbags also reads a lone MCAP file, without metadata.yaml
     shutil.copy(tmp_path / "mcap" / "mcap.mcap", bare)
-    runs.append(bag_report.read_run(bare))
+    runs.append(read_run(bare))
     assert [r.storage for r in runs] == ["mcap", "sqlite3", "mcap"]
     first = runs[0]
     for other in runs[1:]:
@@ -473,7 +474,7 @@ def test_both_storages_and_a_bare_mcap_file_read_the_same(tmp_path, sim_run) -> 
             np.testing.assert_array_equal(getattr(other, name), getattr(first, name), name)
         assert other.topic_counts == first.topic_counts
         assert other.diagnostics == first.diagnostics
-    assert bag_report.build_report(bare, animation=False)["states"] == 251
+    assert build_report(bare, animation=False)["states"] == 251
     assert (tmp_path / "bare_report" / "summary.md").is_file()  # next to a bag file
 
 
@@ -486,9 +487,9 @@ def test_theta_is_unwrapped_across_several_turns(tmp_path, rate) -> None:
     run = Recorded(x=x, u=np.full((n - 1, 2), 2.45))
     bag = tmp_path / "spin"
     write_bag(bag, run)
-    r = bag_report.read_run(bag)
+    r = read_run(bag)
     np.testing.assert_allclose(r.states[:, THETA], x[:, THETA], rtol=0, atol=1e-9)
-    s = bag_report.build_report(bag, tmp_path / "out", animation=False)
+    s = build_report(bag, tmp_path / "out", animation=False)
     ref = loop_reference(0, n)
     assert s["theta_shift_turns"] == 0
     assert s["final_theta_rad"] == pytest.approx(x[-1, THETA], abs=1e-9)
@@ -509,7 +510,7 @@ def test_a_recording_started_mid_run_is_put_on_the_reference_turn(tmp_path) -> N
     run = Recorded(x=x, u=np.full((n - 1, 2), 2.45), first_step=first)
     bag = tmp_path / "late"
     write_bag(bag, run, storage=StoragePlugin.SQLITE3)
-    s = bag_report.build_report(bag, tmp_path / "out", animation=False)
+    s = build_report(bag, tmp_path / "out", animation=False)
     assert s["first_step"] == first and s["last_step"] == first + n - 1
     assert s["theta_shift_turns"] == 3  # the wrapped first angle is about 0.3 turns
     assert s["max_abs_theta_error_rad"] == pytest.approx(
@@ -554,7 +555,7 @@ def test_namespaces_are_matched_by_suffix(tmp_path, capsys) -> None:
     assert report_main.main([str(bag), "--no-animation"]) == 2
     assert "several state topics" in capsys.readouterr().err
 
-    r = bag_report.read_run(bag, namespace="/robot2")
+    r = read_run(bag, namespace="/robot2")
     assert r.namespace == "robot2" and r.topics["thrust"] == "/robot2/quad2d/thrust"
     np.testing.assert_array_equal(r.states, runs["robot2"].x)
     assert {m.name for m in r.mpc_diagnostics()} == {"robot2/mpc"}
@@ -580,7 +581,7 @@ def test_a_namespaced_bag_alone_needs_no_option(tmp_path) -> None:
         iterations=np.ones(29, dtype=int),
     )
     write_bag(bag, run, namespace="robot1")
-    s = bag_report.build_report(bag, animation=False)
+    s = build_report(bag, animation=False)
     assert s["out_dir"] == str(bag / "report") and (bag / "report" / "summary.json").is_file()
     assert s["namespace"] == "robot1" and s["mpc_ticks"] == 29
     assert s["topics"]["state"] == "/robot1/quad2d/state"
@@ -619,7 +620,7 @@ def test_completeness_names_each_missing_message(tmp_path, sim_run):
     path = tmp_path / "bag"
     drop = {"state": {30, 31, 32, 200}, "thrust": {40, 41}, "push": {150}, "mpc": {60}}
     write_bag(path, run, drop=drop)
-    summary = bag_report.build_report(path, tmp_path / "report", animation=False)
+    summary = build_report(path, tmp_path / "report", animation=False)
     c = summary["completeness"]
     assert c["missing_state_steps"] == [30, 31, 32, 200]
     assert c["commands_recorded"] == 248 and c["commands_published"] == 250
@@ -644,7 +645,7 @@ def test_a_resent_state_that_differs_is_a_conflict(tmp_path, sim_run):
     run = Recorded(**{**sim_run.__dict__, "counts": {}})
     path = tmp_path / "bag"
     write_bag(path, run)
-    clean = bag_report.read_run(path)
+    clean = read_run(path)
     assert clean.duplicate_states == 1 and clean.conflicting_states == 0
     # the same stamp again, with another state: a second simulator on the topic, say
     writer = Writer(tmp_path / "bag2", version=9)
@@ -655,7 +656,7 @@ def test_a_resent_state_that_differs_is_a_conflict(tmp_path, sim_run):
     other = run.x[10] + 1.0
     writer.write(conn, WALL0_NS + 10**12, TS.serialize_cdr(odometry(other, 10 * DT_NS), ODOM))
     writer.close()
-    mixed = bag_report.read_run(tmp_path / "bag2")
+    mixed = read_run(tmp_path / "bag2")
     assert mixed.conflicting_states == 1
 
 
@@ -666,7 +667,7 @@ def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_ru
     run = Recorded(**{**sim_run.__dict__, "counts": {}})
     skipped = {7, 8} | set(range(100, 100 + outage))
     write_bag(tmp_path / "rt", run, sim_mode="realtime", skipped=skipped)
-    c = bag_report.build_report(tmp_path / "rt", tmp_path / "r", animation=False)["completeness"]
+    c = build_report(tmp_path / "rt", tmp_path / "r", animation=False)["completeness"]
     assert c["skipped_ticks"] == sorted(skipped | {250})
     assert c["commands_recorded"] == c["commands_published"] == 250 - len(skipped)
     outages = [p for p in c["problems"] if "answered none" in p]
@@ -674,5 +675,5 @@ def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_ru
     assert outages == (expected if problem else [])
     assert not [p for p in c["problems"] if "lockstep" in p]
     write_bag(tmp_path / "ls", Recorded(**{**sim_run.__dict__, "counts": {}}), skipped={7})
-    c = bag_report.build_report(tmp_path / "ls", tmp_path / "r2", animation=False)["completeness"]
+    c = build_report(tmp_path / "ls", tmp_path / "r2", animation=False)["completeness"]
     assert "/quad2d/thrust: lockstep states not answered by the MPC (steps 7, 250)" in c["problems"]

@@ -336,7 +336,8 @@ def run_demo(args) -> Path:
 
 def _report(args, out: Path) -> list[str]:
     """Write the report of the bag (if there is one); the completeness problems found."""
-    from quad2d_mpc.report.bag_report import ReportError, build_report
+    from quad2d_mpc.report.bag import ReportError
+    from quad2d_mpc.report.summary import build_report
 
     bag = out / "bag"
     if not bag.exists():

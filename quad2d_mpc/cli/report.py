@@ -1,4 +1,4 @@
-"""``quad2d-report BAG``: the command line of :mod:`quad2d_mpc.report.bag_report`."""
+"""``quad2d-report BAG``: the command line of :mod:`quad2d_mpc.report.summary`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from quad2d_mpc.reference import ReferenceMode
-from quad2d_mpc.report.bag_report import build_report, summary_markdown
+from quad2d_mpc.report.summary import build_report, summary_markdown
 from quad2d_sim.errors import Quad2dError
 
 

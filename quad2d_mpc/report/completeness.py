@@ -1,6 +1,6 @@
 """Is a recorded run complete?  States, commands and pushes checked against the nodes' counts.
 
-Pure: works on what :func:`quad2d_mpc.report.bag_report.read_run` read from a bag (no
+Pure: works on what :func:`quad2d_mpc.report.bag.read_run` read from a bag (no
 rclpy, no ROS graph).  What "complete" means:
 
 * **States**: every step from 0 to the simulator's last step is in the bag
@@ -33,7 +33,7 @@ import numpy as np
 from quad2d_msgs_util.topics import DIAGNOSTICS_TOPIC, DISTURBANCE_TOPIC, STATE_TOPIC, THRUST_TOPIC
 
 if TYPE_CHECKING:
-    from quad2d_mpc.report.bag_report import Run
+    from quad2d_mpc.report.bag import Run
 
 # Realtime: this many states in a row without an answer is an outage, not jitter
 # (1 s at the default dt, the simulator's default command_error_timeout).

@@ -473,3 +473,81 @@ def animate(
     finally:
         plt.close(fig)
     return written
+
+
+# ------------------------------------------------------- the MPC's ticks (bag reports)
+def plot_solve_times(
+    t: np.ndarray,
+    solve_ms: np.ndarray,
+    budget_ms: np.ndarray,
+    out_path: Path,
+    budget_label: str = "budget",
+) -> Path:
+    """Solve time per tick against the wall-clock budget (not drawn where it is 0)."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, solve_ms, ".", markersize=3, color="tab:blue", label="solve time")
+    budget = np.where(budget_ms > 0, budget_ms, np.nan)
+    if np.any(np.isfinite(budget)):
+        ax.step(t, budget, where="post", color="tab:red", linewidth=1.0, label=budget_label)
+        over = solve_ms > budget
+        if np.any(over):
+            ax.plot(t[over], solve_ms[over], "x", color="tab:red", label="over budget")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("solve time [ms]")
+    ax.set_title("MPC solve time per tick")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, alpha=0.4)
+    ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return save_figure(fig, out_path, dpi=100)
+
+
+def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path) -> Path:
+    """Histogram of the solve times, with the median, p99 and budget (if > 0)."""
+    values = solve_ms[np.isfinite(solve_ms)]
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.hist(values, bins=min(50, max(5, values.size // 5)), color="tab:blue", alpha=0.8)
+    if values.size:
+        ax.axvline(np.median(values), color="black", linestyle="--", label="median")
+        ax.axvline(np.percentile(values, 99), color="tab:orange", linestyle="--", label="p99")
+    if budget_ms > 0:
+        ax.axvline(budget_ms, color="tab:red", label="budget")
+    ax.set_xlabel("solve time [ms]")
+    ax.set_ylabel("ticks")
+    ax.set_title("MPC solve times")
+    ax.grid(True, alpha=0.4)
+    ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return save_figure(fig, out_path, dpi=100)
+
+
+def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -> Path:
+    """SQP iterations per tick."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.step(t, iterations, where="post", color="tab:blue")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("SQP iterations")
+    ax.set_title("SQP iterations per tick")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, alpha=0.4)
+    fig.tight_layout()
+    return save_figure(fig, out_path, dpi=100)
+
+
+def plot_costs(
+    t: np.ndarray, cost: np.ndarray, out_path: Path, events: np.ndarray | None = None
+) -> Path:
+    """The MPC's horizon cost per tick (log scale when all positive), with the push instants."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, cost, color="tab:blue", linewidth=1.0, label="horizon cost")
+    finite = cost[np.isfinite(cost)]
+    if finite.size and np.all(finite > 0.0):
+        ax.set_yscale("log")
+    draw_events(ax, events)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("cost")
+    ax.set_title("MPC cost per tick (the SQP's objective over the horizon)")
+    ax.grid(True, alpha=0.4)
+    ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return save_figure(fig, out_path, dpi=100)
