@@ -15,7 +15,8 @@ import casadi as ca
 import numpy as np
 
 from quad2d_mpc.mpc import MPCConfig
-from quad2d_mpc.ocp import AltitudeMode, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import AltitudeMode
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, QuadrotorParams, euler_step
 

@@ -25,8 +25,8 @@ import numpy as np
 from bench.common import fmt, header_lines, output_dir, table, write_outputs
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.ocp import Multipliers, QPData
 from quad2d_mpc.qp import QPResult
+from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 

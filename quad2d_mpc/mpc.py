@@ -14,7 +14,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from quad2d_mpc.newton import warm_up
-from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import make_backend
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp

@@ -21,9 +21,6 @@ one vectorized call over the horizon.
 from __future__ import annotations
 
 import copy
-import math
-from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,6 +30,8 @@ from quad2d_mpc.newton import (
     lagrangian_curvature,
     riccati_convexify,
 )
+from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
+from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import (
     CONTROL_DIM,
@@ -47,148 +46,6 @@ from quad2d_sim.model import (
 )
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM  # one (x_k, u_k) block of y
-
-# The report's tuned weight set (design §2) and its initial identity set.
-TUNED_STATE_WEIGHTS = (31.25, 0.03125, 31.25, 0.03125, 3.125, 0.03125)
-TUNED_CONTROL_WEIGHTS = (0.75, 0.75)
-
-
-def _check_diagonal(name: str, values, size: int) -> tuple[float, ...]:
-    arr = np.asarray(values, dtype=float).reshape(-1)
-    if arr.size != size:
-        raise InvalidParameterError(name, f"expected {size} entries, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidParameterError(name, f"entries must be finite, got {arr.tolist()}")
-    if np.any(arr < 0.0):
-        raise InvalidParameterError(name, f"entries must be >= 0, got {arr.tolist()}")
-    return tuple(float(v) for v in arr)
-
-
-@dataclass(frozen=True)
-class CostWeights:
-    """Diagonals of Q (6), R (2) and the terminal weight Q_N (6); all >= 0."""
-
-    state: tuple[float, ...] = TUNED_STATE_WEIGHTS
-    control: tuple[float, ...] = TUNED_CONTROL_WEIGHTS
-    terminal: tuple[float, ...] = TUNED_STATE_WEIGHTS
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "state", _check_diagonal("state_weights", self.state, STATE_DIM))
-        object.__setattr__(
-            self, "control", _check_diagonal("control_weights", self.control, CONTROL_DIM)
-        )
-        object.__setattr__(
-            self, "terminal", _check_diagonal("terminal_weights", self.terminal, STATE_DIM)
-        )
-
-    @classmethod
-    def named(cls, name: str) -> CostWeights:
-        """``tuned`` (the report's tuned Q, R; Q_N = Q) or ``identity`` (Q = I6, R = I2)."""
-        if name == "tuned":
-            return cls()
-        if name == "identity":
-            return cls((1.0,) * STATE_DIM, (1.0,) * CONTROL_DIM, (1.0,) * STATE_DIM)
-        raise InvalidParameterError("weights", f"{name!r} is not one of tuned, identity")
-
-
-class AltitudeMode(str, Enum):
-    HARD = "hard"  # py_k >= py_min as a bound (offline planner)
-    SOFT = "soft"  # exact L1 + quadratic penalty on a slack (MPC, design §4)
-    OFF = "off"
-
-
-@dataclass(frozen=True)
-class AltitudeConstraint:
-    """``py >= py_min`` (m) and, when soft, its penalty weights.
-
-    ``l1_penalty`` (cost per m of violation per step) must exceed the
-    constraint's multiplier for the penalty to be exact; ``l2_penalty`` adds
-    curvature so the QP stays strictly convex in the slacks.
-    """
-
-    mode: AltitudeMode = AltitudeMode.HARD
-    py_min: float = 0.0
-    # 300 exceeds the largest py-bound multiplier we measured on the loop
-    # (about 108 on the offline plan), so the penalty is exact there; larger
-    # values made OSQP's iteration counts grow on the MPC QPs.
-    l1_penalty: float = 300.0
-    l2_penalty: float = 30.0
-
-    def __post_init__(self) -> None:
-        try:
-            object.__setattr__(self, "mode", AltitudeMode(self.mode))
-        except ValueError:
-            raise InvalidParameterError(
-                "altitude_mode", f"{self.mode!r} is not one of hard, soft, off"
-            ) from None
-        for name in ("py_min", "l1_penalty", "l2_penalty"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise InvalidParameterError(name, f"must be a finite number, got {value!r}")
-        if self.l1_penalty < 0.0 or self.l2_penalty < 0.0:
-            raise InvalidParameterError("l1_penalty", "penalty weights must be >= 0")
-
-
-@dataclass
-class QPData:
-    """One SQP subproblem in the step ``d`` (qpsolvers' convention).
-
-    minimize ½ dᵀ P d + gᵀ d  s.t.  A d = b,  G d <= h,  lb <= d <= ub.
-    ``G``/``h`` are ``None`` when there is no general inequality.
-
-    Structure for solvers that exploit it (``None`` for a generic QP):
-    ``hessian_diag`` is P's diagonal (P is diagonal), ``stage_jacobians`` the
-    discrete Jacobians (A_k (N, 6, 6), B_k (N, 6, 2)) behind the rows of A,
-    ``layout`` the problem that says where each stage's variables are,
-    ``point`` the linearization point z and ``curvature_multipliers`` the
-    multiplier estimate that curvature terms of the Hessian came from.
-    """
-
-    P: sp.csc_matrix
-    g: np.ndarray
-    A: sp.csc_matrix
-    b: np.ndarray
-    G: sp.csc_matrix | None
-    h: np.ndarray | None
-    lb: np.ndarray
-    ub: np.ndarray
-    hessian_diag: np.ndarray | None = None
-    stage_jacobians: tuple[np.ndarray, np.ndarray] | None = None
-    layout: TrajectoryProblem | None = None
-    point: np.ndarray | None = None  # the z the QP is taken at (the caller's, not copied)
-    curvature_multipliers: Multipliers | None = None  # behind a non-Gauss-Newton Hessian
-    # The exact-Hessian QP (ocp.exact_qp): P's stage blocks ((N, 8, 8) of (x_k, u_k),
-    # (6, 6) of x_N; the slacks' curvature stays in hessian_diag), and P'_k (N+1, 6, 6)
-    # that map its dynamics multipliers back: λ_(k) = λ'_(k) - P'_k d_(x_k).
-    stage_hessians: tuple[np.ndarray, np.ndarray] | None = None
-    eq_multiplier_shift: np.ndarray | None = None
-    lifted_stages: int = 0  # stages whose reduced-Hessian pivot was lifted
-    pinned: np.ndarray | None = None  # (N, 2) thrusts given curvature as expected at a bound
-
-    def original_multipliers(self, step: np.ndarray, m: Multipliers) -> Multipliers:
-        """The multipliers of the QP before convexification (the NLP's estimate)."""
-        if self.eq_multiplier_shift is None:
-            return m
-        dx = step[self.layout.state_index]  # (N+1, 6)
-        shift = np.matmul(self.eq_multiplier_shift, dx[:, :, None])[:, :, 0]
-        return Multipliers(m.eq - shift.ravel(), m.ineq, m.box)
-
-
-@dataclass
-class Multipliers:
-    """KKT multipliers: ``eq`` (n_eq,), ``ineq`` (n_ineq,) >= 0, ``box`` (n_z,)."""
-
-    eq: np.ndarray
-    ineq: np.ndarray
-    box: np.ndarray
-
-    def blend(self, other: Multipliers, alpha: float) -> Multipliers:
-        """``self + alpha (other - self)``: the multipliers after a step of length alpha."""
-        return Multipliers(
-            self.eq + alpha * (other.eq - self.eq),
-            self.ineq + alpha * (other.ineq - self.ineq),
-            self.box + alpha * (other.box - self.box),
-        )
 
 
 def jacobian_pattern(params: QuadrotorParams) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, CostWeights, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import make_backend
 from quad2d_mpc.reference import ReferenceMode, loop_reference
 from quad2d_mpc.sqp import SQPResult, SQPSettings, solve_sqp

@@ -16,8 +16,9 @@ from enum import Enum
 
 import numpy as np
 
-from quad2d_mpc.ocp import Multipliers, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.qp import QPBackend, QpsolversBackend
+from quad2d_mpc.qp_data import Multipliers
 from quad2d_sim.errors import InvalidParameterError
 
 

@@ -1,7 +1,7 @@
 """Oracles for QP answers that hold at the accuracy a solver promises.
 
 ``QPData`` is ``min ½ dᵀ P d + gᵀ d  s.t.  A d = b, G d <= h, lb <= d <= ub`` with
-the multiplier convention of ``quad2d_mpc.ocp.Multipliers``: stationarity is
+the multiplier convention of ``quad2d_mpc.qp_data.Multipliers``: stationarity is
 ``P d + g + Aᵀ eq + Gᵀ ineq + box = 0``, ``ineq >= 0``, ``box < 0`` only at a
 lower bound and ``box > 0`` only at an upper one.
 """

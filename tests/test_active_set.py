@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp import PiqpBackend, make_backend
 from quad2d_mpc.qp.active_set import ABOVE, AT, BELOW, ActiveSetBackend

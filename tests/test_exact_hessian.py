@@ -8,10 +8,12 @@ import scipy.linalg as sla
 
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.newton import CONVEXIFY_SHIFT, riccati_convexify
-from quad2d_mpc.ocp import AltitudeConstraint, AltitudeMode, Multipliers, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp import PiqpBackend
 from quad2d_mpc.qp.active_set import ActiveSetBackend
+from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.sqp import HESSIANS, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.model import QuadrotorParams

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from quad2d_mpc.ocp import AltitudeConstraint, CostWeights, Multipliers, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
+from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import THETA, QuadrotorParams, discrete_jacobians, euler_step

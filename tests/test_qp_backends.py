@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from quad2d_mpc.mpc import MPCConfig
-from quad2d_mpc.ocp import Multipliers, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp import QpsolversBackend, make_backend, solver_choices
+from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import QuadrotorParams

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
-from quad2d_mpc.ocp import CostWeights, TrajectoryProblem
+from quad2d_mpc.ocp import TrajectoryProblem
+from quad2d_mpc.ocp_config import CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_loop
 from quad2d_mpc.qp import QpsolversBackend
 from quad2d_mpc.sqp import Filter, SQPSettings, SQPStatus, solve_sqp

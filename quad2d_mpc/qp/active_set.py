@@ -40,9 +40,10 @@ import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from quad2d_mpc.newton import block_kkt_solve
-from quad2d_mpc.ocp import Multipliers, QPData, jacobian_pattern
+from quad2d_mpc.ocp import jacobian_pattern
 from quad2d_mpc.qp.piqp_backend import PiqpBackend
 from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from quad2d_mpc.ocp import Multipliers, QPData
 from quad2d_mpc.qp.qpsolvers_backend import DEFAULT_SOLVER_SETTINGS
 from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp_data import Multipliers, QPData
 
 # The persistent workspace is warm-started, so it stops early (every 5
 # iterations is checked) at a loose tolerance and relies on polishing for

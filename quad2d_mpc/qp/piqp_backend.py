@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 
-from quad2d_mpc.ocp import Multipliers, QPData
 from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp_data import Multipliers, QPData
 
 
 class PiqpBackend:

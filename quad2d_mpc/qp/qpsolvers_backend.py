@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 import qpsolvers
 
-from quad2d_mpc.ocp import Multipliers, QPData
 from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.errors import InvalidParameterError
 
 # OSQP settings chosen for these SQP subproblems: tight tolerances so the

@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from quad2d_mpc.ocp import Multipliers, QPData
+from quad2d_mpc.qp_data import Multipliers, QPData
 
 
 @dataclass

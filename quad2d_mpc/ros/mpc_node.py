@@ -19,7 +19,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import Float64MultiArray
 
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
-from quad2d_mpc.ocp import AltitudeConstraint, CostWeights
+from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
 from quad2d_mpc.qp import (
     OsqpBackend,
     PiqpBackend,
