@@ -36,7 +36,7 @@ from quad2d_sim.ros.common import (  # noqa: E402
     STATE_TOPIC,
     THRUST_TOPIC,
 )
-from quad2d_sim.ros.processes import ros_env  # noqa: E402
+from quad2d_sim.ros.processes import NodeProcess, ros_env  # noqa: E402
 from quad2d_sim.ros.record_node import RecorderNode  # noqa: E402
 from tests.ros_helpers import fresh_domain_id, ros_context, spin_until  # noqa: E402
 
@@ -255,13 +255,13 @@ def _env(tmp_path: Path, domain: int) -> dict:
 def test_record_process_stops_cleanly_on_signal(tmp_path, sig):
     domain = fresh_domain_id()
     bag = tmp_path / "bag"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "quad2d_sim.ros.record_node", "-o", str(bag), STATE_TOPIC],
-        env=_env(tmp_path, domain),
+    proc = NodeProcess(
+        "recorder",
+        "quad2d_sim.ros.record_node",
+        ["-o", str(bag), STATE_TOPIC],
+        _env(tmp_path, domain),
+        tmp_path,
         cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
     )
     sent = 0
     try:
@@ -273,27 +273,26 @@ def test_record_process_stops_cleanly_on_signal(tmp_path, sig):
             try:
                 assert spin_until(
                     executor,
-                    lambda: pub.get_subscription_count() >= 1 or proc.poll() is not None,
+                    lambda: pub.get_subscription_count() >= 1 or not proc.running,
                     30.0,
                 ), "the recorder never subscribed"
-                assert proc.poll() is None, proc.communicate()[0]
+                assert proc.running, proc.log()
                 # mid-stream: signal after 40 messages at 100 Hz, keep publishing
                 deadline = time.monotonic() + 20.0
-                while proc.poll() is None and time.monotonic() < deadline:
+                while proc.running and time.monotonic() < deadline:
                     pub.publish(odometry(sent))
                     sent += 1
                     if sent == 40:
-                        proc.send_signal(sig)
+                        proc.send(sig)
                     executor.spin_once(timeout_sec=0.01)
             finally:
                 executor.shutdown()
                 talker.destroy_node()
-        out, _ = proc.communicate(timeout=20.0)
+        code = proc.wait(timeout=20.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, out
+        proc.stop(timeout=5.0, sig=signal.SIGKILL)
+    out = proc.log()
+    assert code == 0, out
     match = re.search(r"^\s+/quad2d/state\s+(\d+)\s+nav_msgs/msg/Odometry$", out, re.M)
     assert match, out
     reported = int(match.group(1))
