@@ -476,6 +476,19 @@ def animate(
 
 
 # ------------------------------------------------------- the MPC's ticks (bag reports)
+
+
+def _save_tick_plot(fig, ax, out_path: Path, ylabel: str, title: str, legend: bool = True) -> Path:
+    """Label, grid and legend of a per-tick plot, saved at 100 dpi."""
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.4)
+    if legend:
+        ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return save_figure(fig, out_path, dpi=100)
+
+
 def plot_solve_times(
     t: np.ndarray,
     solve_ms: np.ndarray,
@@ -493,13 +506,8 @@ def plot_solve_times(
         if np.any(over):
             ax.plot(t[over], solve_ms[over], "x", color="tab:red", label="over budget")
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("solve time [ms]")
-    ax.set_title("MPC solve time per tick")
     ax.set_ylim(bottom=0.0)
-    ax.grid(True, alpha=0.4)
-    ax.legend(loc="best", fontsize="small")
-    fig.tight_layout()
-    return save_figure(fig, out_path, dpi=100)
+    return _save_tick_plot(fig, ax, out_path, "solve time [ms]", "MPC solve time per tick")
 
 
 def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path) -> Path:
@@ -513,12 +521,7 @@ def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path)
     if budget_ms > 0:
         ax.axvline(budget_ms, color="tab:red", label="budget")
     ax.set_xlabel("solve time [ms]")
-    ax.set_ylabel("ticks")
-    ax.set_title("MPC solve times")
-    ax.grid(True, alpha=0.4)
-    ax.legend(loc="best", fontsize="small")
-    fig.tight_layout()
-    return save_figure(fig, out_path, dpi=100)
+    return _save_tick_plot(fig, ax, out_path, "ticks", "MPC solve times")
 
 
 def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -> Path:
@@ -526,12 +529,10 @@ def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.step(t, iterations, where="post", color="tab:blue")
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("SQP iterations")
-    ax.set_title("SQP iterations per tick")
     ax.set_ylim(bottom=0.0)
-    ax.grid(True, alpha=0.4)
-    fig.tight_layout()
-    return save_figure(fig, out_path, dpi=100)
+    return _save_tick_plot(
+        fig, ax, out_path, "SQP iterations", "SQP iterations per tick", legend=False
+    )
 
 
 def plot_costs(
@@ -545,9 +546,5 @@ def plot_costs(
         ax.set_yscale("log")
     draw_events(ax, events)
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("cost")
-    ax.set_title("MPC cost per tick (the SQP's objective over the horizon)")
-    ax.grid(True, alpha=0.4)
-    ax.legend(loc="best", fontsize="small")
-    fig.tight_layout()
-    return save_figure(fig, out_path, dpi=100)
+    title = "MPC cost per tick (the SQP's objective over the horizon)"
+    return _save_tick_plot(fig, ax, out_path, "cost", title)
