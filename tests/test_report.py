@@ -23,7 +23,7 @@ from quad2d_mpc.cli import report as report_main
 from quad2d_mpc.closed_loop import loop_metrics, tracking_rmse
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.report.bag import read_run
-from quad2d_mpc.report.summary import build_report
+from quad2d_mpc.report.summary import RunSummary, build_report
 from quad2d_sim.model import PX, PY, STATE_DIM, STATE_NAMES, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore
 
@@ -318,69 +318,69 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
         "summary.md",
     }
     assert {p.name for p in out.iterdir()} == expected
-    assert set(s["files"]) == expected
+    assert set(s.files) == expected
     for name in expected - {"summary.json", "summary.md"}:
         assert _png_ok(out / name), name
-    assert json.loads((out / "summary.json").read_text()) == s
+    assert json.loads((out / "summary.json").read_text()) == s.to_dict()
 
     # Tracking figures: loop_metrics on the arrays that were written.
     x_ref = loop_reference(0, run.x.shape[0])
     m = loop_metrics(run.x, run.u, x_ref, (0.0, 10.0))
-    assert s["rmse_m"] == pytest.approx(m["rmse_m"], abs=1e-12)
-    assert s["rmse_m"] == pytest.approx(tracking_rmse(run.x, x_ref), abs=1e-12)
-    assert len(s["rmse_per_loop_m"]) == 3  # 251 states: 100 + 100 + 51
-    np.testing.assert_allclose(s["rmse_per_loop_m"], m["rmse_per_loop_m"], atol=1e-12)
+    assert s.rmse_m == pytest.approx(m["rmse_m"], abs=1e-12)
+    assert s.rmse_m == pytest.approx(tracking_rmse(run.x, x_ref), abs=1e-12)
+    assert len(s.rmse_per_loop_m) == 3  # 251 states: 100 + 100 + 51
+    np.testing.assert_allclose(s.rmse_per_loop_m, m["rmse_per_loop_m"], atol=1e-12)
     np.testing.assert_allclose(
-        s["rmse_per_loop_m"][1], tracking_rmse(run.x[100:200], x_ref[100:200]), atol=1e-12
+        s.rmse_per_loop_m[1], tracking_rmse(run.x[100:200], x_ref[100:200]), atol=1e-12
     )
-    assert s["loop_first_steps"] == [0, 100, 200]
-    assert s["max_abs_theta_error_rad"] == pytest.approx(
+    assert s.loop_first_steps == [0, 100, 200]
+    assert s.max_abs_theta_error_rad == pytest.approx(
         np.max(np.abs(run.x[:, THETA] - x_ref[:, THETA])), abs=1e-12
     )
-    assert s["min_py_m"] == pytest.approx(run.x[:, PY].min(), abs=1e-12)
-    assert s["final_theta_rad"] == pytest.approx(run.x[-1, THETA], abs=1e-12)
-    assert s["thrust_min_N"] == -0.25 and s["thrust_max_N"] == 10.5
-    assert s["thrust_bound_violations"] == 2
-    assert s["thrust_bounds_N"] == [0.0, 10.0]
-    assert s["model_source"] == "defaults (none recorded)"
+    assert s.min_py_m == pytest.approx(run.x[:, PY].min(), abs=1e-12)
+    assert s.final_theta_rad == pytest.approx(run.x[-1, THETA], abs=1e-12)
+    assert s.thrust_min_N == -0.25 and s.thrust_max_N == 10.5
+    assert s.thrust_bound_violations == 2
+    assert s.thrust_bounds_N == [0.0, 10.0]
+    assert s.model_source == "defaults (none recorded)"
 
     # Solve times and counters: from the diagnostics that were written.
-    assert s["mpc_ticks"] == run.u.shape[0]
-    assert s["solve_time_ms"]["median"] == pytest.approx(np.median(run.solve_ms), abs=1e-12)
-    assert s["solve_time_ms"]["p99"] == pytest.approx(np.percentile(run.solve_ms, 99), abs=1e-12)
-    assert s["solve_time_ms"]["max"] == run.solve_ms.max()
-    assert s["sqp_iterations"]["max"] == run.iterations.max()
-    assert s["budget_ms"] == 14.0
-    assert s["deadline_misses"] == int(np.sum(run.solve_ms > 14.0)) > 0
-    assert s["fallbacks"] == 0 and s["not_converged"] == 1
-    assert s["simulator_last_diagnostics"]["step"] == "250"
-    assert s["simulator_mode"] == "lockstep"
+    assert s.mpc_ticks == run.u.shape[0]
+    assert s.solve_time_ms["median"] == pytest.approx(np.median(run.solve_ms), abs=1e-12)
+    assert s.solve_time_ms["p99"] == pytest.approx(np.percentile(run.solve_ms, 99), abs=1e-12)
+    assert s.solve_time_ms["max"] == run.solve_ms.max()
+    assert s.sqp_iterations["max"] == run.iterations.max()
+    assert s.budget_ms == 14.0
+    assert s.deadline_misses == int(np.sum(run.solve_ms > 14.0)) > 0
+    assert s.fallbacks == 0 and s.not_converged == 1
+    assert s.simulator_last_diagnostics["step"] == "250"
+    assert s.simulator_mode == "lockstep"
 
     # Counts and times.
-    assert s["topic_counts"] == run.counts
-    assert s["topic_counts"]["/quad2d/state"] == run.x.shape[0] + 1  # one re-sent
-    assert s["states"] == run.x.shape[0] == 251
-    assert s["duplicate_states"] == 1
-    assert s["dt_s"] == 0.04 and s["first_step"] == 0 and s["last_step"] == 250
-    assert s["missing_steps"] == 0
-    assert s["sim_time_span_s"] == pytest.approx(10.0, abs=1e-12)
-    assert s["pushes"] == 3 and s["push_times_s"] == [2.0, 6.0, 10.0]
-    assert s["topic_counts"]["/quad2d/disturbance"] == 4 and s["duplicate_pushes"] == 1
-    assert s["pushes_applied"] == 2 and s["pushes_after_last_state"] == 1
-    assert s["commands"] == 250
+    assert s.topic_counts == run.counts
+    assert s.topic_counts["/quad2d/state"] == run.x.shape[0] + 1  # one re-sent
+    assert s.states == run.x.shape[0] == 251
+    assert s.duplicate_states == 1
+    assert s.dt_s == 0.04 and s.first_step == 0 and s.last_step == 250
+    assert s.missing_steps == 0
+    assert s.sim_time_span_s == pytest.approx(10.0, abs=1e-12)
+    assert s.pushes == 3 and s.push_times_s == [2.0, 6.0, 10.0]
+    assert s.topic_counts["/quad2d/disturbance"] == 4 and s.duplicate_pushes == 1
+    assert s.pushes_applied == 2 and s.pushes_after_last_state == 1
+    assert s.commands == 250
 
     # Completeness: everything is there but the answer to the last state (a lockstep
     # MPC answers every state, the last one too).
-    c = s["completeness"]
+    c = s.completeness
     assert c["missing_state_steps"] == [] and c["conflicting_states"] == 0
     assert c["commands_recorded"] == c["commands_published"] == 250
     assert c["skipped_ticks"] == [250] and c["pushes_recorded"] == c["pushes_applied"] == 2
-    assert not s["complete"]
+    assert not s.complete
     assert c["problems"] == ["/quad2d/thrust: lockstep states not answered by the MPC (steps 250)"]
 
     md = (out / "summary.md").read_text()
-    assert f"{s['rmse_m']:.4f} m" in md
-    for rmse in s["rmse_per_loop_m"]:
+    assert f"{s.rmse_m:.4f} m" in md
+    for rmse in s.rmse_per_loop_m:
         assert f"{rmse:.4f} m" in md
     assert "| `/quad2d/state` | `nav_msgs/msg/Odometry` | 252 |" in md
 
@@ -391,16 +391,16 @@ def test_the_model_comes_from_the_simulator_diagnostics(tmp_path, sim_run) -> No
     model = {"mass": 0.6, "arm_length": 0.2, "thrust_min": 0.5, "thrust_max": 3.0, "dt": 0.04}
     write_bag(path, sim_run, sim_model=model)
     s = build_report(path, tmp_path / "report", animation=False)
-    assert s["model_source"] == "simulator diagnostics"
-    assert {k: s["model"][k] for k in model} == model
-    assert s["thrust_bounds_N"] == [0.5, 3.0] and s["dt_source"] == "simulator diagnostics"
+    assert s.model_source == "simulator diagnostics"
+    assert {k: s.model[k] for k in model} == model
+    assert s.thrust_bounds_N == [0.5, 3.0] and s.dt_source == "simulator diagnostics"
     u = sim_run.u
-    assert s["thrust_bound_violations"] == int(np.sum((u < 0.5) | (u > 3.0))) > 2
+    assert s.thrust_bound_violations == int(np.sum((u < 0.5) | (u > 3.0))) > 2
     # an option still wins over the recording
     s = build_report(
         path, tmp_path / "report2", animation=False, thrust_bounds=(0.0, 10.0)
     )
-    assert s["thrust_bounds_N"] == [0.0, 10.0] and s["thrust_bound_violations"] == 2
+    assert s.thrust_bounds_N == [0.0, 10.0] and s.thrust_bound_violations == 2
 
 
 def test_crashes_and_touchdowns_come_from_the_simulators_last_diagnostics(tmp_path, sim_run):
@@ -422,11 +422,11 @@ def test_crashes_and_touchdowns_come_from_the_simulators_last_diagnostics(tmp_pa
         },
     )
     s = build_report(path, tmp_path / "report", animation=False)
-    assert s["ground_enabled"] is True and s["crashed"] is True
-    assert s["touchdowns"] == 3 and s["crashes"] == 1 and s["crash_step"] == 120
-    assert s["crash_reason"] == reason and s["stopped_by_crash"] is False
-    assert s["max_touchdown_speed_mps"] == 3.1
-    assert s["min_py_m"] == pytest.approx(sim_run.x[:, PY].min(), abs=1e-12)  # as before
+    assert s.ground_enabled is True and s.crashed is True
+    assert s.touchdowns == 3 and s.crashes == 1 and s.crash_step == 120
+    assert s.crash_reason == reason and s.stopped_by_crash is False
+    assert s.max_touchdown_speed_mps == 3.1
+    assert s.min_py_m == pytest.approx(sim_run.x[:, PY].min(), abs=1e-12)  # as before
     md = (tmp_path / "report" / "summary.md").read_text()
     assert (
         "| ground: touchdowns, crashes | on: 3 touchdowns (fastest 3.100 m/s), 1 crashes; "
@@ -446,15 +446,15 @@ def test_crashes_and_touchdowns_come_from_the_simulators_last_diagnostics(tmp_pa
         },
     )
     s = build_report(tmp_path / "soft", tmp_path / "r2", animation=False)
-    assert s["crashed"] is False and s["crashes"] == 0 and s["crash_step"] is None
-    assert s["crash_reason"] is None and s["touchdowns"] == 2
+    assert s.crashed is False and s.crashes == 0 and s.crash_step is None
+    assert s.crash_reason is None and s.touchdowns == 2
     write_bag(tmp_path / "off", sim_run, sim_extra={"ground.enabled": "False", "crashes": 0})
     s = build_report(tmp_path / "off", tmp_path / "r3", animation=False)
-    assert s["ground_enabled"] is False
+    assert s.ground_enabled is False
     assert "off (py may go below the ground" in (tmp_path / "r3" / "summary.md").read_text()
     write_bag(tmp_path / "old", sim_run)
     s = build_report(tmp_path / "old", tmp_path / "r5", animation=False)
-    assert s["ground_enabled"] is None and s["crashes"] is None and s["touchdowns"] is None
+    assert s.ground_enabled is None and s.crashes is None and s.touchdowns is None
     assert "| ground: touchdowns, crashes | n/a" in (tmp_path / "r5" / "summary.md").read_text()
 
 
@@ -474,7 +474,7 @@ def test_both_storages_and_a_bare_mcap_file_read_the_same(tmp_path, sim_run) -> 
             np.testing.assert_array_equal(getattr(other, name), getattr(first, name), name)
         assert other.topic_counts == first.topic_counts
         assert other.diagnostics == first.diagnostics
-    assert build_report(bare, animation=False)["states"] == 251
+    assert build_report(bare, animation=False).states == 251
     assert (tmp_path / "bare_report" / "summary.md").is_file()  # next to a bag file
 
 
@@ -491,13 +491,13 @@ def test_theta_is_unwrapped_across_several_turns(tmp_path, rate) -> None:
     np.testing.assert_allclose(r.states[:, THETA], x[:, THETA], rtol=0, atol=1e-9)
     s = build_report(bag, tmp_path / "out", animation=False)
     ref = loop_reference(0, n)
-    assert s["theta_shift_turns"] == 0
-    assert s["final_theta_rad"] == pytest.approx(x[-1, THETA], abs=1e-9)
-    assert s["max_abs_theta_error_rad"] == pytest.approx(
+    assert s.theta_shift_turns == 0
+    assert s.final_theta_rad == pytest.approx(x[-1, THETA], abs=1e-9)
+    assert s.max_abs_theta_error_rad == pytest.approx(
         np.max(np.abs(x[:, THETA] - ref[:, THETA])), abs=1e-9
     )
-    assert s["mpc_ticks"] == 0 and s["solve_time_ms"]["median"] is None
-    assert "solve_time.png" not in s["files"]
+    assert s.mpc_ticks == 0 and s.solve_time_ms["median"] is None
+    assert "solve_time.png" not in s.files
 
 
 def test_a_recording_started_mid_run_is_put_on_the_reference_turn(tmp_path) -> None:
@@ -511,14 +511,14 @@ def test_a_recording_started_mid_run_is_put_on_the_reference_turn(tmp_path) -> N
     bag = tmp_path / "late"
     write_bag(bag, run, storage=StoragePlugin.SQLITE3)
     s = build_report(bag, tmp_path / "out", animation=False)
-    assert s["first_step"] == first and s["last_step"] == first + n - 1
-    assert s["theta_shift_turns"] == 3  # the wrapped first angle is about 0.3 turns
-    assert s["max_abs_theta_error_rad"] == pytest.approx(
+    assert s.first_step == first and s.last_step == first + n - 1
+    assert s.theta_shift_turns == 3  # the wrapped first angle is about 0.3 turns
+    assert s.max_abs_theta_error_rad == pytest.approx(
         np.max(np.abs(0.05 * np.sin(0.2 * steps))), abs=1e-9
     )
-    assert s["rmse_m"] == pytest.approx(0.1, abs=1e-12)
-    assert s["sim_time_start_s"] == pytest.approx(first * 0.04, abs=1e-12)
-    assert s["loop_first_steps"] == [first]
+    assert s.rmse_m == pytest.approx(0.1, abs=1e-12)
+    assert s.sim_time_start_s == pytest.approx(first * 0.04, abs=1e-12)
+    assert s.loop_first_steps == [first]
 
 
 def test_a_bag_without_the_state_topic_exits_2(tmp_path, capsys) -> None:
@@ -566,10 +566,10 @@ def test_namespaces_are_matched_by_suffix(tmp_path, capsys) -> None:
         [str(bag), "--namespace", "robot2", "--out", str(out), "--no-animation"]
     )
     assert code == 0
-    s = json.loads((out / "summary.json").read_text())
-    assert s["min_py_m"] == 2.0 and s["thrust_min_N"] == 3.0
-    assert s["solve_time_ms"]["median"] == 7.0 and s["mpc_ticks"] == 39
-    assert s["budget_ms"] == 14.0 and s["deadline_misses"] == 0
+    s = RunSummary.read(out / "summary.json")
+    assert s.min_py_m == 2.0 and s.thrust_min_N == 3.0
+    assert s.solve_time_ms["median"] == 7.0 and s.mpc_ticks == 39
+    assert s.budget_ms == 14.0 and s.deadline_misses == 0
 
 
 def test_a_namespaced_bag_alone_needs_no_option(tmp_path) -> None:
@@ -582,9 +582,9 @@ def test_a_namespaced_bag_alone_needs_no_option(tmp_path) -> None:
     )
     write_bag(bag, run, namespace="robot1")
     s = build_report(bag, animation=False)
-    assert s["out_dir"] == str(bag / "report") and (bag / "report" / "summary.json").is_file()
-    assert s["namespace"] == "robot1" and s["mpc_ticks"] == 29
-    assert s["topics"]["state"] == "/robot1/quad2d/state"
+    assert s.out_dir == str(bag / "report") and (bag / "report" / "summary.json").is_file()
+    assert s.namespace == "robot1" and s.mpc_ticks == 29
+    assert s.topics["state"] == "/robot1/quad2d/state"
 
 
 def test_main_writes_the_animation_and_prints_the_table(tmp_path, capsys) -> None:
@@ -602,9 +602,9 @@ def test_main_writes_the_animation_and_prints_the_table(tmp_path, capsys) -> Non
     with Image.open(gif) as img:
         assert img.n_frames == 4  # 31 states, stride 8
     printed = capsys.readouterr().out
-    s = json.loads((out / "summary.json").read_text())
-    assert s["thrust_bounds_N"] == [0.0, 12.0] and s["thrust_bound_violations"] == 1
-    assert "| RMSE (px, py), overall |" in printed and f"{s['rmse_m']:.4f} m" in printed
+    s = RunSummary.read(out / "summary.json")
+    assert s.thrust_bounds_N == [0.0, 12.0] and s.thrust_bound_violations == 1
+    assert "| RMSE (px, py), overall |" in printed and f"{s.rmse_m:.4f} m" in printed
     assert printed.rstrip().endswith(f"report: {out}")
 
 
@@ -621,7 +621,7 @@ def test_completeness_names_each_missing_message(tmp_path, sim_run):
     drop = {"state": {30, 31, 32, 200}, "thrust": {40, 41}, "push": {150}, "mpc": {60}}
     write_bag(path, run, drop=drop)
     summary = build_report(path, tmp_path / "report", animation=False)
-    c = summary["completeness"]
+    c = summary.completeness
     assert c["missing_state_steps"] == [30, 31, 32, 200]
     assert c["commands_recorded"] == 248 and c["commands_published"] == 250
     assert c["skipped_ticks"] == [60, 250]
@@ -667,7 +667,7 @@ def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_ru
     run = Recorded(**{**sim_run.__dict__, "counts": {}})
     skipped = {7, 8} | set(range(100, 100 + outage))
     write_bag(tmp_path / "rt", run, sim_mode="realtime", skipped=skipped)
-    c = build_report(tmp_path / "rt", tmp_path / "r", animation=False)["completeness"]
+    c = build_report(tmp_path / "rt", tmp_path / "r", animation=False).completeness
     assert c["skipped_ticks"] == sorted(skipped | {250})
     assert c["commands_recorded"] == c["commands_published"] == 250 - len(skipped)
     outages = [p for p in c["problems"] if "answered none" in p]
@@ -675,5 +675,5 @@ def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_ru
     assert outages == (expected if problem else [])
     assert not [p for p in c["problems"] if "lockstep" in p]
     write_bag(tmp_path / "ls", Recorded(**{**sim_run.__dict__, "counts": {}}), skipped={7})
-    c = build_report(tmp_path / "ls", tmp_path / "r2", animation=False)["completeness"]
+    c = build_report(tmp_path / "ls", tmp_path / "r2", animation=False).completeness
     assert "/quad2d/thrust: lockstep states not answered by the MPC (steps 7, 250)" in c["problems"]

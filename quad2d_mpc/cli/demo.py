@@ -346,7 +346,7 @@ def _report(args, out: Path) -> list[str]:
         summary = build_report(bag, out / "report", animation=not args.no_animation)
     except ReportError as exc:
         return [f"the bag cannot be reported on: {exc}"]
-    return list(summary["completeness"]["problems"])
+    return list(summary.completeness["problems"])
 
 
 def main(argv: list[str] | None = None) -> int:

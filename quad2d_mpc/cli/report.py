@@ -76,10 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"quad2d-report: {exc}", file=sys.stderr)
         return 2
     print(summary_markdown(summary))
-    print(f"report: {summary['out_dir']}")
-    for problem in summary["completeness"]["problems"]:
+    print(f"report: {summary.out_dir}")
+    for problem in summary.completeness["problems"]:
         print(f"quad2d-report: incomplete: {problem}", file=sys.stderr)
-    return 1 if args.require_complete and not summary["complete"] else 0
+    return 1 if args.require_complete and not summary.complete else 0
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +37,90 @@ from quad2d_mpc.report.completeness import check_run, step_ranges
 from quad2d_msgs_util import unwrap_to_hint
 from quad2d_sim.model import THETA, QuadrotorParams
 
-__all__ = ["build_report", "ground_summary", "summary_markdown"]
+__all__ = ["RunSummary", "build_report", "ground_summary", "summary_markdown"]
 
 DEFAULT_THRUST_BOUNDS = (0.0, 10.0)  # N, the course's rotor limits
+
+
+@dataclass
+class RunSummary:
+    """What the report found in one bag; ``summary.json`` holds exactly these fields.
+
+    Times in s, thrusts in N, lengths in m, angles in rad, solve times in ms.
+    A field is None where the bag does not hold what it is computed from (e.g.
+    the MPC's counters without its diagnostics).
+    """
+
+    bag: str
+    storage: str  # "mcap", "sqlite3" or "" when unknown
+    namespace: str
+    topics: dict[str, str]  # role ("state", "thrust", ...) -> topic name found
+    topic_counts: dict[str, int]  # every topic of the bag -> messages
+    topic_types: dict[str, str]
+    states: int  # distinct states (re-sent copies once)
+    duplicate_states: int
+    rejected_messages: dict[str, int]  # role -> unreadable messages
+    dt_s: float
+    dt_source: str
+    model: dict[str, float]  # the QuadrotorParams the figures use
+    model_source: str
+    first_step: int
+    last_step: int
+    missing_steps: int
+    sim_time_start_s: float
+    sim_time_end_s: float
+    sim_time_span_s: float
+    reference_mode: str
+    theta_shift_turns: int  # whole turns the recorded theta was shifted by
+    rmse_m: float  # position RMSE against the loop reference
+    rmse_per_loop_m: list[float]
+    loop_first_steps: list[int]
+    max_abs_theta_error_rad: float
+    final_theta_rad: float
+    min_py_m: float
+    commands: int
+    thrust_bounds_N: list[float]  # [thrust_min, thrust_max]
+    thrust_min_N: float | None
+    thrust_max_N: float | None
+    thrust_bound_violations: int
+    pushes: int
+    push_times_s: list[float]
+    duplicate_pushes: int
+    pushes_after_last_state: int  # stamped at or after the last state: not in the states
+    pushes_applied: int | None  # by the simulator's count
+    mpc_ticks: int
+    solve_time_ms: dict[str, float | None]  # median, p99, max, mean
+    sqp_iterations: dict[str, float | None]
+    budget_ms: float | None
+    deadline_misses: int | None
+    fallbacks: int | None
+    not_converged: int | None
+    mpc_status_levels: dict[str, int]  # OK / WARN / ERROR / STALE -> statuses
+    simulator_mode: str | None
+    simulator_last_diagnostics: dict[str, str] | None
+    stale_ticks: int | None
+    simulator_last_message: str | None
+    ground_enabled: bool | None
+    touchdowns: int | None
+    crashes: int | None
+    crashed: bool | None
+    crash_step: int | None
+    crash_reason: str | None
+    stopped_by_crash: bool | None
+    max_touchdown_speed_mps: float | None
+    completeness: dict  # quad2d_mpc.report.completeness.RunCheck as a dict
+    complete: bool
+    out_dir: str
+    files: list[str] = field(default_factory=list)  # what the report wrote, by name
+
+    def to_dict(self) -> dict:
+        """The summary as ``summary.json`` holds it."""
+        return asdict(self)
+
+    @classmethod
+    def read(cls, path: str | Path) -> RunSummary:
+        """A ``summary.json`` read back."""
+        return cls(**json.loads(Path(path).read_text()))
 
 
 def _held_commands(run: Run, hover: float) -> np.ndarray:
@@ -108,7 +189,7 @@ def build_report(
     reference_mode: str | ReferenceMode = ReferenceMode.REPEAT,
     animation: bool = True,
     max_frames: int = 150,
-) -> dict:
+) -> RunSummary:
     """Write the report of a bag into ``out_dir`` (default ``<bag>/report``); return the summary.
 
     Args:
@@ -229,67 +310,67 @@ def build_report(
     if not commands.size:
         metrics.update(thrust_min_N=None, thrust_max_N=None, thrust_bound_violations=0)
     mpc_last = ticks.last
-    summary = {
-        "bag": str(bag),
-        "storage": run.storage,
-        "namespace": run.namespace,
-        "topics": run.topics,
-        "topic_counts": run.topic_counts,
-        "topic_types": run.topic_types,
-        "states": int(x.shape[0]),
-        "duplicate_states": run.duplicate_states,
-        "rejected_messages": run.rejected,
-        "dt_s": float(dt),
-        "dt_source": dt_source,
-        "model": asdict(params),
-        "model_source": model_source,
-        "first_step": first,
-        "last_step": last,
-        "missing_steps": int(last - first + 1 - np.unique(steps).size),
-        "sim_time_start_s": float(t[0]),
-        "sim_time_end_s": float(t[-1]),
-        "sim_time_span_s": float(t[-1] - t[0]),
-        "reference_mode": mode.value,
-        "theta_shift_turns": int(turns),
-        "rmse_m": metrics["rmse_m"],
-        "rmse_per_loop_m": metrics["rmse_per_loop_m"],
-        "loop_first_steps": [int(s) for s in steps[0 : x.shape[0] - 1 : N_WAVE]],
-        "max_abs_theta_error_rad": metrics["max_abs_theta_error_rad"],
-        "final_theta_rad": metrics["final_theta_rad"],
-        "min_py_m": metrics["min_py_m"],
-        "commands": int(commands.shape[0]),
-        "thrust_bounds_N": [lo, hi],
-        "thrust_min_N": metrics["thrust_min_N"],
-        "thrust_max_N": metrics["thrust_max_N"],
-        "thrust_bound_violations": metrics["thrust_bound_violations"],
-        "pushes": int(run.pushes.shape[0]),
-        "push_times_s": [float(s) for s in run.push_stamps],
-        "duplicate_pushes": run.duplicate_pushes,
+    summary = RunSummary(
+        bag=str(bag),
+        storage=run.storage,
+        namespace=run.namespace,
+        topics=run.topics,
+        topic_counts=run.topic_counts,
+        topic_types=run.topic_types,
+        states=int(x.shape[0]),
+        duplicate_states=run.duplicate_states,
+        rejected_messages=run.rejected,
+        dt_s=float(dt),
+        dt_source=dt_source,
+        model=asdict(params),
+        model_source=model_source,
+        first_step=first,
+        last_step=last,
+        missing_steps=int(last - first + 1 - np.unique(steps).size),
+        sim_time_start_s=float(t[0]),
+        sim_time_end_s=float(t[-1]),
+        sim_time_span_s=float(t[-1] - t[0]),
+        reference_mode=mode.value,
+        theta_shift_turns=int(turns),
+        rmse_m=metrics["rmse_m"],
+        rmse_per_loop_m=metrics["rmse_per_loop_m"],
+        loop_first_steps=[int(s) for s in steps[0 : x.shape[0] - 1 : N_WAVE]],
+        max_abs_theta_error_rad=metrics["max_abs_theta_error_rad"],
+        final_theta_rad=metrics["final_theta_rad"],
+        min_py_m=metrics["min_py_m"],
+        commands=int(commands.shape[0]),
+        thrust_bounds_N=[lo, hi],
+        thrust_min_N=metrics["thrust_min_N"],
+        thrust_max_N=metrics["thrust_max_N"],
+        thrust_bound_violations=metrics["thrust_bound_violations"],
+        pushes=int(run.pushes.shape[0]),
+        push_times_s=[float(s) for s in run.push_stamps],
+        duplicate_pushes=run.duplicate_pushes,
         # a push stamped k dt lands after the step k -> k+1: one stamped at or
         # after the last state is not in this run's states
-        "pushes_after_last_state": int(np.sum(run.push_stamps >= t[-1] - 0.5 * dt)),
-        "pushes_applied": _counter(sim_last, "disturbances_applied"),
-        "mpc_ticks": int(solve.size),
-        "solve_time_ms": _stats(solve),
-        "sqp_iterations": _stats(ticks.sqp_iterations),
-        "budget_ms": budget_last,
-        "deadline_misses": _counter(mpc_last, "deadline_misses"),
-        "fallbacks": _counter(mpc_last, "fallbacks"),
-        "not_converged": _counter(mpc_last, "not_converged"),
-        "mpc_status_levels": _level_counts(run.mpc_diagnostics()),
-        "simulator_mode": sim_mode,
-        "simulator_last_diagnostics": sim_last.values if sim_last else None,
-        "stale_ticks": _counter(sim_last, "stale_ticks"),
-        "simulator_last_message": sim_last.message if sim_last else None,
+        pushes_after_last_state=int(np.sum(run.push_stamps >= t[-1] - 0.5 * dt)),
+        pushes_applied=_counter(sim_last, "disturbances_applied"),
+        mpc_ticks=int(solve.size),
+        solve_time_ms=_stats(solve),
+        sqp_iterations=_stats(ticks.sqp_iterations),
+        budget_ms=budget_last,
+        deadline_misses=_counter(mpc_last, "deadline_misses"),
+        fallbacks=_counter(mpc_last, "fallbacks"),
+        not_converged=_counter(mpc_last, "not_converged"),
+        mpc_status_levels=_level_counts(run.mpc_diagnostics()),
+        simulator_mode=sim_mode,
+        simulator_last_diagnostics=sim_last.values if sim_last else None,
+        stale_ticks=_counter(sim_last, "stale_ticks"),
+        simulator_last_message=sim_last.message if sim_last else None,
         **ground_summary(sim_last),
-        "completeness": asdict(check),
-        "complete": check.complete,
-        "out_dir": str(out),
-    }
+        completeness=asdict(check),
+        complete=check.complete,
+        out_dir=str(out),
+    )
     json_path, md_path = out / "summary.json", out / "summary.md"
     written += [json_path, md_path]
-    summary["files"] = sorted(p.name for p in written)
-    json_path.write_text(json.dumps(summary, indent=2) + "\n")
+    summary.files = sorted(p.name for p in written)
+    json_path.write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
     md_path.write_text(summary_markdown(summary))
     return summary
 
@@ -316,82 +397,82 @@ def _skipped_text(c: dict) -> str:
     return f"{len(skipped)}" + (f" (steps {step_ranges(skipped)})" if skipped else "")
 
 
-def _ground_text(s: dict) -> str:
-    if s["ground_enabled"] is None:
+def _ground_text(s: RunSummary) -> str:
+    if s.ground_enabled is None:
         return "n/a (not in the simulator's diagnostics)"
-    if not s["ground_enabled"]:
+    if not s.ground_enabled:
         return "off (py may go below the ground: see min py)"
     text = (
-        f"on: {s['touchdowns']} touchdowns (fastest {_fmt(s['max_touchdown_speed_mps'], '.3f')} "
-        f"m/s), {s['crashes']} crashes"
+        f"on: {s.touchdowns} touchdowns (fastest {_fmt(s.max_touchdown_speed_mps, '.3f')} "
+        f"m/s), {s.crashes} crashes"
     )
-    if s["crashed"]:
-        text += f"; **crashed** at step {s['crash_step']}: {s['crash_reason']}"
-        if s["stopped_by_crash"]:
+    if s.crashed:
+        text += f"; **crashed** at step {s.crash_step}: {s.crash_reason}"
+        if s.stopped_by_crash:
             text += " (the simulator stopped there)"
     return text
 
 
-def summary_markdown(s: dict) -> str:
+def summary_markdown(s: RunSummary) -> str:
     """The summary as a Markdown document (two tables: the run, the topics)."""
-    ns = s["namespace"] or "/"
+    ns = s.namespace or "/"
     rows = [
         (
             "states",
-            f"{s['states']} (steps {s['first_step']}–{s['last_step']}, "
-            f"{s['missing_steps']} missing, {s['duplicate_states']} re-sent)",
+            f"{s.states} (steps {s.first_step}–{s.last_step}, "
+            f"{s.missing_steps} missing, {s.duplicate_states} re-sent)",
         ),
-        ("dt", f"{s['dt_s']:g} s ({s['dt_source']})"),
+        ("dt", f"{s.dt_s:g} s ({s.dt_source})"),
         (
             "sim time",
-            f"{s['sim_time_start_s']:.3f} – {s['sim_time_end_s']:.3f} s "
-            f"(span {s['sim_time_span_s']:.3f} s)",
+            f"{s.sim_time_start_s:.3f} – {s.sim_time_end_s:.3f} s "
+            f"(span {s.sim_time_span_s:.3f} s)",
         ),
-        ("RMSE (px, py), overall", _fmt(s["rmse_m"], unit="m")),
+        ("RMSE (px, py), overall", _fmt(s.rmse_m, unit="m")),
     ]
-    for i, (rmse, step) in enumerate(zip(s["rmse_per_loop_m"], s["loop_first_steps"])):
+    for i, (rmse, step) in enumerate(zip(s.rmse_per_loop_m, s.loop_first_steps)):
         rows.append((f"RMSE (px, py), loop {i + 1} (from step {step})", _fmt(rmse, unit="m")))
-    sol, its = s["solve_time_ms"], s["sqp_iterations"]
+    sol, its = s.solve_time_ms, s.sqp_iterations
     rows += [
-        ("max \\|θ − θ_ref\\|", _fmt(s["max_abs_theta_error_rad"], unit="rad")),
-        ("final θ", _fmt(s["final_theta_rad"], unit="rad")),
-        ("min py", _fmt(s["min_py_m"], unit="m")),
+        ("max \\|θ − θ_ref\\|", _fmt(s.max_abs_theta_error_rad, unit="rad")),
+        ("final θ", _fmt(s.final_theta_rad, unit="rad")),
+        ("min py", _fmt(s.min_py_m, unit="m")),
         ("ground: touchdowns, crashes", _ground_text(s)),
-        ("commands", str(s["commands"])),
+        ("commands", str(s.commands)),
         (
             "thrust range",
-            f"[{_fmt(s['thrust_min_N'])}, {_fmt(s['thrust_max_N'])}] N "
-            f"(bounds [{s['thrust_bounds_N'][0]:g}, {s['thrust_bounds_N'][1]:g}] N)",
+            f"[{_fmt(s.thrust_min_N)}, {_fmt(s.thrust_max_N)}] N "
+            f"(bounds [{s.thrust_bounds_N[0]:g}, {s.thrust_bounds_N[1]:g}] N)",
         ),
-        ("thrust bound violations", str(s["thrust_bound_violations"])),
+        ("thrust bound violations", str(s.thrust_bound_violations)),
         (
             "pushes (applied by the simulator; stamped at/after the last state)",
-            f"{s['pushes']} ({_fmt(s['pushes_applied'], 'd')}; {s['pushes_after_last_state']})",
+            f"{s.pushes} ({_fmt(s.pushes_applied, 'd')}; {s.pushes_after_last_state})",
         ),
-        ("MPC ticks", str(s["mpc_ticks"])),
+        ("MPC ticks", str(s.mpc_ticks)),
         (
             "solve time median / p99 / max",
             f"{_fmt(sol['median'], '.3f')} / "
             f"{_fmt(sol['p99'], '.3f')} / {_fmt(sol['max'], '.3f')} ms",
         ),
-        ("budget", _fmt(s["budget_ms"], ".3f", "ms")),
-        ("simulator mode", s["simulator_mode"] or "n/a"),
+        ("budget", _fmt(s.budget_ms, ".3f", "ms")),
+        ("simulator mode", s.simulator_mode or "n/a"),
         ("SQP iterations median / max", f"{_fmt(its['median'], 'g')} / {_fmt(its['max'], 'g')}"),
-        ("deadline misses", _fmt(s["deadline_misses"], "d")),
-        ("fallbacks", _fmt(s["fallbacks"], "d")),
-        ("not converged", _fmt(s["not_converged"], "d")),
-        ("stale ticks (simulator stepped without a fresh command)", _fmt(s["stale_ticks"], "d")),
-        ("skipped ticks (states the MPC did not answer)", _skipped_text(s["completeness"])),
+        ("deadline misses", _fmt(s.deadline_misses, "d")),
+        ("fallbacks", _fmt(s.fallbacks, "d")),
+        ("not converged", _fmt(s.not_converged, "d")),
+        ("stale ticks (simulator stepped without a fresh command)", _fmt(s.stale_ticks, "d")),
+        ("skipped ticks (states the MPC did not answer)", _skipped_text(s.completeness)),
         (
             "complete",
-            "yes" if s["complete"] else "**NO**: " + "; ".join(s["completeness"]["problems"]),
+            "yes" if s.complete else "**NO**: " + "; ".join(s.completeness["problems"]),
         ),
     ]
     lines = [
         "# quad2d run report",
         "",
-        f"Bag `{s['bag']}` ({s['storage'] or 'unknown storage'}), namespace `{ns}`, "
-        f"reference `{s['reference_mode']}`.",
+        f"Bag `{s.bag}` ({s.storage or 'unknown storage'}), namespace `{ns}`, "
+        f"reference `{s.reference_mode}`.",
         "",
         "| quantity | value |",
         "|---|---|",
@@ -400,8 +481,8 @@ def summary_markdown(s: dict) -> str:
         "| topic | type | messages |",
         "|---|---|---|",
         *(
-            f"| `{topic}` | `{s['topic_types'].get(topic, '')}` | {count} |"
-            for topic, count in sorted(s["topic_counts"].items())
+            f"| `{topic}` | `{s.topic_types.get(topic, '')}` | {count} |"
+            for topic, count in sorted(s.topic_counts.items())
         ),
         "",
     ]
