@@ -163,12 +163,15 @@ class SimulatorStepper:
         self.fresh_command = True
         return False
 
-    def on_push(self, step: int, dv: np.ndarray) -> bool:
+    def on_push(
+        self, step: int, dv: np.ndarray, read_error: InvalidInputError | None = None
+    ) -> bool:
         """A push ``dv = (dvx, dvy, domega)`` stamped for ``step``, as read (unchecked).
 
-        The same push again (re-sent for a re-sent state) is taken, or refused,
-        once.  Returns True when the lockstep hand-shake should look again (the
-        push arrived, taken or refused).
+        ``read_error``: why the message could not be read (it names the field),
+        refused with that reason.  The same push again (re-sent for a re-sent
+        state) is taken, or refused, once.  Returns True when the lockstep
+        hand-shake should look again (the push arrived, taken or refused).
         """
         raw = np.asarray(dv, dtype=float).reshape(-1)
         key = (step, raw.tobytes())
@@ -176,6 +179,8 @@ class SimulatorStepper:
             return False
         self._received_pushes.add(key)
         try:
+            if read_error is not None:
+                raise read_error
             push = validate_disturbance(raw, self.config["max_push"])
             lead = step - self.core.step_index
             if lead * self.core.params.dt > MAX_PUSH_LEAD_S:
@@ -312,15 +317,15 @@ class SimulatorStepper:
         return self.finished
 
     def _send_state(self) -> None:
-        self._sent_at = self.clock()
         self.ports.send_state(resend=False)
+        self._sent_at = self.clock()
 
     def _resend_state(self) -> None:
         """The unanswered state again (the MPC answers a stamp once; a reader that
         matched late gets it now instead of at the writer's next heartbeat)."""
+        self.ports.send_state(resend=True)
         self._sent_at = self.clock()
         self.resent_states += 1
-        self.ports.send_state(resend=True)
 
     def _send_status(self) -> None:
         self.ports.send_status()
@@ -356,9 +361,12 @@ class SimulatorStepper:
             return self.core.step_index
         return None
 
-    def status(self) -> tuple[int, str]:
-        """Level and message: a crash is ERROR, whatever else holds; it leads the message."""
-        level, message = self._flight_status(self.command_age())
+    def status(self, age: float | None = None) -> tuple[int, str]:
+        """Level and message (``age``: of the last valid command, s; now if None).
+
+        A crash is ERROR, whatever else holds; it leads the message.
+        """
+        level, message = self._flight_status(self.command_age() if age is None else age)
         g = self.core.ground_state
         if not g.crashed:
             return level, message
@@ -407,7 +415,8 @@ class SimulatorStepper:
 
     def report(self) -> tuple[int, str, dict[str, Any]]:
         """Level, message and the key values of the status about to be sent."""
-        level, message = self.status()
+        age = self.command_age()  # one reading: the message and the value agree
+        level, message = self.status(age)
         self._last_level = level
         push_step = self.awaited_push()
         c = self.core.counters
@@ -426,7 +435,7 @@ class SimulatorStepper:
             "disturbances_applied": c.disturbances_applied,
             "rejected_disturbances": c.rejected_disturbances,
             "late_disturbances": self.late_disturbances,
-            "seconds_since_command": self.command_age(),
+            "seconds_since_command": age,
             "awaited_push_step": -1 if push_step is None else push_step,
             "finished": self.finished,
             **self._ground_values(),

@@ -120,7 +120,9 @@ class Observer(Node):
         self.state_msgs: dict[int, Odometry] = {}  # step -> its (last) state message
         self.thrusts: list[Float64MultiArray] = []
         self.pushes: list[tuple[int, np.ndarray]] = []  # (step of the stamp, push)
+        self.push_stamps_ns: list[int] = []  # the pushes' exact stamps, in arrival order
         self.markers: dict[int, MarkerArray] = {}  # step -> markers sent with that state
+        self.marker_steps: list[int] = []  # the step of every marker array, in arrival order
         self.plans: dict[int, Path] = {}  # step of the state answered -> the plan
         self.sim_diag: list[Diag] = []
         self.mpc_diag: list[Diag] = []
@@ -154,9 +156,12 @@ class Observer(Node):
 
     def _push(self, msg: TwistStamped) -> None:
         self.pushes.append((self.step_of(msg.header.stamp), msg_to_disturbance(msg)))
+        self.push_stamps_ns.append(time_to_nanoseconds(msg.header.stamp))
 
     def _markers(self, msg: MarkerArray) -> None:
-        self.markers[self.step_of(msg.markers[0].header.stamp)] = msg
+        step = self.step_of(msg.markers[0].header.stamp)
+        self.markers[step] = msg
+        self.marker_steps.append(step)
 
     def _plan(self, msg: Path) -> None:
         self.plans[self.step_of(msg.header.stamp)] = msg

@@ -80,6 +80,8 @@ def run_graph(
                 "unexpected": sim.stepper.unexpected_commands,
                 "mpc_counters": counters,
                 "markers": dict(recorder.markers),
+                "marker_steps": list(recorder.marker_steps),
+                "push_stamps_ns": list(recorder.push_stamps_ns),
             }
         finally:
             executor.shutdown()
@@ -102,7 +104,8 @@ def test_every_state_answered_once_and_commands_in_bounds(graph_run):
     assert graph_run["unexpected"] == 0 and graph_run["mpc_counters"].duplicates == 0
     assert np.all(np.isfinite(u)) and u.min() >= 0.0 and u.max() <= 10.0
     # The disturbance node answers state 300 too; that push is never applied.
-    assert [step for step, _ in graph_run["pushes"]] == list(range(0, STEPS + 1, 25))
+    expected = [int(round(k * 0.04e9)) for k in range(0, STEPS + 1, 25)]
+    assert graph_run["push_stamps_ns"] == expected  # the answered state's stamp, exactly
     assert graph_run["sim_counters"].disturbances_applied == STEPS // 25
 
 
@@ -137,7 +140,7 @@ def test_markers_show_the_applied_thrusts(graph_run):
     from quad2d_sim.geometry import THRUST_ARROW_SCALE
 
     markers, u = graph_run["markers"], graph_run["thrusts"]
-    assert sorted(markers) == list(range(STEPS + 1))  # one array per state
+    assert graph_run["marker_steps"] == list(range(STEPS + 1))  # one array per state
     for k in (1, 57, 200):  # the markers of state k show the command from state k-1
         arrows = {m.id: m for m in markers[k].markers}
         for marker_id, thrust in ((THRUST1_ID, u[k - 1, 0]), (THRUST2_ID, u[k - 1, 1])):

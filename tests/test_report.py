@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pytest
@@ -321,7 +321,8 @@ def test_build_report_writes_every_file_and_the_right_numbers(sim_bag, tmp_path)
     assert set(s.files) == expected
     for name in expected - {"summary.json", "summary.md"}:
         assert _png_ok(out / name), name
-    assert json.loads((out / "summary.json").read_text()) == s.to_dict()
+    written = json.loads((out / "summary.json").read_text())
+    assert written == s.to_dict() and list(written) == [f.name for f in fields(RunSummary)]
 
     # Tracking figures: loop_metrics on the arrays that were written.
     x_ref = loop_reference(0, run.x.shape[0])

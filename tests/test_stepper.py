@@ -8,6 +8,7 @@ messages refused by the real node over DDS.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import asdict
 
@@ -298,6 +299,18 @@ def test_a_push_re_sent_after_its_refusal_is_not_counted_twice():
     assert sim.on_push(0, np.array([5.0, 0.0, 0.0]))
     assert not sim.on_push(0, np.array([5.0, 0.0, 0.0]))
     assert sim.core.counters.rejected_disturbances == 1
+
+
+def test_a_push_that_could_not_be_read_is_refused_with_its_reason(caplog):
+    sim, _, _ = make("lockstep")
+    start(sim)
+    error = InvalidInputError("disturbance message: non-finite value(s): twist.linear.x=nan")
+    with caplog.at_level(logging.WARNING, logger="quad2d.simulator"):
+        assert sim.on_push(0, np.array([math.nan, 0.0, 0.0]), error)
+        assert not sim.on_push(0, np.array([math.nan, 0.0, 0.0]), error)  # once
+    assert caplog.text.count("disturbance rejected") == 1 and "twist.linear.x=nan" in caplog.text
+    assert sim.core.counters.rejected_disturbances == 1 and not sim.pushes
+    assert sim.advance() is False and sim.core.step_index == 0  # no command yet
 
 
 def test_lockstep_hand_shake_takes_a_refused_or_re_sent_push_as_arrived():

@@ -41,7 +41,11 @@ __all__ = [
     "animate",
     "plot_controls",
     "plot_convergence",
+    "plot_costs",
     "plot_path",
+    "plot_solve_histogram",
+    "plot_solve_times",
+    "plot_sqp_iterations",
     "plot_states",
     "reference_corners",
     "rotor_geometry",
@@ -300,6 +304,17 @@ def _ground_and_limits(points: np.ndarray, margin: float) -> tuple[tuple, tuple]
     return (centre[0] - half, centre[0] + half), (centre[1] - half, centre[1] + half)
 
 
+def _finish_plot(fig, ax, out_path: Path, ylabel: str, title: str, legend: bool = True) -> Path:
+    """Label, grid and legend of a plot, saved at 100 dpi."""
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.4)
+    if legend:
+        ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return save_figure(fig, out_path, dpi=100)
+
+
 def plot_path(
     x: np.ndarray, x_ref: np.ndarray | None, out_path: str | Path, title: str = ""
 ) -> Path:
@@ -341,12 +356,7 @@ def plot_path(
     ax.set_ylim(*ylim)
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("$p_x$ [m]")
-    ax.set_ylabel("$p_y$ [m]")
-    ax.set_title(title or "path")
-    ax.grid(True, alpha=0.4)
-    ax.legend(loc="best", fontsize="small")
-    fig.tight_layout()
-    return save_figure(fig, out, dpi=100)
+    return _finish_plot(fig, ax, out, "$p_y$ [m]", title or "path")
 
 
 # --------------------------------------------------------------------------- animation
@@ -478,17 +488,6 @@ def animate(
 # ------------------------------------------------------- the MPC's ticks (bag reports)
 
 
-def _save_tick_plot(fig, ax, out_path: Path, ylabel: str, title: str, legend: bool = True) -> Path:
-    """Label, grid and legend of a per-tick plot, saved at 100 dpi."""
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(True, alpha=0.4)
-    if legend:
-        ax.legend(loc="best", fontsize="small")
-    fig.tight_layout()
-    return save_figure(fig, out_path, dpi=100)
-
-
 def plot_solve_times(
     t: np.ndarray,
     solve_ms: np.ndarray,
@@ -507,7 +506,7 @@ def plot_solve_times(
             ax.plot(t[over], solve_ms[over], "x", color="tab:red", label="over budget")
     ax.set_xlabel("time [s]")
     ax.set_ylim(bottom=0.0)
-    return _save_tick_plot(fig, ax, out_path, "solve time [ms]", "MPC solve time per tick")
+    return _finish_plot(fig, ax, out_path, "solve time [ms]", "MPC solve time per tick")
 
 
 def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path) -> Path:
@@ -521,7 +520,7 @@ def plot_solve_histogram(solve_ms: np.ndarray, budget_ms: float, out_path: Path)
     if budget_ms > 0:
         ax.axvline(budget_ms, color="tab:red", label="budget")
     ax.set_xlabel("solve time [ms]")
-    return _save_tick_plot(fig, ax, out_path, "ticks", "MPC solve times")
+    return _finish_plot(fig, ax, out_path, "ticks", "MPC solve times")
 
 
 def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -> Path:
@@ -530,7 +529,7 @@ def plot_sqp_iterations(t: np.ndarray, iterations: np.ndarray, out_path: Path) -
     ax.step(t, iterations, where="post", color="tab:blue")
     ax.set_xlabel("time [s]")
     ax.set_ylim(bottom=0.0)
-    return _save_tick_plot(
+    return _finish_plot(
         fig, ax, out_path, "SQP iterations", "SQP iterations per tick", legend=False
     )
 
@@ -547,4 +546,4 @@ def plot_costs(
     draw_events(ax, events)
     ax.set_xlabel("time [s]")
     title = "MPC cost per tick (the SQP's objective over the horizon)"
-    return _save_tick_plot(fig, ax, out_path, "cost", title)
+    return _finish_plot(fig, ax, out_path, "cost", title)

@@ -4,7 +4,8 @@ Used by ``quad2d-demo``, the process tests and the benchmarks (no rclpy
 here: the children import it).  Every
 child gets its own DDS domain, localhost discovery unless the caller's
 environment says otherwise, and its ROS home and log folder under the run's
-folder; its output goes to ``<name>.log`` there.
+folder; its output goes to ``<name>.log`` there (``/`` in a name, e.g.
+``robot1/mpc``, becomes ``_``).
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ def ros_env(
     return env
 
 
+def log_file(log_dir: Path, name: str) -> Path:
+    """Where the child ``name`` writes its output (``robot1/mpc`` -> ``robot1_mpc.log``)."""
+    return Path(log_dir) / f"{name.strip('/').replace('/', '_')}.log"
+
+
 class NodeProcess:
     """One child process running ``python -m <module> <args>``, its output in a log file."""
 
@@ -54,7 +60,7 @@ class NodeProcess:
         cwd: Path | None = None,
     ):
         self.name = name
-        self.log_path = Path(log_dir) / f"{name.strip('/').replace('/', '_')}.log"  # ns/node
+        self.log_path = log_file(log_dir, name)
         with open(self.log_path, "w") as log:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", module, *args],
@@ -114,6 +120,9 @@ class ProcessGroup:
         self.children: dict[str, NodeProcess] = {}
 
     def start(self, name: str, module: str, *args: str) -> NodeProcess:
+        log = log_file(self.log_dir, name)
+        if any(c.log_path == log for n, c in self.children.items() if n != name):
+            raise ValueError(f"{name!r}: another child of this run writes {log}")
         child = NodeProcess(name, module, args, self.env, self.log_dir, self.cwd)
         self.children[name] = child
         return child

@@ -26,6 +26,7 @@ from quad2d_msgs_util import (
     diagnostic_array,
     diagnostic_status,
     disturbance_values,
+    msg_to_disturbance,
     msg_to_thrust,
     quadrotor_markers,
     state_to_odometry,
@@ -105,7 +106,12 @@ class SimulatorNode(Node):
 
     def _on_disturbance(self, msg: TwistStamped) -> None:
         step = step_of_stamp(time_to_nanoseconds(msg.header.stamp), self.core.params.dt)
-        if self.stepper.on_push(step, disturbance_values(msg)):
+        read_error = None
+        try:
+            msg_to_disturbance(msg)  # refuses a non-finite field by its name
+        except InvalidInputError as exc:
+            read_error = exc
+        if self.stepper.on_push(step, disturbance_values(msg), read_error):
             self._advance_gc.trigger()
 
     # ------------------------------------------------- SimulatorPorts (out)
