@@ -48,7 +48,10 @@ def log_file(log_dir: Path, name: str) -> Path:
 
 
 class NodeProcess:
-    """One child process running ``python -m <module> <args>``, its output in a log file."""
+    """One child process running ``python -m <module> <args>``, its output in a log file.
+
+    ``prefix`` goes in front of the command, e.g. ``ip netns exec NS`` to run the
+    node on a test host (tests/netns.py)."""
 
     def __init__(
         self,
@@ -58,12 +61,13 @@ class NodeProcess:
         env: Mapping[str, str],
         log_dir: Path,
         cwd: Path | None = None,
+        prefix: Iterable[str] = (),
     ):
         self.name = name
         self.log_path = log_file(log_dir, name)
         with open(self.log_path, "w") as log:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", module, *args],
+                [*prefix, sys.executable, "-m", module, *args],
                 env=dict(env),
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -119,11 +123,21 @@ class ProcessGroup:
         self.cwd = cwd
         self.children: dict[str, NodeProcess] = {}
 
-    def start(self, name: str, module: str, *args: str) -> NodeProcess:
+    def start(
+        self,
+        name: str,
+        module: str,
+        *args: str,
+        prefix: Iterable[str] = (),
+        env: Mapping[str, str] | None = None,
+    ) -> NodeProcess:
+        """Start ``python -m module args`` (behind ``prefix``; ``env`` instead of the group's)."""
         log = log_file(self.log_dir, name)
         if any(c.log_path == log for n, c in self.children.items() if n != name):
             raise ValueError(f"{name!r}: another child of this run writes {log}")
-        child = NodeProcess(name, module, args, self.env, self.log_dir, self.cwd)
+        child = NodeProcess(
+            name, module, args, self.env if env is None else env, self.log_dir, self.cwd, prefix
+        )
         self.children[name] = child
         return child
 
