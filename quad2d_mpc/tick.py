@@ -1,7 +1,9 @@
 """The MPC node's logic without the messages: one :class:`MPCTicker` per controller.
 
 Maps a state's stamp to the reference step, answers each step once, resets
-the warm start when time jumps backwards, and applies the tick budget:
+the warm start when time jumps backwards (a restarted simulator), does not
+answer a state older than the newest one answered (a late one), and applies
+the tick budget:
 iterations only in lockstep (machine-independent results), wall time as
 well in realtime.
 """
@@ -19,6 +21,11 @@ from quad2d_sim.simulation import step_of_stamp
 
 # Beyond this many steps without a state, theta is unwrapped against the reference.
 MAX_UNWRAP_GAP = 25
+# A state at most this many steps older than the newest answered one is *late*
+# (delayed on its way, or from a second path) and is not answered: its command
+# would reach the simulator after the newer state's.  Step 0, or a state further
+# back, is a restarted simulator: the warm start is reset and it is answered.
+MAX_LATE_STEPS = 25
 
 
 @dataclass
@@ -30,6 +37,7 @@ class TickCounters:
     fallbacks: int = 0
     not_converged: int = 0
     rejected_states: int = 0
+    late_states: int = 0
 
 
 @dataclass
@@ -78,14 +86,30 @@ class MPCTicker:
                 return self._last_theta + self._last_omega * self.controller.params.dt * gap
         return float(self.controller.reference(step, 1)[0, THETA])
 
+    @property
+    def last_step(self) -> int | None:
+        """The step of the newest state answered (None before the first)."""
+        return self._last_step
+
     def is_duplicate(self, stamp_ns: int) -> bool:
         return self._last_step is not None and self.step_of(stamp_ns) == self._last_step
 
+    def is_late(self, stamp_ns: int) -> bool:
+        """A state older than the newest answered, by 1..MAX_LATE_STEPS steps, not step 0."""
+        if self._last_step is None:
+            return False
+        step = self.step_of(stamp_ns)
+        return step > 0 and 0 < self._last_step - step <= MAX_LATE_STEPS
+
     def on_state(self, stamp_ns: int, x: np.ndarray) -> TickResult | None:
-        """Answer the state ``x`` (theta unwrapped) stamped ``stamp_ns``; None for a duplicate."""
+        """Answer the state ``x`` (theta unwrapped) stamped ``stamp_ns``; None for a
+        duplicate or a late state (counted; see :data:`MAX_LATE_STEPS`)."""
         step = self.step_of(stamp_ns)
         if self._last_step is not None and step == self._last_step:
             self.counters.duplicates += 1
+            return None
+        if self.is_late(stamp_ns):
+            self.counters.late_states += 1
             return None
         jump = self._last_step is not None and step < self._last_step
         if jump:

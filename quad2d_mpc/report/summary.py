@@ -112,6 +112,9 @@ class RunSummary:
     complete: bool
     out_dir: str
     files: list[str] = field(default_factory=list)  # what the report wrote, by name
+    # late messages (docs/two_hosts.md); None where the bag does not say
+    late_states: int | None = None  # the MPC's count: older than the newest, not answered
+    late_commands: int | None = None  # recorded after the state following theirs
 
     def to_dict(self) -> dict:
         """The summary as ``summary.json`` holds it."""
@@ -121,6 +124,35 @@ class RunSummary:
     def read(cls, path: str | Path) -> RunSummary:
         """A ``summary.json`` read back."""
         return cls(**json.loads(Path(path).read_text()))
+
+
+def late_commands(run: Run, dt: float) -> int | None:
+    """Commands recorded after the state that follows the one they answer.
+
+    The thrust message has no stamp (design §6); the MPC's tick status names the
+    step it answered and carries the command (``u1``, ``u2``, exact: floats are
+    written with ``repr``), so each recorded command is matched to the tick that
+    sent those values (a repeat for a re-sent state matches the same tick).  A
+    command answering state k recorded after state k + 1 was is *late*: a
+    realtime simulator holds it for a later state than its own.  Meaningful with
+    the recorder on the simulator's host.  Commands whose tick status was not
+    recorded are left out; None without any tick status.
+    """
+    step_of: dict[tuple[float, float], int] = {}
+    for record in run.mpc_diagnostics():
+        u = (record.number("u1"), record.number("u2"))
+        step = record.number("step")
+        if math.isfinite(step) and all(math.isfinite(v) for v in u):
+            step_of.setdefault(u, int(step))
+    if not step_of:
+        return None
+    arrival = dict(zip(run.steps(dt).tolist(), run.state_receive_times.tolist()))
+    late = 0
+    for u, received in zip(run.commands.tolist(), run.command_receive_times.tolist()):
+        step = step_of.get((u[0], u[1]))
+        following = None if step is None else arrival.get(step + 1)
+        late += int(following is not None and received > following)
+    return late
 
 
 def _held_commands(run: Run, hover: float) -> np.ndarray:
@@ -366,6 +398,8 @@ def build_report(
         completeness=asdict(check),
         complete=check.complete,
         out_dir=str(out),
+        late_states=_counter(mpc_last, "late_states"),
+        late_commands=late_commands(run, dt),
     )
     json_path, md_path = out / "summary.json", out / "summary.md"
     written += [json_path, md_path]
@@ -462,6 +496,8 @@ def summary_markdown(s: RunSummary) -> str:
         ("fallbacks", _fmt(s.fallbacks, "d")),
         ("not converged", _fmt(s.not_converged, "d")),
         ("stale ticks (simulator stepped without a fresh command)", _fmt(s.stale_ticks, "d")),
+        ("late states (older than the newest; not answered)", _fmt(s.late_states, "d")),
+        ("late commands (recorded after the next state)", _fmt(s.late_commands, "d")),
         ("skipped ticks (states the MPC did not answer)", _skipped_text(s.completeness)),
         (
             "complete",

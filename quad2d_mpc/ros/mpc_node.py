@@ -312,6 +312,16 @@ class MpcNode(Node):
         if ticker.is_duplicate(stamp_ns):
             ticker.counters.duplicates += 1
             return
+        if ticker.is_late(stamp_ns):  # not answered: a newer state's command is out already
+            ticker.counters.late_states += 1
+            self._publish_diagnostics(
+                stamp_ns,
+                LEVEL_WARN,
+                f"late state (step {ticker.step_of(stamp_ns)}, newest answered "
+                f"{ticker.last_step}): not answered",
+                self._counter_values(),
+            )
+            return
         try:
             if stamp_ns < 0:  # no reference step before sim time 0
                 raise InvalidInputError(f"state stamp is negative ({stamp_ns} ns)")
@@ -344,6 +354,7 @@ class MpcNode(Node):
             "time_jumps": c.time_jumps,
             "rejected_states": c.rejected_states,
             "duplicate_states": c.duplicates,
+            "late_states": c.late_states,
             "ticks": c.ticks,
         }
 
