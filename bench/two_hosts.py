@@ -90,7 +90,13 @@ def drive(args) -> int:
     from std_msgs.msg import Float64MultiArray
 
     from quad2d_msgs_util import diagnostic_values, time_to_nanoseconds
-    from quad2d_sim.ros.common import CONTROL_QOS, DIAGNOSTICS_TOPIC, STATE_TOPIC, THRUST_TOPIC
+    from quad2d_sim.ros.common import (
+        CONTROL_QOS,
+        DIAGNOSTICS_TOPIC,
+        STATE_TOPIC,
+        THRUST_TOPIC,
+        loop_reader_qos,
+    )
 
     lockstep = args.mode == "lockstep"
     ctx = Context()
@@ -117,8 +123,12 @@ def drive(args) -> int:
             elif status.name.endswith("quad2d_recorder"):
                 seen["recorder"] = values
 
-    node.create_subscription(Odometry, STATE_TOPIC, on_state, CONTROL_QOS)
-    node.create_subscription(Float64MultiArray, THRUST_TOPIC, on_thrust, CONTROL_QOS)
+    # The observer reads state and thrust as the simulator reads the thrust (same
+    # host, same QoS): its arrivals are the simulator's.
+    chosen = [p.split(":=", 1)[1] for p in args.sim_param if p.startswith("command_reliability")]
+    loop_qos = loop_reader_qos((chosen or ["auto"])[-1], lockstep, CONTROL_QOS.depth)
+    node.create_subscription(Odometry, STATE_TOPIC, on_state, loop_qos)
+    node.create_subscription(Float64MultiArray, THRUST_TOPIC, on_thrust, loop_qos)
     node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, QoSProfile(depth=200))
 
     def spin_until(cond, timeout: float) -> bool:
@@ -365,15 +375,24 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
     arrival: dict[int, int] = {}
     for step, _src, rcv in observed["states"]:
         arrival.setdefault(step, rcv)
-    thrust_src = np.array([s for s, _ in observed["thrusts"]], dtype=np.int64)
-    thrust_rcv = np.array([r for _, r in observed["thrusts"]], dtype=np.int64)
-    round_trip, transport, late = [], [], []
+    thrusts = sorted(observed["thrusts"])  # by source time: the MPC's order
+    thrust_src = np.array([s for s, _ in thrusts], dtype=np.int64)
+    thrust_rcv = np.array([r for _, r in thrusts], dtype=np.int64)
+    round_trip, transport, late, lost = [], [], [], []
     answered: set[int] = set()
-    for src, values in observed["mpc"]:
+    previous = -1
+    for src, values in sorted(observed["mpc"], key=lambda item: item[0]):
         step = int(values["step"])
         answered.add(step)
-        i = int(np.searchsorted(thrust_src, src, side="right")) - 1  # published just before
-        if i < 0 or step not in arrival:
+        # its thrust was published just before it (after the previous tick's status);
+        # none in between: that command never reached host A
+        i = int(np.searchsorted(thrust_src, src, side="right")) - 1
+        first_after_previous = int(np.searchsorted(thrust_src, previous, side="right"))
+        previous = src
+        if i < first_after_previous:
+            lost.append(step)
+            continue
+        if step not in arrival:
             continue
         rt = (thrust_rcv[i] - arrival[step]) * 1e-6
         round_trip.append(rt)
@@ -392,6 +411,7 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
         "answered": len(answered),
         "never": sorted(set(range(steps + 1)) - answered),
         "late": late,
+        "commands_lost": lost,
         "round_trip_ms": stats(round_trip),
         "transport_ms": stats([t for t in transport if math.isfinite(t)]),
         "stale_ticks": int(sim.get("stale_ticks", -1)),
@@ -418,7 +438,8 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
 
 def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) -> str:
     header = [
-        "scenario", "mode", "states answered / published", "answered late", "never",
+        "scenario", "mode", "states answered / published", "answered late", "answer lost",
+        "never",
         "round trip ms median / p99", "minus solve ms median / p99", "stale ticks",
         "MPC late states", "link drops (iptables / tbf)", "flips", "RMSE m",
         "DDS ping-pong ms median / p99 (lost)",
@@ -434,7 +455,7 @@ def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) 
             drops = f"{ipt} / {tbf}"
         rows.append([
             r["scenario"], r["mode"], f"{r['answered']} / {r['states_seen']}", len(r["late"]),
-            len(r["never"]), f"{fmt(rt['median'])} / {fmt(rt['p99'])}",
+            len(r["commands_lost"]), len(r["never"]), f"{fmt(rt['median'])} / {fmt(rt['p99'])}",
             f"{fmt(tr['median'])} / {fmt(tr['p99'])}", r["stale_ticks"], r["late_states"], drops,
             fmt(r.get("flips")), fmt(r.get("rmse_m"), 3),
             (f"{fmt(r['ping_ms']['median'], 3)} / {fmt(r['ping_ms']['p99'], 3)} "

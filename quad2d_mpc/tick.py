@@ -38,6 +38,7 @@ class TickCounters:
     not_converged: int = 0
     rejected_states: int = 0
     late_states: int = 0
+    repeated_answers: int = 0  # realtime: the last command sent again for a re-sent state
 
 
 @dataclass

@@ -109,6 +109,23 @@ def wait_for_subscribers_spec(
     )
 
 
+# The control loop's own readers: "auto" is reliable in lockstep, best effort in
+# realtime (quad2d_sim.ros.common.loop_reader_qos; why: docs/two_hosts.md).
+LOOP_RELIABILITY_CHOICES = ("auto", "reliable", "best_effort")
+
+
+def loop_reliability_spec(name: str, topic: str) -> ParamSpec:
+    """The read-only reliability choice of the node's ``topic`` reader."""
+    return ParamSpec(
+        name,
+        "auto",
+        f"{topic} reader: auto (reliable in lockstep, best effort in realtime), "
+        "reliable or best_effort",
+        choices=LOOP_RELIABILITY_CHOICES,
+        read_only=True,
+    )
+
+
 def model_param_specs() -> list[ParamSpec]:
     """The physical parameters every node that models the quadrotor declares."""
     d = QuadrotorParams()

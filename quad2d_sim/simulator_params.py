@@ -15,6 +15,7 @@ from quad2d_sim.model import PY, STATE_DIM
 from quad2d_sim.params import (
     ParamSpec,
     config_from,
+    loop_reliability_spec,
     model_param_specs,
     params_from,
     wait_for_subscribers_spec,
@@ -82,6 +83,7 @@ def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpe
             1e-3,
             3600.0,
         ),
+        loop_reliability_spec("command_reliability", "quad2d/thrust"),
         ParamSpec("publish_markers", True, "publish quad2d/markers (body, rotors, thrusts)"),
         ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
         *ground_param_specs(),

@@ -155,7 +155,7 @@ class NetnsLab:
         out["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
         return out
 
-    def delay(self, host: int, rate_mbit: float, latency_ms: float, overfill: float = 1.03):
+    def delay(self, host: int, rate_mbit: float, latency_ms: float, overfill: float = 1.01):
         """Queueing delay of about ``latency_ms`` on ``host``'s veth, out of it.
 
         tbf at ``rate_mbit`` with a queue of ``latency_ms`` (its byte limit),
@@ -165,7 +165,7 @@ class NetnsLab:
         name = self.names[host]
         _run(
             "tc", "-n", name, "qdisc", "replace", "dev", dev, "root", "tbf",
-            "rate", f"{rate_mbit}mbit", "burst", "16kb", "latency", f"{latency_ms}ms",
+            "rate", f"{rate_mbit}mbit", "burst", "5kb", "latency", f"{latency_ms}ms",
         )  # fmt: skip
         peer = self.address(1 if host == 0 else 0)
         bits = rate_mbit * 1e6 * overfill

@@ -15,7 +15,6 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
@@ -53,22 +52,18 @@ from quad2d_sim.ros.common import (
     ParameterSet,
     ParamSpec,
     enough_subscribers,
+    loop_reader_qos,
+    loop_reliability_spec,
     model_param_specs,
     params_from,
     run_node,
     wait_for_subscribers_spec,
 )
 
-# The state topic's QoS (CONTROL_QOS) with a reader queue of one: the MPC answers
-# the newest state.  States queued while the node was busy or still connecting
-# (a burst of the backlog arrives when a running simulator matches late) would
-# otherwise be answered one by one, each command for a state long gone.
-NEWEST_STATE_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+# The state reader keeps one sample: the MPC answers the newest state.  States
+# queued while the node was busy or still connecting (a burst of the backlog
+# arrives when a running simulator matches late) would otherwise be answered one
+# by one, each command for a state long gone.  Its reliability: loop_reader_qos.
 
 
 def mpc_param_specs() -> list[ParamSpec]:
@@ -172,6 +167,7 @@ def mpc_param_specs() -> list[ParamSpec]:
             choices=("auto", *solver_choices()),
         ),
         wait_for_subscribers_spec(THRUST_TOPIC, "answer states"),
+        loop_reliability_spec("state_reliability", STATE_TOPIC),
     ]
 
 
@@ -260,7 +256,10 @@ class MpcNode(Node):
         self.reference_pub = self.create_publisher(Path, REFERENCE_TOPIC, DEFAULT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
         self._solve_gc = self.create_guard_condition(self._solve_pending)
-        self.create_subscription(Odometry, STATE_TOPIC, self._on_state, NEWEST_STATE_QOS)
+        self._last_command = None  # realtime: sent again for a re-sent state
+        values = self._params.values
+        state_qos = loop_reader_qos(values["state_reliability"], values["lockstep"], 1)
+        self.create_subscription(Odometry, STATE_TOPIC, self._on_state, state_qos)
         # A command published before the simulator's subscription has matched
         # would be lost and stall a lockstep run: hold the state until then.
         self.create_timer(0.02, self._retry_unmatched)
@@ -311,6 +310,13 @@ class MpcNode(Node):
         stamp_ns = time_to_nanoseconds(msg.header.stamp)
         if ticker.is_duplicate(stamp_ns):
             ticker.counters.duplicates += 1
+            # Realtime: a re-sent state (state 0, until the simulator has its first
+            # command) gets the same command again; with a best-effort thrust reader
+            # the first one may have been lost, and the simulator would wait forever.
+            # Lockstep answers a stamp once (its reliable hand-shake counts extras).
+            if not self._params.values["lockstep"] and self._last_command is not None:
+                ticker.counters.repeated_answers += 1
+                self.thrust_pub.publish(thrust_to_msg(self._last_command))
             return
         if ticker.is_late(stamp_ns):  # not answered: a newer state's command is out already
             ticker.counters.late_states += 1
@@ -337,6 +343,7 @@ class MpcNode(Node):
         if tick is None:
             return
         out = tick.output
+        self._last_command = out.command
         self.thrust_pub.publish(thrust_to_msg(out.command))
         t0 = stamp_ns * 1e-9
         dt = ticker.controller.params.dt
@@ -355,6 +362,7 @@ class MpcNode(Node):
             "rejected_states": c.rejected_states,
             "duplicate_states": c.duplicates,
             "late_states": c.late_states,
+            "repeated_answers": c.repeated_answers,
             "ticks": c.ticks,
         }
 

@@ -39,7 +39,9 @@ from quad2d_msgs_util.topics import (  # noqa: F401 - the nodes take the names f
 )
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.params import (  # noqa: F401 - the nodes take them from here
+    LOOP_RELIABILITY_CHOICES,
     ParamSpec,
+    loop_reliability_spec,
     model_param_specs,
     params_from,
     wait_for_subscribers_spec,
@@ -54,6 +56,29 @@ CONTROL_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
+
+# The control loop's own readers (the MPC's state reader, the simulator's thrust
+# reader): reliable in lockstep, where a lost sample would stall the hand-shake;
+# best effort in realtime, where a lost sample is superseded by the next one 40 ms
+# later anyway, while a reliable reader holds every later sample back until the
+# lost one is repaired -- on a lossy link between two hosts that took up to
+# seconds and crashed the loop (docs/two_hosts.md).  Either matches our reliable
+# writers.  ``reliability``: "auto" (by the mode), "reliable" or "best_effort".
+
+
+def loop_reader_qos(reliability: str, lockstep: bool, depth: int) -> QoSProfile:
+    """The QoS of a control-loop reader (see LOOP_RELIABILITY_CHOICES)."""
+    if reliability not in LOOP_RELIABILITY_CHOICES:
+        raise ValueError(f"reliability must be one of {LOOP_RELIABILITY_CHOICES}")
+    reliable = lockstep if reliability == "auto" else reliability == "reliable"
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
 # /clock, /diagnostics, paths: the ROS defaults (reliable, depth 10); a
 # best-effort /clock subscriber (rclpy's time source) is compatible.
 DEFAULT_QOS = QoSProfile(depth=10)

@@ -43,6 +43,7 @@ from quad2d_sim.ros.common import (
     STATE_TOPIC,
     THRUST_TOPIC,
     ParameterSet,
+    loop_reader_qos,
     run_node,
 )
 from quad2d_sim.simulation import step_of_stamp
@@ -63,8 +64,11 @@ class SimulatorNode(Node):
         self.clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, DEFAULT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, MARKER_TOPIC, DEFAULT_QOS)
+        thrust_qos = loop_reader_qos(
+            cfg["command_reliability"], cfg["mode"] == "lockstep", CONTROL_QOS.depth
+        )
         self.thrust_sub = self.create_subscription(
-            Float64MultiArray, THRUST_TOPIC, self._on_thrust, CONTROL_QOS
+            Float64MultiArray, THRUST_TOPIC, self._on_thrust, thrust_qos
         )
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
         self.stepper = SimulatorStepper(cfg, self, log=self.get_logger())
