@@ -415,6 +415,7 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
         "round_trip_ms": stats(round_trip),
         "transport_ms": stats([t for t in transport if math.isfinite(t)]),
         "stale_ticks": int(sim.get("stale_ticks", -1)),
+        "superseded_commands": int(sim.get("superseded_commands", -1)),
         "late_states": int(last_mpc.get("late_states", -1)),
         "mpc_deadline_misses": int(last_mpc.get("deadline_misses", -1)),
         "real_time_factor": float(sim.get("real_time_factor", "nan")),
@@ -439,8 +440,8 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
 def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) -> str:
     header = [
         "scenario", "mode", "states answered / published", "answered late", "answer lost",
-        "never",
-        "round trip ms median / p99", "minus solve ms median / p99", "stale ticks",
+        "never", "round trip ms median / p99", "minus solve ms median / p99", "stale ticks",
+        "superseded commands",
         "MPC late states", "link drops (iptables / tbf)", "flips", "RMSE m",
         "DDS ping-pong ms median / p99 (lost)",
     ]  # fmt: skip
@@ -456,7 +457,8 @@ def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) 
         rows.append([
             r["scenario"], r["mode"], f"{r['answered']} / {r['states_seen']}", len(r["late"]),
             len(r["commands_lost"]), len(r["never"]), f"{fmt(rt['median'])} / {fmt(rt['p99'])}",
-            f"{fmt(tr['median'])} / {fmt(tr['p99'])}", r["stale_ticks"], r["late_states"], drops,
+            f"{fmt(tr['median'])} / {fmt(tr['p99'])}", r["stale_ticks"],
+            r["superseded_commands"], r["late_states"], drops,
             fmt(r.get("flips")), fmt(r.get("rmse_m"), 3),
             (f"{fmt(r['ping_ms']['median'], 3)} / {fmt(r['ping_ms']['p99'], 3)} "
              f"({r['ping_lost']})") if "ping_ms" in r else "—",

@@ -115,6 +115,9 @@ class SimulatorStepper:
         self.applied = hover.copy()  # the last command stepped with (after saturation)
         self.stale_ticks = 0
         self.last_stale_step = -1
+        # realtime: commands replaced by a newer one before any step held them (two
+        # in one period: the thrust has no stamp, so one of them was late, or bunched)
+        self.superseded_commands = 0
         self.unexpected_commands = 0
         self.resent_states = 0
         self.late_disturbances = 0  # pushes applied after a later step than their stamp
@@ -159,6 +162,7 @@ class SimulatorStepper:
                 return True
             self.unexpected_commands += 1
             return False
+        self.superseded_commands += int(self.fresh_command)
         self.held_command = np.array(u, dtype=float)
         self.fresh_command = True
         return False
@@ -427,6 +431,7 @@ class SimulatorStepper:
             "real_time_factor": self.real_time_factor(),
             "stale_ticks": self.stale_ticks,
             "last_stale_step": self.last_stale_step,
+            "superseded_commands": self.superseded_commands,
             "clamped_commands": c.clamped_commands,
             "rejected_commands": c.rejected_commands,
             "unexpected_commands": self.unexpected_commands,

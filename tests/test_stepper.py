@@ -381,3 +381,23 @@ def test_the_stepper_runs_without_rclpy():
         "sys.exit(int(any(m.split('.')[0] == 'rclpy' for m in sys.modules)))"
     )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_realtime_counts_commands_superseded_before_a_step_held_them():
+    # Two commands in one period: the thrust has no stamp, so the simulator cannot
+    # tell a late answer from an early one; the newest is held and the other counted.
+    sim, ports, clock = make("realtime")
+    start(sim)
+    u_late, u_new = np.array([2.0, 2.1]), np.array([2.6, 2.5])
+    sim.on_command(u_late)
+    sim.on_command(u_new)
+    before = sim.core.state.copy()
+    clock.now += PARAMS.dt
+    sim.realtime_tick()
+    np.testing.assert_array_equal(sim.core.state, euler_step(before, u_new, PARAMS))
+    assert sim.superseded_commands == 1 and sim.stale_ticks == 0
+    sim.on_command(u_late)  # one per period: nothing superseded
+    clock.now += PARAMS.dt
+    sim.realtime_tick()
+    assert sim.superseded_commands == 1
+    assert sim.report()[2]["superseded_commands"] == 1

@@ -115,6 +115,7 @@ class RunSummary:
     # late messages (docs/two_hosts.md); None where the bag does not say
     late_states: int | None = None  # the MPC's count: older than the newest, not answered
     late_commands: int | None = None  # recorded after the state following theirs
+    superseded_commands: int | None = None  # the simulator's: replaced before a step held them
 
     def to_dict(self) -> dict:
         """The summary as ``summary.json`` holds it."""
@@ -400,6 +401,7 @@ def build_report(
         out_dir=str(out),
         late_states=_counter(mpc_last, "late_states"),
         late_commands=late_commands(run, dt),
+        superseded_commands=_counter(sim_last, "superseded_commands"),
     )
     json_path, md_path = out / "summary.json", out / "summary.md"
     written += [json_path, md_path]
@@ -498,6 +500,10 @@ def summary_markdown(s: RunSummary) -> str:
         ("stale ticks (simulator stepped without a fresh command)", _fmt(s.stale_ticks, "d")),
         ("late states (older than the newest; not answered)", _fmt(s.late_states, "d")),
         ("late commands (recorded after the next state)", _fmt(s.late_commands, "d")),
+        (
+            "superseded commands (two in one realtime period, the older never held)",
+            _fmt(s.superseded_commands, "d"),
+        ),
         ("skipped ticks (states the MPC did not answer)", _skipped_text(s.completeness)),
         (
             "complete",
