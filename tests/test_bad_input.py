@@ -354,12 +354,21 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
         assert mpc.ticker.counters.time_jumps == 0
 
         # The MPC answers the next good state, warm-started as before.
-        _, (level, values) = send_and_expect_answer(odometry(x, 20), "answer to state 20")
+        _, (level, values) = send_and_expect_answer(odometry(x, 40), "answer to state 40")
         assert level != LEVEL_ERROR
-        assert values["step"] == "20" and values["ticks"] == "2"
+        assert values["step"] == "40" and values["ticks"] == "2"
         assert values["rejected_states"] == str(n_rejected) and values["time_jumps"] == "0"
 
-        # A stamp going backwards (a simulator restart): counted, warm start reset,
+        # A state a few steps older than the newest (late): not answered, counted, WARN.
+        n_thrust, n_diag = len(t.thrusts), len(mpc_diag)
+        t.state_pub.publish(odometry(x, 30))
+        g.until(lambda n=n_diag: len(mpc_diag) > n, "diagnostics for a late state")
+        level, values = mpc_diag[-1]
+        assert level == LEVEL_WARN and values["late_states"] == "1", values
+        assert values["ticks"] == "2" and values["time_jumps"] == "0"
+        assert len(t.thrusts) == n_thrust
+
+        # A stamp further back (a simulator restart): counted, warm start reset,
         # answered -- with exactly the command a fresh controller gives.
         x5 = hover_state(0.1, 0.2)
         u, (level, values) = send_and_expect_answer(odometry(x5, 5), "answer to state 5")

@@ -752,7 +752,8 @@ def test_a_stopping_node_waits_for_its_readers_to_acknowledge_but_not_forever(gr
     like one that hangs; the wait gives up after the timeout instead of hanging too.
     """
     g, obs = graph, graph.obs
-    g.start_mpc("mpc")  # a reliable reader of the states
+    # a reliable reader of the states (realtime's default reader is best effort)
+    g.start_mpc("mpc", "state_reliability:=reliable")
     mpc = g.procs["mpc"]
     probe = Node("flush_probe", context=obs.context)
     try:
