@@ -59,7 +59,7 @@ NODES = {
     "simulator": "quad2d_sim.ros.simulator_node",
 }
 START_TIMEOUT = 60.0
-DRAIN_TIMEOUT = 15.0
+DRAIN_TIMEOUT = 5.0  # s; over a lossy link the recorder never holds everything
 
 
 # ---------------------------------------------------------------------- host A
@@ -443,7 +443,7 @@ def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) 
         "never", "round trip ms median / p99", "minus solve ms median / p99", "stale ticks",
         "superseded commands",
         "MPC late states", "link drops (iptables / tbf)", "flips", "RMSE m",
-        "DDS ping-pong ms median / p99 (lost)",
+        "DDS ping-pong ms median / p99 (lost)", "load after",
     ]  # fmt: skip
     rows = []
     for r in results:
@@ -462,6 +462,7 @@ def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) 
             fmt(r.get("flips")), fmt(r.get("rmse_m"), 3),
             (f"{fmt(r['ping_ms']['median'], 3)} / {fmt(r['ping_ms']['p99'], 3)} "
              f"({r['ping_lost']})") if "ping_ms" in r else "—",
+            fmt(r.get("load_after")),
         ])  # fmt: skip
     text = "\n".join(head) + "\n\n" + table(header, rows)
     if lockstep_diff is not None:
@@ -489,6 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None)
     p.add_argument("--pings", type=int, default=0, help="also a DDS ping-pong of this many pings")
     p.add_argument("--ping-period", type=float, default=0.02, help="s between pings")
+    p.add_argument("--repeat", type=int, default=1, help="run the scenarios this many times")
     args = p.parse_args(argv)
     if args.drive:
         return ping(args) if args.pings else drive(args)
@@ -506,16 +508,20 @@ def main(argv: list[str] | None = None) -> int:
         f"random drop {args.loss:.0%} per direction (loss); UDP only on the test hosts"
     )
     results = []
-    for scenario in args.scenarios:
-        print(f"--- {scenario} ({args.mode})", flush=True)
-        results.append(
-            run_scenario(
-                scenario, out / scenario.replace("+", "_"), args.mode, args.steps, args.seed,
+    for rep in range(args.repeat):  # alternating, so a load change hits every scenario
+        for scenario in args.scenarios:
+            print(f"--- {scenario} ({args.mode}) {rep + 1}/{args.repeat}", flush=True)
+            folder = scenario.replace("+", "_") + (f"_{rep + 1}" if args.repeat > 1 else "")
+            run = run_scenario(
+                scenario, out / folder, args.mode, args.steps, args.seed,
                 args.latency_ms, args.loss, args.rate_mbit, args.domain,
                 tuple(args.mpc_param), tuple(args.sim_param), args.pings,
-            )
-        )  # fmt: skip
-    states = {r["scenario"]: r.get("states") for r in results}
+            )  # fmt: skip
+            run["load_after"] = os.getloadavg()[0]
+            if args.repeat > 1:
+                run["scenario"] += f" #{rep + 1}"
+            results.append(run)
+    states = {r["scenario"].split(" #")[0]: r.get("states") for r in results}
     diff = None
     if states.get("one-host") is not None and states.get("two-hosts") is not None:
         a, b = states["one-host"], states["two-hosts"]

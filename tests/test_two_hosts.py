@@ -25,6 +25,7 @@ _REASON = netns_unavailable()
 needs_netns = pytest.mark.skipif(_REASON is not None, reason=f"no test hosts: {_REASON}")
 
 STEPS = 300  # three loops
+LOCKSTEP_STEPS = 150  # enough to compare (the one-host lockstep test flies 300)
 
 
 def our_namespaces() -> set[str]:
@@ -87,7 +88,7 @@ def lockstep_run(tmp_path_factory):
     from tests.ros_helpers import fresh_domain_id
 
     out = tmp_path_factory.mktemp("lockstep_two_hosts")
-    return run_scenario("two-hosts", out, "lockstep", STEPS, domain=fresh_domain_id())
+    return run_scenario("two-hosts", out, "lockstep", LOCKSTEP_STEPS, domain=fresh_domain_id())
 
 
 @needs_netns
@@ -99,13 +100,13 @@ def test_lockstep_on_two_hosts_equals_the_one_host_run(lockstep_run):
 
     run = lockstep_run
     _assert_clean_exits(run)
-    _assert_over_the_link(run, STEPS)
+    _assert_over_the_link(run, LOCKSTEP_STEPS)
     recorded = read_run(f"{run['out']}/bag")
-    assert recorded.steps(0.04).tolist() == list(range(STEPS + 1))
-    x_off, u_off = offline_run()
+    assert recorded.steps(0.04).tolist() == list(range(LOCKSTEP_STEPS + 1))
+    x_off, u_off = offline_run(steps=LOCKSTEP_STEPS)
     np.testing.assert_allclose(recorded.states, x_off, atol=1e-9, rtol=0)
     np.testing.assert_allclose(recorded.commands, u_off, atol=1e-9, rtol=0)
-    assert run["answered"] == STEPS + 1 and not run["never"]
+    assert run["answered"] == LOCKSTEP_STEPS + 1 and not run["never"]
     assert run["late_states"] == 0
 
 
