@@ -361,6 +361,7 @@ def run_scenario(
     if pings:
         pinged = json.loads((out / "ping" / "ping.json").read_text())
         result["ping_ms"] = stats(pinged["rtt_ms"])
+        result["ping_values"] = pinged["rtt_ms"]
         result["ping_lost"] = pinged["lost"]
     return result
 
@@ -414,6 +415,8 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
         "commands_lost": lost,
         "round_trip_ms": stats(round_trip),
         "transport_ms": stats([t for t in transport if math.isfinite(t)]),
+        "round_trip_values": round_trip,
+        "transport_values": [t for t in transport if math.isfinite(t)],
         "stale_ticks": int(sim.get("stale_ticks", -1)),
         "superseded_commands": int(sim.get("superseded_commands", -1)),
         "late_states": int(last_mpc.get("late_states", -1)),
@@ -467,10 +470,48 @@ def markdown(results: list[dict], head: list[str], lockstep_diff: float | None) 
     text = "\n".join(head) + "\n\n" + table(header, rows)
     if lockstep_diff is not None:
         text += f"\n\nlockstep: max |two hosts - one host| of the states: {lockstep_diff:.3g}"
+    pooled = {}
+    for r in results:
+        if " #" in r["scenario"]:
+            pooled.setdefault(r["scenario"].split(" #")[0], []).append(r)
+    for name, runs in pooled.items():
+        rt = stats([v for r in runs for v in r["round_trip_values"]])
+        tr = stats([v for r in runs for v in r["transport_values"]])
+        text += (
+            f"\n\n{name}, {len(runs)} runs pooled: round trip median {fmt(rt['median'])} / "
+            f"p99 {fmt(rt['p99'])} ms, minus solve {fmt(tr['median'])} / {fmt(tr['p99'])} ms"
+        )
+        if all("ping_values" in r for r in runs):
+            pg = stats([v for r in runs for v in r["ping_values"]])
+            text += f", DDS ping-pong {fmt(pg['median'], 3)} / {fmt(pg['p99'], 3)} ms"
+        text += f", states never answered {sum(len(r['never']) for r in runs)}"
     bad = [r for r in results if not r["ok"]]
     for r in bad:
         text += f"\n\n**{r['scenario']} failed**: {r.get('error') or r.get('bag_error')}"
     return text
+
+
+def reanalyse(out: Path) -> int:
+    """The table of an earlier run folder, from what it stored (observed.json, bags)."""
+    old = json.loads((out / "two_hosts.json").read_text())
+    results = []
+    for r in old["runs"]:
+        folder = Path(r["out"])
+        folder = folder if folder.is_absolute() else REPO / folder
+        observed = json.loads((folder / "observed.json").read_text())
+        new = analyse(observed, folder / "bag", int(r.get("recorded_states", 301)) - 1)
+        new.pop("states", None)
+        keep = ("scenario", "mode", "exit", "link", "out", "load_after")
+        new.update({k: r[k] for k in keep if k in r})
+        if (folder / "ping" / "ping.json").exists():
+            pinged = json.loads((folder / "ping" / "ping.json").read_text())
+            new.update(ping_ms=stats(pinged["rtt_ms"]), ping_values=pinged["rtt_ms"])
+            new["ping_lost"] = pinged["lost"]
+        results.append(new)
+    head = [f"# two hosts (re-analysed from {out})"]
+    lockstep = old.get("lockstep_diff") if results and results[0]["mode"] == "lockstep" else None
+    print(markdown(results, head, lockstep))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -491,9 +532,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pings", type=int, default=0, help="also a DDS ping-pong of this many pings")
     p.add_argument("--ping-period", type=float, default=0.02, help="s between pings")
     p.add_argument("--repeat", type=int, default=1, help="run the scenarios this many times")
+    p.add_argument("--reanalyse", default=None, help="print the table of a run folder again")
     args = p.parse_args(argv)
     if args.drive:
         return ping(args) if args.pings else drive(args)
+    if args.reanalyse:
+        return reanalyse(Path(args.reanalyse))
     from tests.netns import netns_unavailable
 
     reason = netns_unavailable()
