@@ -370,7 +370,7 @@ def analyse(observed: dict, bag: Path, steps: int) -> dict:
     """Round trips, late/never answered states, counters and RMSE of one run."""
     from quad2d_mpc.closed_loop import tracking_rmse
     from quad2d_mpc.reference import loop_reference
-    from quad2d_mpc.report.bag_report import read_run
+    from quad2d_mpc.report.bag import read_run
     from quad2d_sim.model import THETA
 
     arrival: dict[int, int] = {}

@@ -363,7 +363,7 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
         n_thrust, n_diag = len(t.thrusts), len(mpc_diag)
         t.state_pub.publish(odometry(x, 30))
         g.until(lambda n=n_diag: len(mpc_diag) > n, "diagnostics for a late state")
-        level, values = mpc_diag[-1]
+        level, values = mpc_diag[-1].level, mpc_diag[-1].values
         assert level == LEVEL_WARN and values["late_states"] == "1", values
         assert values["ticks"] == "2" and values["time_jumps"] == "0"
         assert len(t.thrusts) == n_thrust

@@ -94,9 +94,9 @@ def lockstep_run(tmp_path_factory):
 @needs_netns
 def test_lockstep_on_two_hosts_equals_the_one_host_run(lockstep_run):
     """The one-host lockstep run equals the offline simulation to 1e-9
-    (tests/test_graph_lockstep.py): the two-host run must equal it too."""
-    from quad2d_mpc.report.bag_report import read_run
-    from tests.test_graph_lockstep import offline_run
+    (tests/test_graph_lockstep.py, with tests/scenarios.py): the two-host run must too."""
+    from quad2d_mpc.report.bag import read_run
+    from tests.scenarios import offline_run
 
     run = lockstep_run
     _assert_clean_exits(run)
@@ -113,7 +113,7 @@ def test_lockstep_on_two_hosts_equals_the_one_host_run(lockstep_run):
 @needs_netns
 def test_realtime_on_two_hosts_answers_the_states(tmp_path):
     from bench.two_hosts import run_scenario
-    from quad2d_mpc.report.bag_report import build_report
+    from quad2d_mpc.report.summary import build_report
     from tests.ros_helpers import fresh_domain_id
 
     run = run_scenario("two-hosts", tmp_path, "realtime", STEPS, domain=fresh_domain_id())
@@ -128,7 +128,7 @@ def test_realtime_on_two_hosts_answers_the_states(tmp_path):
     # one simulator, one writer: DDS delivers its states in order, none is late
     assert run["late_states"] == 0
     summary = build_report(f"{run['out']}/bag", tmp_path / "report", animation=False)
-    assert summary["late_states"] == 0 and summary["complete"], summary["completeness"]
+    assert summary.late_states == 0 and summary.complete, summary.completeness
     assert abs(run["flips"] - 3.0) < 0.5  # three full flips
 
 
@@ -136,7 +136,8 @@ def test_realtime_on_two_hosts_answers_the_states(tmp_path):
 @pytest.mark.skipif(loss_unavailable() is not None, reason=f"{loss_unavailable()}")
 def test_delay_and_loss_still_fly_three_loops_and_are_counted(tmp_path):
     from bench.two_hosts import run_scenario
-    from quad2d_mpc.report.bag_report import build_report, read_run
+    from quad2d_mpc.report.bag import read_run
+    from quad2d_mpc.report.summary import build_report
     from tests.ros_helpers import fresh_domain_id
 
     run = run_scenario(
@@ -157,8 +158,9 @@ def test_delay_and_loss_still_fly_three_loops_and_are_counted(tmp_path):
     summary = build_report(f"{run['out']}/bag", tmp_path / "report", animation=False)
     # What went wrong is counted: in /diagnostics (the recorded statuses carry the
     # counters the observer saw) and in the report.
-    assert summary["stale_ticks"] == run["stale_ticks"] > 0  # lost or late commands held
-    assert summary["late_states"] == run["late_states"] == 0  # one writer: none reordered
+    assert summary.stale_ticks == run["stale_ticks"] > 0  # lost or late commands held
+    assert summary.superseded_commands == run["superseded_commands"] >= 0
+    assert summary.late_states == run["late_states"] == 0  # one writer: none reordered
     # late commands, as the recorder (reliable, on host A) saw them: some, and no
     # more than were recorded
-    assert 0 < summary["late_commands"] <= summary["commands"]
+    assert 0 < summary.late_commands <= summary.commands
