@@ -9,8 +9,6 @@ non-negative, and fit the message's int32 ``sec`` field.
 
 from __future__ import annotations
 
-from fractions import Fraction
-
 from builtin_interfaces.msg import Time
 from rosgraph_msgs.msg import Clock
 
@@ -40,8 +38,12 @@ def seconds_to_nanoseconds(t: float) -> int:
     t = finite_scalar(t, "time stamp (s)")
     if t < 0.0:
         raise InvalidInputError(f"time stamp (s): must be >= 0, got {t!r}")
-    # Fraction(t) is the exact binary value of t, so the rounding is exact too.
-    return round(Fraction(t) * NS_PER_S)
+    # t is exactly num / den (den a power of two): round num * 1e9 / den in integers.
+    num, den = t.as_integer_ratio()
+    ns, rest = divmod(num * NS_PER_S, den)
+    if 2 * rest > den or (2 * rest == den and ns % 2):
+        ns += 1
+    return ns
 
 
 def nanoseconds_to_time(ns: int) -> Time:

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from geometry_msgs.msg import Pose, PoseStamped, Quaternion
+from geometry_msgs.msg import PoseStamped, Quaternion
 from nav_msgs.msg import Odometry, Path
 
 from quad2d_msgs_util._validate import check_finite, finite_scalar, finite_vector
@@ -177,7 +177,13 @@ def odometry_to_state(msg: Odometry, theta_hint: float | None = None) -> np.ndar
     return x
 
 
-def states_to_path(x: np.ndarray, t0_s: float, dt: float, frame_id: str = WORLD_FRAME) -> Path:
+def states_to_path(
+    x: np.ndarray,
+    t0_s: float,
+    dt: float,
+    frame_id: str = WORLD_FRAME,
+    into: Path | None = None,
+) -> Path:
     """Path message of a state trajectory (``quad2d/plan``, ``quad2d/reference``).
 
     Row ``k`` becomes a PoseStamped (position ``(px, py, 0)``, orientation of
@@ -189,6 +195,9 @@ def states_to_path(x: np.ndarray, t0_s: float, dt: float, frame_id: str = WORLD_
         t0_s: time of row 0, s (>= 0); also the Path's ``header.stamp``.
         dt: spacing of the rows, s (> 0).
         frame_id: frame of the Path and of every pose.
+        into: a Path to overwrite and return instead of a new one (its poses are
+            reused: a publisher that builds a Path every tick saves building
+            T PoseStamped messages; publish serializes, so reuse is safe).
 
     Raises:
         InvalidInputError: wrong shape, non-finite entries, bad ``t0_s``/``dt``.
@@ -204,19 +213,22 @@ def states_to_path(x: np.ndarray, t0_s: float, dt: float, frame_id: str = WORLD_
     dt = finite_scalar(dt, "dt (s)")
     if dt <= 0.0:
         raise InvalidInputError(f"dt (s): must be > 0, got {dt!r}")
-    msg = Path()
+    msg = Path() if into is None else into
     msg.header.stamp = seconds_to_time(t0_s)
     msg.header.frame_id = frame_id
-    poses = []
-    for k, row in enumerate(x):
-        ps = PoseStamped()
+    poses = list(msg.poses[: x.shape[0]])
+    poses += [PoseStamped() for _ in range(x.shape[0] - len(poses))]
+    # Each pose's sub-messages are filled in place (as yaw_to_quaternion would
+    # fill a new quaternion): building messages dominates a Path's cost.
+    for k, (ps, px, py, theta) in enumerate(
+        zip(poses, x[:, PX].tolist(), x[:, PY].tolist(), x[:, THETA].tolist())
+    ):
         ps.header.stamp = seconds_to_time(t0_s + k * dt)
         ps.header.frame_id = frame_id
-        ps.pose = Pose()
-        ps.pose.position.x = float(row[PX])
-        ps.pose.position.y = float(row[PY])
-        ps.pose.orientation = yaw_to_quaternion(float(row[THETA]))
-        poses.append(ps)
+        position, orientation = ps.pose.position, ps.pose.orientation
+        position.x, position.y, position.z = px, py, 0.0
+        orientation.x, orientation.y = 0.0, 0.0
+        orientation.z, orientation.w = math.sin(0.5 * theta), math.cos(0.5 * theta)
     msg.poses = poses
     return msg
 

@@ -31,6 +31,7 @@ from quad2d_msgs_util import (
     time_to_nanoseconds,
     time_to_seconds,
     wrap_angle,
+    yaw_to_quaternion,
 )
 from quad2d_sim.errors import InvalidInputError, Quad2dError
 from quad2d_sim.model import OMEGA, PX, PY, STATE_DIM, THETA, VX, VY
@@ -258,6 +259,20 @@ def test_path_round_trip():
     np.testing.assert_array_equal(py, x[:, PY])
     np.testing.assert_allclose(theta, x[:, THETA], rtol=0.0, atol=1e-12)
     assert states_to_path(x, 0.0, dt, frame_id="map").poses[0].header.frame_id == "map"
+
+
+def test_path_written_into_a_used_path_equals_a_new_one():
+    rng = np.random.default_rng(5)
+    long, short = rng.normal(size=(51, STATE_DIM)), rng.normal(size=(20, STATE_DIM))
+    used = states_to_path(long, 7.0, 0.04, frame_id="map")
+    for x, t0 in ((short, 1.0), (long, 2.5), (long[:0], 0.0)):
+        again = states_to_path(x, t0, 0.04, into=used)
+        assert again is used and again == states_to_path(x, t0, 0.04)
+        assert len(again.poses) == x.shape[0]
+    for k, row in enumerate(long):  # every field of a reused pose is overwritten
+        pose = states_to_path(long, 0.0, 0.04, into=used).poses[k].pose
+        assert pose.orientation == yaw_to_quaternion(float(row[THETA]))
+        assert (pose.position.x, pose.position.y, pose.position.z) == (row[PX], row[PY], 0.0)
 
 
 def test_path_edge_cases_and_rejections():

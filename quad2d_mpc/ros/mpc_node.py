@@ -257,6 +257,9 @@ class MpcNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
         self._solve_gc = self.create_guard_condition(self._solve_pending)
         self._last_command = None  # realtime: sent again for a re-sent state
+        # Overwritten every tick (building a Path's PoseStamped messages costs more
+        # than publishing them: docs/benchmarks.md).
+        self._plan_msg, self._reference_msg = Path(), Path()
         values = self._params.values
         state_qos = loop_reader_qos(values["state_reliability"], values["lockstep"], 1)
         self.create_subscription(Odometry, STATE_TOPIC, self._on_state, state_qos)
@@ -348,8 +351,8 @@ class MpcNode(Node):
         t0 = stamp_ns * 1e-9
         dt = ticker.controller.params.dt
         if not out.fallback:
-            self.plan_pub.publish(states_to_path(out.plan, t0, dt))
-        self.reference_pub.publish(states_to_path(out.reference, t0, dt))
+            self.plan_pub.publish(states_to_path(out.plan, t0, dt, into=self._plan_msg))
+        self.reference_pub.publish(states_to_path(out.reference, t0, dt, into=self._reference_msg))
         self._report(tick)
 
     def _counter_values(self) -> dict:
