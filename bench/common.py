@@ -240,6 +240,16 @@ def exit_report(code: int) -> dict:
     return {"returncode": code, "killed": code == KILLED, "exited_cleanly": code == 0}
 
 
+def spin_executor_until(executor, cond, timeout: float, step: float = 0.02) -> bool:
+    """Spin ``executor`` until ``cond()`` holds or ``timeout`` s pass; returns ``cond()``."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        executor.spin_once(timeout_sec=step)
+    return cond()
+
+
 class SpinningNode:
     """A node of ours on its own rclpy context and single-threaded executor.
 
@@ -261,12 +271,7 @@ class SpinningNode:
 
     def spin_until(self, cond, timeout: float) -> bool:
         """Spin until ``cond()`` holds or ``timeout`` s pass; returns ``cond()``."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return cond()
+        return spin_executor_until(self.executor, cond, timeout)
 
     def shutdown(self) -> None:
         self.executor.remove_node(self.node)

@@ -45,6 +45,7 @@ from bench.common import (
     fmt,
     header_lines,
     output_dir,
+    spin_executor_until,
     stats,
     table,
     write_outputs,
@@ -132,12 +133,7 @@ def drive(args) -> int:
     node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, QoSProfile(depth=200))
 
     def spin_until(cond, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            executor.spin_once(timeout_sec=0.02)
-        return cond()
+        return spin_executor_until(executor, cond, timeout)
 
     def recorded(kind: str, topic: str) -> int:
         return int(seen["recorder"].get(f"{kind} /{topic}", 0))
@@ -256,12 +252,7 @@ def ping(args) -> int:
     )
 
     def spin_until(cond, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            executor.spin_once(timeout_sec=0.002)
-        return cond()
+        return spin_executor_until(executor, cond, timeout, step=0.002)
 
     procs = ProcessGroup(env, out)
     sent: dict[int, int] = {}
