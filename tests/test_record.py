@@ -407,3 +407,30 @@ def test_own_topics_are_subscribed_at_start_others_when_they_appear(tmp_path):
         check_odometry(msg, i)
     assert f"{NS}/{THRUST_TOPIC}" not in conns  # subscribed, never published
     assert conns[state_topic].msgtype == "nav_msgs/msg/Odometry"
+
+
+def test_a_message_is_stamped_when_it_arrived_not_when_the_executor_got_to_it(tmp_path):
+    """An executor busy elsewhere (here: not spun for 0.5 s) does not move a message's
+    bag time: it is the middleware's receive time, so the bag keeps the arrival order."""
+    bag = tmp_path / "bag"
+    with ros_context() as ctx:
+        recorder = RecorderNode(bag, publish_status=False, namespace=NS, context=ctx)
+        talker = Node("talker", namespace=NS, context=ctx)
+        pub = talker.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(recorder)
+        executor.add_node(talker)
+        try:
+            assert spin_until(executor, lambda: pub.get_subscription_count() >= 1, 20.0)
+            sent = time.time_ns()
+            pub.publish(odometry(0))
+            time.sleep(0.5)  # the executor does not run: the callback comes later
+            assert spin_until(executor, lambda: recorder.total >= 1, 20.0)
+        finally:
+            recorder.close()
+            executor.shutdown()
+            recorder.destroy_node()
+            talker.destroy_node()
+    with Reader(bag) as reader:
+        ((_, stamp, _),) = list(reader.messages())
+    assert 0 <= stamp - sent < 200_000_000, (stamp - sent) / 1e9  # not the 0.5 s later

@@ -46,8 +46,11 @@ Choices, and why:
   are stored as the topic's ``offered_qos_profiles``, as ``ros2 bag`` does (for a
   topic subscribed at start: the profile our nodes publish it with).  A
   publisher that appears later with an incompatible profile is logged.
-- **Timestamps.** Each message is stamped with its receive time, in ns, on the
-  node's ROS clock: wall time, or sim time with ``-p use_sim_time:=true``.
+- **Timestamps.** Each message is stamped with its receive time, in ns: the
+  middleware's (rmw) receive time of the sample, on the wall clock, so the bag
+  keeps the order in which messages arrived even while the executor is busy;
+  with ``-p use_sim_time:=true`` the node's ROS clock (sim time) when the
+  callback runs.
 - **Stopping.** SIGINT or SIGTERM (the handlers only set a flag, so a message
   is never half written), ``--duration`` seconds of wall time after the start,
   or ``--max-messages`` messages in total.  Messages are written as they come
@@ -216,6 +219,7 @@ class RecorderNode(Node):
             raise RecorderError(f"{self.bag_path} exists already, not overwriting")
         super().__init__(node_name, **kwargs)
         self.storage = storage
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self.duration = duration
         self.max_messages = max_messages
         self.depth = depth
@@ -401,11 +405,14 @@ class RecorderNode(Node):
     def _callback(self, name: str, offered: Sequence[QoSProfile]):
         connection = None
 
-        def on_message(data: bytes) -> None:
+        def on_message(data: bytes, info) -> None:
             nonlocal connection
             if self.done:
                 return
-            stamp = self.get_clock().now().nanoseconds
+            # The middleware's receive time, not the callback's: an executor busy
+            # with another topic would otherwise reorder what arrived in order.
+            received = info.get("received_timestamp", 0) if not self._sim_time else 0
+            stamp = received or self.get_clock().now().nanoseconds
             if connection is None:
                 connection = self._add_connection(name, offered)
                 self.message_counts[name] = 0
