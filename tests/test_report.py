@@ -398,9 +398,7 @@ def test_the_model_comes_from_the_simulator_diagnostics(tmp_path, sim_run) -> No
     u = sim_run.u
     assert s.thrust_bound_violations == int(np.sum((u < 0.5) | (u > 3.0))) > 2
     # an option still wins over the recording
-    s = build_report(
-        path, tmp_path / "report2", animation=False, thrust_bounds=(0.0, 10.0)
-    )
+    s = build_report(path, tmp_path / "report2", animation=False, thrust_bounds=(0.0, 10.0))
     assert s.thrust_bounds_N == [0.0, 10.0] and s.thrust_bound_violations == 2
 
 
@@ -678,3 +676,45 @@ def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_ru
     write_bag(tmp_path / "ls", Recorded(**{**sim_run.__dict__, "counts": {}}), skipped={7})
     c = build_report(tmp_path / "ls", tmp_path / "r2", animation=False).completeness
     assert "/quad2d/thrust: lockstep states not answered by the MPC (steps 7, 250)" in c["problems"]
+
+
+def test_late_commands_pair_equal_commands_in_order():
+    """Saturated commands repeat the same values tick after tick: each pairs with its
+    own tick (in order), a repeat for a re-sent state with the tick before it."""
+    from pathlib import Path as FsPath
+
+    from quad2d_mpc.report.bag import DiagnosticRecord, Run
+    from quad2d_mpc.report.summary import late_commands
+
+    dt, n = 0.04, 6
+    stamps_ns = np.arange(n) * DT_NS
+    u = [(10.0, 0.0)] * 4 + [(2.0, 2.0), (2.5, 2.0)]
+    ticks = [
+        DiagnosticRecord(
+            k * dt, k * dt + 0.01, "mpc", 0, "", {"step": str(k), "u1": repr(a), "u2": repr(b)}
+        )
+        for k, (a, b) in enumerate(u)
+    ]
+    # commands as recorded: tick 0's, its repeat (state 0 re-sent), ticks 1..5;
+    # tick 3's arrives after state 4 (late), every other one within its step
+    commands = [u[0], u[0], *u[1:]]
+    received = [0.01, 0.02, 0.05, 0.09, 0.165, 0.17, 0.21]
+    run = Run(
+        bag=FsPath("none"),
+        storage="",
+        namespace="",
+        topics={},
+        topic_counts={},
+        topic_types={},
+        stamps_ns=stamps_ns,
+        stamps=stamps_ns / 1e9,
+        states=np.zeros((n, STATE_DIM)),
+        state_receive_times=np.arange(n) * dt,
+        commands=np.array(commands),
+        command_receive_times=np.array(received),
+        command_stamps=np.full(len(commands), np.nan),
+        push_stamps=np.zeros(0),
+        pushes=np.zeros((0, 3)),
+        diagnostics=ticks,
+    )
+    assert late_commands(run, dt) == 1

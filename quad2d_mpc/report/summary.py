@@ -132,26 +132,40 @@ def late_commands(run: Run, dt: float) -> int | None:
 
     The thrust message has no stamp (design §6); the MPC's tick status names the
     step it answered and carries the command (``u1``, ``u2``, exact: floats are
-    written with ``repr``), so each recorded command is matched to the tick that
-    sent those values (a repeat for a re-sent state matches the same tick).  A
-    command answering state k recorded after state k + 1 was is *late*: a
-    realtime simulator holds it for a later state than its own.  Meaningful with
-    the recorder on the simulator's host.  Commands whose tick status was not
-    recorded are left out; None without any tick status.
+    written with ``repr``).  Commands and tick statuses are both in the MPC's
+    publishing order, so each recorded command is paired with the next tick
+    status, in order, that sent those values (equal values, e.g. at a thrust
+    bound, pair in order, not with the first tick that had them; a repeat for a
+    re-sent state pairs with the tick before it).  A command answering state k
+    recorded after state k + 1 was is *late*: a realtime simulator holds it for a
+    later state than its own.  Meaningful with the recorder on the simulator's
+    host.  Commands whose tick status was not recorded are left out; None
+    without any tick status.
     """
-    step_of: dict[tuple[float, float], int] = {}
+    ticks: list[tuple[int, tuple[float, float]]] = []
     for record in run.mpc_diagnostics():
         u = (record.number("u1"), record.number("u2"))
         step = record.number("step")
         if math.isfinite(step) and all(math.isfinite(v) for v in u):
-            step_of.setdefault(u, int(step))
-    if not step_of:
+            ticks.append((int(step), u))
+    if not ticks:
         return None
     arrival = dict(zip(run.steps(dt).tolist(), run.state_receive_times.tolist()))
-    late = 0
+    late, next_tick, last = 0, 0, None
     for u, received in zip(run.commands.tolist(), run.command_receive_times.tolist()):
-        step = step_of.get((u[0], u[1]))
-        following = None if step is None else arrival.get(step + 1)
+        u = (u[0], u[1])
+        if next_tick < len(ticks) and ticks[next_tick][1] == u:
+            found = next_tick  # the next tick's command (also when equal to the last one)
+        elif last is not None and last[1] == u:
+            found = None  # the same command again, for a re-sent state
+        else:
+            found = next((i for i in range(next_tick, len(ticks)) if ticks[i][1] == u), None)
+            if found is None:
+                continue  # its tick status was not recorded
+        if found is not None:
+            last, next_tick = ticks[found], found + 1
+        step = last[0]
+        following = arrival.get(step + 1)
         late += int(following is not None and received > following)
     return late
 
