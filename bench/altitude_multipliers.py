@@ -38,14 +38,8 @@ SLACK_TOL = 1e-6  # m: a slack above this is a plan below py_min
 
 def hard_twin(soft: TrajectoryProblem) -> TrajectoryProblem:
     """The same horizon problem with the altitude constraint as a bound."""
-    a = soft.altitude
-    hard = TrajectoryProblem(
-        soft.params,
-        soft.horizon,
-        soft.weights,
-        AltitudeConstraint(mode=AltitudeMode.HARD, py_min=a.py_min),
-    )
-    return hard
+    hard = AltitudeConstraint(mode=AltitudeMode.HARD, py_min=soft.altitude.py_min)
+    return TrajectoryProblem(soft.params, soft.horizon, soft.weights, hard)
 
 
 def hard_multipliers(controller: MPCController, hard: TrajectoryProblem, z_soft: np.ndarray):

@@ -304,6 +304,20 @@ def _ground_and_limits(points: np.ndarray, margin: float) -> tuple[tuple, tuple]
     return (centre[0] - half, centre[0] + half), (centre[1] - half, centre[1] + half)
 
 
+def _draw_corners(ax, corners: np.ndarray) -> None:
+    """The reference's corners (K, 2) as open orange squares."""
+    ax.plot(
+        corners[:, 0],
+        corners[:, 1],
+        "s",
+        color="tab:orange",
+        markersize=8,
+        fillstyle="none",
+        markeredgewidth=2,
+        label="reference corners",
+    )
+
+
 def _finish_plot(fig, ax, out_path: Path, ylabel: str, title: str, legend: bool = True) -> Path:
     """Label, grid and legend of a plot, saved at 100 dpi."""
     ax.set_ylabel(ylabel)
@@ -339,16 +353,7 @@ def plot_path(
     all_pts = [path_xy]
     if x_ref is not None:
         corners = reference_corners(x_ref)
-        ax.plot(
-            corners[:, 0],
-            corners[:, 1],
-            "s",
-            color="tab:orange",
-            markersize=8,
-            fillstyle="none",
-            markeredgewidth=2,
-            label="reference corners",
-        )
+        _draw_corners(ax, corners)
         all_pts.append(corners)
     xlim, ylim = _ground_and_limits(np.vstack(all_pts), margin=0.3)
     ax.axhline(0.0, color="saddlebrown", linewidth=2, label="ground")
@@ -430,16 +435,7 @@ def animate(
     ax.grid(True, alpha=0.3)
     ax.axhline(0.0, color="saddlebrown", linewidth=2)
     if corners is not None:
-        ax.plot(
-            corners[:, 0],
-            corners[:, 1],
-            "s",
-            color="tab:orange",
-            markersize=8,
-            fillstyle="none",
-            markeredgewidth=2,
-            label="reference corners",
-        )
+        _draw_corners(ax, corners)
     (trail,) = ax.plot([], [], color="tab:blue", linewidth=1, alpha=0.7, label="path")
     (body,) = ax.plot([], [], color="black", linewidth=3)
     (rotors,) = ax.plot([], [], "o", color="tab:red", markersize=6)

@@ -95,8 +95,7 @@ class SimulatorNode(Node):
         return self._params.config
 
     def _reconfigure(self, cfg: dict[str, Any]) -> None:
-        if hasattr(self, "stepper"):
-            self.stepper.reconfigure(cfg)
+        self.stepper.reconfigure(cfg)  # ParameterSet calls it for changes after __init__ only
 
     # -------------------------------------------------------------- inputs
     def _on_thrust(self, msg: Float64MultiArray) -> None:
