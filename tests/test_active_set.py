@@ -79,7 +79,8 @@ def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
 
 
 def test_ground_qp_needs_the_penalized_state():
-    backend = ActiveSetBackend(max_iterations=25)  # from a cold start it takes ~10
+    # from a cold start it takes ~10 corrections
+    backend = ActiveSetBackend(max_iterations=25, floor_changes_to_fallback=None)
     qp = ground_qp()
     res = backend.solve(qp)
     assert res.found and not res.extras["fallback"]
@@ -91,6 +92,20 @@ def test_ground_qp_needs_the_penalized_state():
     s = problem.slack_index
     below = backend._altitude_state == BELOW
     np.testing.assert_allclose((res.step[py] + res.step[s] + qp.h)[below], 0.0, atol=1e-10)
+
+
+def test_a_floor_segment_in_flux_goes_to_the_fallback_at_once():
+    qp = ground_qp()
+    backend = ActiveSetBackend(max_iterations=25)
+    res = backend.solve(qp)
+    assert res.found and res.extras["fallback"]
+    assert "altitude pairs moved in the first correction" in backend.fallback_reason
+    assert backend.fallbacks == 1
+    # the fallback's answer, at PIQP's accuracy, and the next QP starts from its active set
+    assert_kkt(qp, res, tol=1e-6)
+    assert np.any(backend._altitude_state == BELOW)
+    patient = ActiveSetBackend(max_iterations=25, floor_changes_to_fallback=None).solve(qp)
+    np.testing.assert_allclose(res.step, patient.step, atol=2e-3)
 
 
 def test_hard_altitude_plan_qp_matches_piqp():
@@ -127,7 +142,7 @@ def test_zero_hessian_entry_goes_to_the_fallback_with_the_right_answer():
 
 
 def test_unsettled_active_set_goes_to_the_fallback(qps):
-    backend = ActiveSetBackend(max_iterations=1)
+    backend = ActiveSetBackend(max_iterations=1, floor_changes_to_fallback=None)
     qp = ground_qp()  # from a cold start the ground QP needs several corrections
     res = backend.solve(qp)
     assert res.found and res.extras["fallback"]
@@ -190,7 +205,7 @@ def test_zero_quadratic_slack_penalty_needs_no_fallback():
     problem.set_reference(loop_reference(0, cfg.horizon + 1))
     problem.set_initial_state(np.array([0.0, 0.5, 0.01, -2.0, 0.3, 1.0]))
     qp = problem.qp(problem.initial_guess("hover"))
-    backend = ActiveSetBackend(max_iterations=25)
+    backend = ActiveSetBackend(max_iterations=25, floor_changes_to_fallback=None)
     res = backend.solve(qp)
     assert res.found and not res.extras["fallback"], backend.fallback_reason
     assert_kkt(qp, res)

@@ -65,6 +65,10 @@ class ActiveSetBackend:
         max_iterations: active-set corrections per QP before the fallback.
         fallback: the backend for QPs this one cannot take (default: a
             persistent PIQP workspace).
+        floor_changes_to_fallback: when the first correction moves at least
+            this many soft-altitude pairs, the QP goes to the fallback at once
+            (a floor segment in flux takes PDAS one or two pairs per
+            correction; ``None``: never).
     """
 
     solver = "active-set"
@@ -72,8 +76,11 @@ class ActiveSetBackend:
     # Most QPs settle in 1-2 corrections; the ones that need many are pure-state
     # (py floor) segments near the ground, where PDAS cycles.  Past this many
     # corrections PIQP is the cheaper way to the answer (docs/benchmarks.md).
-    def __init__(self, max_iterations: int = 6, fallback=None):
+    def __init__(
+        self, max_iterations: int = 6, fallback=None, floor_changes_to_fallback: int | None = 3
+    ):
         self.max_iterations = max_iterations
+        self.floor_changes_to_fallback = floor_changes_to_fallback
         self.fallback = fallback or PiqpBackend()
         self.fallbacks = 0  # QPs handed to the fallback, for diagnostics and tests
         self.fallback_reason = ""
@@ -219,6 +226,7 @@ class ActiveSetBackend:
         self._visited = {self._bound_state.tobytes() + self._altitude_state.tobytes()}
         self._single_change = False
         for iteration in range(1, self.max_iterations + 1):
+            altitude_before = self._altitude_state.copy()
             solved = self._solve_active_set(qp, prepared)
             if solved is None and np.any(self._altitude_state == AT):
                 # Pinning py at many steps at once can over-determine the dynamics
@@ -243,6 +251,8 @@ class ActiveSetBackend:
                 # one pinned at too many bounds): its answer cannot be trusted.
                 self.fallback_reason = "equality residual too large (QP infeasible?)"
                 break
+            if iteration == 1 and self._floor_in_flux(altitude_before):
+                break
             if not changed:
                 self.fallback_reason = ""
                 return QPResult(
@@ -259,6 +269,15 @@ class ActiveSetBackend:
         self._bound_state = None
         self._altitude_state = None
         return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
+
+    def _floor_in_flux(self, altitude_before: np.ndarray) -> bool:
+        """True (and the reason set) when a correction moved too many altitude pairs."""
+        limit = self.floor_changes_to_fallback
+        moved = int(np.count_nonzero(altitude_before != self._altitude_state))
+        if limit is None or moved < limit:
+            return False
+        self.fallback_reason = f"{moved} altitude pairs moved in the first correction"
+        return True
 
     def _to_fallback(self, qp, warm_step, warm_multipliers, time_limit):
         self.fallbacks += 1

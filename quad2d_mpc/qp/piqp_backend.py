@@ -22,7 +22,14 @@ class PiqpBackend:
     solver = "piqp-persistent"
 
     def __init__(self, settings: dict | None = None):
-        self.settings = {"eps_abs": 1e-8, "eps_rel": 1e-9, **(settings or {})}
+        # no Ruiz equilibration: these QPs are scaled by their weights already, and
+        # re-equilibrating on every update cost ~0.3 ms a QP (docs/exact_hessian.md)
+        self.settings = {
+            "eps_abs": 1e-8,
+            "eps_rel": 1e-9,
+            "preconditioner_iter": 0,
+            **(settings or {}),
+        }
         self._workspace = None
         self._key = None
         self._parked: dict = {}
