@@ -52,6 +52,7 @@ from quad2d_sim.ros.common import (
     ParameterSet,
     ParamSpec,
     enough_subscribers,
+    has_readers,
     loop_reader_qos,
     loop_reliability_spec,
     model_param_specs,
@@ -350,9 +351,12 @@ class MpcNode(Node):
         self.thrust_pub.publish(thrust_to_msg(out.command))
         t0 = stamp_ns * 1e-9
         dt = ticker.controller.params.dt
-        if not out.fallback:
+        if not out.fallback and has_readers(self.plan_pub):
             self.plan_pub.publish(states_to_path(out.plan, t0, dt, into=self._plan_msg))
-        self.reference_pub.publish(states_to_path(out.reference, t0, dt, into=self._reference_msg))
+        if has_readers(self.reference_pub):
+            self.reference_pub.publish(
+                states_to_path(out.reference, t0, dt, into=self._reference_msg)
+            )
         self._report(tick)
 
     def _counter_values(self) -> dict:

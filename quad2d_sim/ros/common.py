@@ -260,3 +260,9 @@ def enough_subscribers(publisher, wanted: int, published_before: bool) -> bool:
     message (the start hand-shake), one afterwards (a reader that leaves later, e.g.
     a recorder, must not stop the control loop)."""
     return publisher.get_subscription_count() >= (1 if published_before else wanted)
+
+
+def has_readers(publisher) -> bool:
+    """Whether any reader has matched ``publisher``: the visualization topics (markers,
+    plan, reference) are built only for someone (docs/ros_graph.md)."""
+    return publisher.get_subscription_count() > 0

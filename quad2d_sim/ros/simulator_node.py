@@ -43,6 +43,7 @@ from quad2d_sim.ros.common import (
     STATE_TOPIC,
     THRUST_TOPIC,
     ParameterSet,
+    has_readers,
     loop_reader_qos,
     run_node,
 )
@@ -132,7 +133,7 @@ class SimulatorNode(Node):
             return
         self.clock_pub.publish(clock_msg(t))
         self.state_pub.publish(odometry)
-        if self.cfg["publish_markers"]:
+        if self.cfg["publish_markers"] and has_readers(self.marker_pub):
             self.marker_pub.publish(
                 quadrotor_markers(self.core.state, self.stepper.applied, self.core.params, t)
             )
