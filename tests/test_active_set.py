@@ -231,3 +231,41 @@ def test_the_objective_bound_catches_a_point_that_is_not_optimal(qps):
     worse = replace(exact, step=exact.step + 0.05 * direction / np.abs(direction).max())
     with pytest.raises(AssertionError):
         assert_objective_not_above(qp, worse, piqp.step)
+
+
+class RecordingBackend:
+    """Passes QPs to a backend and keeps each one with the warm multipliers it came with."""
+
+    def __init__(self, backend):
+        self.backend, self.calls = backend, []
+        self.solver = backend.solver
+
+    def reset(self):
+        self.backend.reset()
+
+    def solve(self, qp, warm_step=None, warm_multipliers=None, time_limit=None):
+        self.calls.append((qp, warm_multipliers))
+        return self.backend.solve(qp, warm_step, warm_multipliers, time_limit)
+
+
+def test_cycling_exact_qp_settles_one_change_at_a_time():
+    """The first exact QP after seed 3's first push: the all-at-once corrections come back
+    to a set seen before, the one-at-a-time ones settle, at the QP's KKT point."""
+    params = QuadrotorParams()
+    controller = MPCController(params, MPCConfig())
+    controller.backend = RecordingBackend(controller.backend)
+    sim = SimulatorCore(params, np.zeros(6))
+    sim.step(controller.step(sim.state, 0).command)
+    sim.apply_disturbance(disturbance_schedule(1, 3)[0])
+    first = len(controller.backend.calls)
+    controller.step(sim.state, 1)
+    qp, warm = controller.backend.calls[first]
+    assert qp.stage_hessians is not None and warm is not None
+    patient = ActiveSetBackend(max_iterations=40, floor_changes_to_fallback=None)
+    res = patient.solve(qp, warm_multipliers=warm)
+    assert res.found and not res.extras["fallback"]
+    assert patient._single_change  # the path under test was taken
+    assert_kkt(qp, res)
+    piqp = PiqpBackend().solve(qp)
+    np.testing.assert_allclose(res.step, piqp.step, atol=2e-3)
+    assert_objective_not_above(qp, res, piqp.step)

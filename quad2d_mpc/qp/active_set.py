@@ -39,8 +39,18 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
-from quad2d_mpc.newton import block_kkt_solve
 from quad2d_mpc.ocp import jacobian_pattern
+from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, there
+    ABOVE,
+    AT,
+    AT_LOWER,
+    AT_UPPER,
+    BELOW,
+    FAILED,
+    FREE,
+    SETTLED,
+    block_correction,
+)
 from quad2d_mpc.qp.piqp_backend import PiqpBackend
 from quad2d_mpc.qp.result import QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
@@ -48,11 +58,11 @@ from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM
 
-FREE, AT_LOWER, AT_UPPER = 0, -1, 1
-ABOVE, BELOW, AT = 0, 1, 2
 
 # Multipliers below this times (1 + the largest one) mark an inactive constraint.
 MULTIPLIER_ZERO = 1e-6
+
+EMPTY = np.zeros(0)
 
 # Accepted residual of A d = b, times (1 + max |b|); a well-posed active set gives ~1e-12.
 EQUALITY_TOLERANCE = 1e-8
@@ -333,6 +343,12 @@ class ActiveSetBackend:
             prep["g_blocks"] = np.zeros(n_pad)
             prep["g_blocks"][: qp.layout.n_y] = qp.g[: qp.layout.n_y]
             prep["b_blocks"] = qp.b.reshape(n_stages + 1, STATE_DIM)
+            n_y = qp.layout.n_y
+            for name, bound in (("lb_blocks", qp.lb), ("ub_blocks", qp.ub)):
+                padded = np.zeros(n_pad)
+                padded[:n_y] = bound[:n_y]
+                prep[name] = padded.reshape(n_stages + 1, STAGE_DIM)
+            prep["work"] = self._block_work(n_stages + 1)
         else:
             a, b = self._diag_ab
             # S_jj's upper entries are linear in the stage's inverse curvatures:
@@ -349,11 +365,33 @@ class ActiveSetBackend:
             prep["g_s"] = qp.g[self._slack]
         return prep
 
+    def _block_work(self, nb: int) -> dict:
+        """The compiled correction's output arrays, kept between QPs of one size."""
+        work = getattr(self, "_work", None)
+        if work is None or work["step"].shape[0] != nb:
+            na, nbd = self._slack.size, self._bounded.size
+            work = {
+                "step": np.zeros((nb, STAGE_DIM)),
+                "lam": np.zeros((nb, STATE_DIM)),
+                "resid": np.zeros((nb, STAGE_DIM)),
+                "nu_b": np.zeros(nbd),
+                "mu": np.zeros(na),
+                "d_s": np.zeros(na),
+                "nu_s": np.zeros(na),
+                "new_b": np.zeros(nbd, dtype=np.int64),
+                "new_a": np.zeros(na, dtype=np.int64),
+                "single": np.zeros(3, dtype=np.int64),
+            }
+            self._work = work
+        return work
+
     def _solve_active_set(self, qp: QPData, prep: dict):
         """One equality-constrained solve for the current states, then their update.
 
         Returns (step, multipliers, changed) or None when the factorization fails.
         """
+        if prep["blocks"] is not None:
+            return self._block_correction(qp, prep)
         h = qp.hessian_diag
         g = qp.g.copy()
         curvature = h.copy()
@@ -379,10 +417,7 @@ class ActiveSetBackend:
             step[py_at] = (floor - s_lb)[at]
             free[py_at] = False
 
-        if prep["blocks"] is None:
-            solved = self._diagonal_solve(qp, prep, h, curvature, g, step, free)
-        else:
-            solved = self._block_solve(qp, prep, curvature - h, g, step, free)
+        solved = self._diagonal_solve(qp, prep, h, curvature, g, step, free)
         if solved is None:
             return None
         step, lam, residual = solved
@@ -423,6 +458,49 @@ class ActiveSetBackend:
         changed = self._correct(primal, dual)
         return step, Multipliers(lam, mu, box), changed
 
+    def _block_correction(self, qp: QPData, prep: dict):
+        """:meth:`_solve_active_set` for full stage blocks, in one compiled call."""
+        w = prep["work"]
+        slack = self._slack
+        n_y = qp.layout.n_y
+        code = block_correction(
+            prep["blocks"], prep["g_blocks"].reshape(-1, STAGE_DIM), prep["ad"], prep["bd"],
+            prep["b_blocks"], prep["lb_blocks"], prep["ub_blocks"], self._bounded,
+            self._bound_state, self._alt_py, prep.get("floor", EMPTY), prep.get("s_lb", EMPTY),
+            prep.get("p_s", EMPTY), prep.get("g_s", EMPTY), self._altitude_state, prep["tol"],
+            w["step"], w["lam"], w["resid"], w["nu_b"], w["mu"], w["d_s"], w["nu_s"],
+            w["new_b"], w["new_a"], w["single"],
+        )  # fmt: skip
+        if code == FAILED:
+            return None
+        step = np.empty(qp.g.size)
+        step[:n_y] = w["step"].reshape(-1)[:n_y]
+        box = np.zeros(qp.g.size)
+        box[self._bounded] = w["nu_b"]
+        if slack.size:
+            step[slack] = w["d_s"]
+            box[slack] = w["nu_s"]
+        multipliers = Multipliers(w["lam"].reshape(-1).copy(), w["mu"].copy(), box)
+        changed = self._take_correction(code != SETTLED, w)
+        return step, multipliers, changed
+
+    def _take_correction(self, any_change: bool, w: dict) -> bool:
+        """The compiled path's :meth:`_correct`: all at once, or one at a time once they cycle."""
+        if not self._single_change:
+            if not any_change:
+                return False
+            key = w["new_b"].tobytes() + w["new_a"].tobytes()
+            if key not in self._visited:
+                self._visited.add(key)
+                self._bound_state, self._altitude_state = w["new_b"].copy(), w["new_a"].copy()
+                return True
+            self._single_change = True
+        kind, index, target = (int(v) for v in w["single"])
+        if kind < 0:
+            return False
+        (self._bound_state, self._altitude_state)[kind][index] = target
+        return True
+
     def _diagonal_solve(self, qp, prep, h, curvature, g, step, free):
         """The equality-constrained solve with a diagonal Hessian ``curvature``.
 
@@ -459,46 +537,6 @@ class ActiveSetBackend:
         # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
         residual = h * step + qp.g + at_lam
         return step, lam, residual
-
-    def _block_solve(self, qp, prep, extra, g, step, free):
-        """The equality-constrained solve with full (x_k, u_k) blocks.
-
-        ``extra`` is curvature added on the diagonal (the slack's on py below
-        the floor), ``g`` the gradient with the slacks' cost moved onto py;
-        ``step`` holds the fixed variables' values.  The free part solves
-        ``H_ff d_f = -(g + H_fF d_F + Aᵀλ)_f``
-        (:func:`~quad2d_mpc.newton.block_kkt_solve`).  Returns (step, λ, residual)
-        or None.
-        """
-        n_y = qp.layout.n_y
-        nb = prep["n_stages"] + 1
-        n_pad = STAGE_DIM * nb
-        extra_b = np.zeros(n_pad)
-        extra_b[:n_y] = extra[:n_y]
-        free_b = np.zeros(n_pad, dtype=bool)
-        free_b[:n_y] = free[:n_y]
-        fixed = np.zeros(n_pad)
-        fixed[:n_y] = step[:n_y]
-        g_b = np.zeros(n_pad)
-        g_b[:n_y] = g[:n_y]
-        step_b = np.empty((nb, STAGE_DIM))
-        lam = np.empty((nb, STATE_DIM))
-        resid = np.empty((nb, STAGE_DIM))
-        ok = block_kkt_solve(
-            prep["blocks"], extra_b.reshape(nb, STAGE_DIM), free_b.reshape(nb, STAGE_DIM),
-            fixed.reshape(nb, STAGE_DIM), g_b.reshape(nb, STAGE_DIM),
-            prep["g_blocks"].reshape(nb, STAGE_DIM), prep["ad"], prep["bd"],
-            prep["b_blocks"], step_b, lam, resid,
-        )  # fmt: skip
-        if not ok:
-            return None
-        step = step.copy()
-        step[:n_y] = step_b.ravel()[:n_y]
-        # Multipliers in the QP's own terms: P d + g + Aᵀλ + Gᵀμ + ν = 0.
-        residual = np.empty(qp.g.size)
-        residual[:n_y] = resid.ravel()[:n_y]
-        residual[n_y:] = qp.hessian_diag[n_y:] * step[n_y:] + qp.g[n_y:]
-        return step, lam.ravel(), residual
 
     def _correct(self, primal: list, dual: list) -> bool:
         """Apply the corrections (every one, or one at a time once the states cycle).

@@ -1,0 +1,234 @@
+"""One primal-dual active-set correction on the exact Hessian's block QP, compiled.
+
+The same step as :meth:`ActiveSetBackend._solve_active_set` takes for a QP with
+full (x_k, u_k) stage blocks, in one numba call: the fixed values and the
+slacks' curvature for the current states, the equality-constrained solve
+(:func:`~quad2d_mpc.newton.block_kkt_solve`), the multipliers, and both
+corrections of the states (every one at once, and the single worst one for
+when the all-at-once updates cycle).  The Python around it only keeps the
+states seen and decides which correction to take.
+
+Variables are in the padded block layout of ``block_kkt_solve``: ``(N+1, 8)``
+with x_N's control entries as dummies.  Bounded variables and altitude pairs
+are given by flat indices into that layout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from quad2d_mpc.newton import NX, NZ, block_kkt_solve, njit
+from quad2d_mpc.newton import warm_up as newton_warm_up
+
+# States of a bound and of a soft-altitude pair (active_set.py takes them from here)
+FREE, AT_LOWER, AT_UPPER = 0, -1, 1
+ABOVE, BELOW, AT = 0, 1, 2
+
+# Return codes of block_correction
+FAILED, SETTLED, CHANGED = -1, 0, 1
+
+# Primal scores must exceed this (a floor crossed by less is a round-off)
+PRIMAL_MARGIN = 1e-12
+
+
+@njit(cache=True)
+def _best(score, threshold, scalar_threshold, use_scalar, best_score):
+    """Index of the largest score if it beats its threshold and ``best_score``, else -1."""
+    n = score.shape[0]
+    if n == 0:
+        return -1
+    k = 0
+    for i in range(1, n):
+        if score[i] > score[k]:
+            k = i
+    limit = scalar_threshold if use_scalar else threshold[k]
+    if score[k] - limit > 0.0 and score[k] > best_score:
+        return k
+    return -1
+
+
+@njit(cache=True)
+def block_correction(
+    hb,
+    g_qp,
+    ad,
+    bd,
+    b,
+    lb,
+    ub,
+    bounded,
+    bstate,
+    alt_py,
+    floor,
+    s_lb,
+    p_s,
+    g_s,
+    astate,
+    tol,
+    step,
+    lam,
+    resid,
+    nu_b,
+    mu,
+    d_s,
+    nu_s,
+    new_bstate,
+    new_astate,
+    single,
+):
+    """Solve for the current states, then propose their corrections.
+
+    Inputs: ``hb`` (N+1, 8, 8) the QP's blocks, ``g_qp`` (N+1, 8) its gradient,
+    ``ad``/``bd`` the stage Jacobians, ``b`` (N+1, 6) the equalities' right side,
+    ``lb``/``ub`` (N+1, 8) the step's bounds, ``bounded`` the flat indices of
+    bounded variables and ``bstate`` their states, ``alt_py`` the flat indices of
+    the altitude rows' py with ``floor`` (d_py + d_s >= floor), ``s_lb`` (d_s >=
+    s_lb), ``p_s``/``g_s`` the slacks' curvature and gradient, and ``astate``
+    their states; ``tol`` the dual threshold.
+
+    Outputs: ``step`` (N+1, 8), ``lam`` (N+1, 6), ``resid`` (the stationarity
+    ``H d + g + Aᵀλ`` before the bounds' and rows' multipliers), ``nu_b`` the
+    bounds' multipliers, ``mu``/``d_s``/``nu_s`` each altitude pair's row
+    multiplier, slack step and slack-bound multiplier; ``new_bstate`` and
+    ``new_astate`` every correction at once, and ``single`` = (kind, index,
+    state) of the single worst one (kind 0 a bound, 1 an altitude pair, -1
+    none).  Returns FAILED (a block or S not positive definite), SETTLED (the
+    all-at-once correction changes nothing) or CHANGED.
+    """
+    nb = hb.shape[0]
+    extra = np.zeros((nb, NZ))
+    free = np.ones((nb, NZ), dtype=np.bool_)
+    free[nb - 1, NX:] = False  # x_N has no controls
+    fixed = np.zeros((nb, NZ))
+    g = g_qp.copy()
+    fe, ff, ge = extra.reshape(-1), free.reshape(-1), g.reshape(-1)
+    fx = fixed.reshape(-1)
+    lbf, ubf = lb.reshape(-1), ub.reshape(-1)
+    for i in range(bounded.shape[0]):
+        j = bounded[i]
+        if bstate[i] == AT_LOWER:
+            ff[j] = False
+            fx[j] = lbf[j]
+        elif bstate[i] == AT_UPPER:
+            ff[j] = False
+            fx[j] = ubf[j]
+    for i in range(alt_py.shape[0]):
+        j = alt_py[i]
+        if astate[i] == BELOW:  # d_s = floor - d_py: the slack's cost acts on py
+            fe[j] += p_s[i]
+            ge[j] += -p_s[i] * floor[i] - g_s[i]
+        elif astate[i] == AT:
+            ff[j] = False
+            fx[j] = floor[i] - s_lb[i]
+    if not block_kkt_solve(hb, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resid):
+        return FAILED
+    sf, rf = step.reshape(-1), resid.reshape(-1)
+
+    nbd = bounded.shape[0]
+    crossed_lb = np.empty(nbd)
+    crossed_ub = np.empty(nbd)
+    wrong_sign = np.empty(nbd)
+    eps = np.empty(nbd)
+    for i in range(nbd):
+        j = bounded[i]
+        d = sf[j]
+        nu = -rf[j]
+        new_bstate[i] = bstate[i]
+        if bstate[i] == FREE:
+            nu_b[i] = 0.0
+            crossed_lb[i] = lbf[j] - d
+            crossed_ub[i] = d - ubf[j]
+            wrong_sign[i] = -np.inf
+            eps[i] = 1e-12 * (1.0 + abs(d))
+        else:
+            nu_b[i] = nu
+            crossed_lb[i] = -np.inf
+            crossed_ub[i] = -np.inf
+            wrong_sign[i] = nu if bstate[i] == AT_LOWER else -nu
+            eps[i] = 1e-12
+    na = alt_py.shape[0]
+    floor_crossed = np.empty(na)
+    slack_negative = np.empty(na)
+    mu_negative = np.empty(na)
+    nu_positive = np.empty(na)
+    for i in range(na):
+        j = alt_py[i]
+        state = astate[i]
+        new_astate[i] = state
+        d_s[i] = floor[i] - sf[j] if state == BELOW else s_lb[i]
+        mu[i] = 0.0 if state == ABOVE else rf[j]
+        nu_s[i] = 0.0 if state == BELOW else mu[i] - (p_s[i] * d_s[i] + g_s[i])
+        # ABOVE: py must stay above the floor; BELOW: the slack must stay >= 0;
+        # AT: 0 <= μ (else the row is inactive), ν_s <= 0 (else the slack leaves 0)
+        floor_crossed[i] = floor[i] - s_lb[i] - sf[j] if state == ABOVE else -np.inf
+        slack_negative[i] = s_lb[i] - d_s[i] if state == BELOW else -np.inf
+        mu_negative[i] = -mu[i] if state == AT else -np.inf
+        nu_positive[i] = nu_s[i] if state == AT else -np.inf
+
+    # every correction at once, in the order primal (bounds, rows) then dual
+    for i in range(nbd):
+        if crossed_lb[i] > eps[i]:
+            new_bstate[i] = AT_LOWER
+        if crossed_ub[i] > eps[i]:
+            new_bstate[i] = AT_UPPER
+    for i in range(na):
+        if floor_crossed[i] > PRIMAL_MARGIN or slack_negative[i] > PRIMAL_MARGIN:
+            new_astate[i] = AT
+    for i in range(nbd):
+        if wrong_sign[i] > tol:
+            new_bstate[i] = FREE
+    for i in range(na):
+        if mu_negative[i] > tol:
+            new_astate[i] = ABOVE
+        if nu_positive[i] > tol:
+            new_astate[i] = BELOW
+
+    # the single worst correction: a crossed bound or floor first, else a multiplier sign
+    single[0] = -1
+    best = -np.inf
+    k = _best(crossed_lb, eps, 0.0, False, best)
+    if k >= 0:
+        best, single[0], single[1], single[2] = crossed_lb[k], 0, k, AT_LOWER
+    k = _best(crossed_ub, eps, 0.0, False, best)
+    if k >= 0:
+        best, single[0], single[1], single[2] = crossed_ub[k], 0, k, AT_UPPER
+    k = _best(floor_crossed, eps, PRIMAL_MARGIN, True, best)
+    if k >= 0:
+        best, single[0], single[1], single[2] = floor_crossed[k], 1, k, AT
+    k = _best(slack_negative, eps, PRIMAL_MARGIN, True, best)
+    if k >= 0:
+        best, single[0], single[1], single[2] = slack_negative[k], 1, k, AT
+    if single[0] < 0:
+        k = _best(wrong_sign, eps, tol, True, best)
+        if k >= 0:
+            best, single[0], single[1], single[2] = wrong_sign[k], 0, k, FREE
+        k = _best(mu_negative, eps, tol, True, best)
+        if k >= 0:
+            best, single[0], single[1], single[2] = mu_negative[k], 1, k, ABOVE
+        k = _best(nu_positive, eps, tol, True, best)
+        if k >= 0:
+            best, single[0], single[1], single[2] = nu_positive[k], 1, k, BELOW
+
+    for i in range(nbd):
+        if new_bstate[i] != bstate[i]:
+            return CHANGED
+    for i in range(na):
+        if new_astate[i] != astate[i]:
+            return CHANGED
+    return SETTLED
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel of the exact-Hessian path."""
+    newton_warm_up()
+    nb = 3
+    hb = np.tile(np.eye(NZ), (nb, 1, 1))
+    ad = np.tile(np.eye(NX), (nb - 1, 1, 1))
+    bd = np.zeros((nb - 1, NX, NZ - NX))
+    vec, idx = np.zeros(1), np.zeros(1, dtype=np.int64)
+    block_correction(
+        hb, np.ones((nb, NZ)), ad, bd, np.zeros((nb, NX)), -np.ones((nb, NZ)), np.ones((nb, NZ)),
+        idx, idx.copy(), idx + 2, vec, vec, vec, vec, idx.copy(), 1e-10,
+        np.zeros((nb, NZ)), np.zeros((nb, NX)), np.zeros((nb, NZ)), vec.copy(), vec.copy(),
+        vec.copy(), vec.copy(), idx.copy(), idx.copy(), np.zeros(3, dtype=np.int64),
+    )  # fmt: skip
