@@ -248,19 +248,41 @@ class RecordingBackend:
         return self.backend.solve(qp, warm_step, warm_multipliers, time_limit)
 
 
-def test_cycling_exact_qp_settles_one_change_at_a_time():
-    """The first exact QP after seed 3's first push: the all-at-once corrections come back
-    to a set seen before, the one-at-a-time ones settle, at the QP's KKT point."""
+def first_exact_qp_of_tick(tick: int, seed: int = 3):
+    """The MPC's first QP of ``tick`` on the report's pushes, with its warm multipliers."""
     params = QuadrotorParams()
     controller = MPCController(params, MPCConfig())
     controller.backend = RecordingBackend(controller.backend)
+    pushes = disturbance_schedule(tick, seed)
     sim = SimulatorCore(params, np.zeros(6))
-    sim.step(controller.step(sim.state, 0).command)
-    sim.apply_disturbance(disturbance_schedule(1, 3)[0])
+    for k in range(tick):
+        sim.step(controller.step(sim.state, k).command)
+        if k in pushes:
+            sim.apply_disturbance(pushes[k])
     first = len(controller.backend.calls)
-    controller.step(sim.state, 1)
+    controller.step(sim.state, tick)
     qp, warm = controller.backend.calls[first]
     assert qp.stage_hessians is not None and warm is not None
+    return qp, warm
+
+
+def test_a_wrong_floor_pin_is_released_before_anything_else():
+    """Tick 44 of seed 3: the warm active set is right but for one py pinned at the floor
+    near the horizon's end.  Releasing it alone settles in a few corrections (acting on
+    every signal at once re-pinned and freed 5-16 pairs each time: 22 corrections)."""
+    qp, warm = first_exact_qp_of_tick(44)
+    backend = ActiveSetBackend(max_iterations=40, floor_changes_to_fallback=None)
+    res = backend.solve(qp, warm_multipliers=warm)
+    assert res.found and not res.extras["fallback"]
+    assert res.iterations <= 4
+    assert_kkt(qp, res)
+
+
+def test_cycling_exact_qp_settles_one_change_at_a_time():
+    """The first exact QP of tick 256 of seed 3 (the report's pushes): the all-at-once
+    corrections come back to a set seen before, the one-at-a-time ones settle, at the
+    QP's KKT point."""
+    qp, warm = first_exact_qp_of_tick(256)
     patient = ActiveSetBackend(max_iterations=40, floor_changes_to_fallback=None)
     res = patient.solve(qp, warm_multipliers=warm)
     assert res.found and not res.extras["fallback"]

@@ -547,7 +547,10 @@ class ActiveSetBackend:
         states = (self._bound_state, self._altitude_state)
         if not self._single_change:
             new = [states[0].copy(), states[1].copy()]
-            for kind, score, target, threshold in primal + dual:
+            # a floor pin whose multiplier has the wrong sign distorts the whole step:
+            # release those alone first (block_pdas does the same)
+            release = [e for e in dual if e[0] == 1 and np.any(e[1] > e[3])]
+            for kind, score, target, threshold in release or primal + dual:
                 new[kind][score > threshold] = target
             if np.array_equal(new[0], states[0]) and np.array_equal(new[1], states[1]):
                 return False

@@ -165,16 +165,28 @@ def block_correction(
         mu_negative[i] = -mu[i] if state == AT else -np.inf
         nu_positive[i] = nu_s[i] if state == AT else -np.inf
 
-    # every correction at once, in the order primal (bounds, rows) then dual
+    # a floor pin whose multiplier has the wrong sign distorts the whole step: release
+    # those alone first (PDAS otherwise re-pinned and freed 5-16 pairs a correction,
+    # 7-40 corrections on the MPC's floor segments; docs/exact_hessian.md)
+    release_first = False
+    for i in range(na):
+        if mu_negative[i] > tol or nu_positive[i] > tol:
+            release_first = True
     for i in range(nbd):
+        if release_first:
+            break
         if crossed_lb[i] > eps[i]:
             new_bstate[i] = AT_LOWER
         if crossed_ub[i] > eps[i]:
             new_bstate[i] = AT_UPPER
     for i in range(na):
+        if release_first:
+            break
         if floor_crossed[i] > PRIMAL_MARGIN or slack_negative[i] > PRIMAL_MARGIN:
             new_astate[i] = AT
     for i in range(nbd):
+        if release_first:
+            break
         if wrong_sign[i] > tol:
             new_bstate[i] = FREE
     for i in range(na):
