@@ -99,7 +99,13 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
         qp_iters = r.history_arrays()["qp_iterations"]
         rows.append(
             {
-                "solver": f"ours SQP + {name}" + ("" if hessian == GN else f", {hessian}"),
+                "solver": f"ours SQP + {name}"
+                + ("" if hessian == GN else f", {hessian}")
+                + (
+                    f" after {run_settings.gauss_newton_start} Gauss-Newton"
+                    if hessian != GN and run_settings.gauss_newton_start
+                    else ""
+                ),
                 "status": r.status.value,
                 "iterations": r.iterations,
                 "cost": r.cost,

@@ -38,7 +38,13 @@ class PlanConfig:
     x_init: tuple[float, ...] = (0.0,) * STATE_DIM
     reference_mode: str = ReferenceMode.REPEAT.value
     params: QuadrotorParams = field(default_factory=QuadrotorParams)
-    sqp: SQPSettings = field(default_factory=lambda: SQPSettings(max_iterations=500))
+    # exact Hessian after one Gauss-Newton step: the loop optimum in 78 iterations
+    # against Gauss-Newton's 169 (docs/exact_hessian.md, "Offline plan")
+    sqp: SQPSettings = field(
+        default_factory=lambda: SQPSettings(
+            max_iterations=500, hessian="exact", gauss_newton_start=1
+        )
+    )
 
     def as_dict(self) -> dict:
         d = asdict(self)

@@ -31,6 +31,7 @@ class SQPStatus(str, Enum):
 
 
 HESSIANS = ("gauss-newton", "theta-curvature", "exact")
+GN = HESSIANS[0]
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,11 @@ class SQPSettings:
             Gauss-Newton QP for that iteration (False, the default: the lifted
             directions' steps shrink by |l| / lift and the SQP crawled there,
             measured on the MPC's ground-contact ticks).
+        gauss_newton_start: the first this many iterations take the
+            Gauss-Newton QP whatever ``hessian`` says (the same filter goes
+            on).  From the offline plan's flat guess the exact Hessian's first
+            step leads to the stopping minimum; one Gauss-Newton step first
+            and it reaches the loop optimum (docs/exact_hessian.md).
     """
 
     max_iterations: int = 100
@@ -72,6 +78,7 @@ class SQPSettings:
     hessian: str = "gauss-newton"
     regularization: float = 1e-3
     lift_indefinite: bool = False
+    gauss_newton_start: int = 0
 
     def __post_init__(self) -> None:
         if self.hessian not in HESSIANS:
@@ -85,6 +92,15 @@ class SQPSettings:
         ):
             raise InvalidParameterError(
                 "max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}"
+            )
+        if (
+            isinstance(self.gauss_newton_start, bool)
+            or not isinstance(self.gauss_newton_start, int)
+            or self.gauss_newton_start < 0
+        ):
+            raise InvalidParameterError(
+                "gauss_newton_start",
+                f"must be an integer >= 0, got {self.gauss_newton_start!r}",
             )
         for name in ("tolerance", "step_tolerance", "alpha_min", "regularization"):
             v = getattr(self, name)
@@ -222,7 +238,7 @@ def solve_sqp(
                 break
         t0 = time.perf_counter()
         qp = None
-        hessian = settings.hessian
+        hessian = settings.hessian if len(history) >= settings.gauss_newton_start else GN
         if hessian == "exact":
             qp = problem.exact_qp(z, lam, settings.regularization)
             if qp is not None and qp.lifted_stages and not settings.lift_indefinite:

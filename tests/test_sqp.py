@@ -8,6 +8,7 @@ from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_loop
 from quad2d_mpc.qp import QpsolversBackend
+from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.sqp import Filter, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import PY, THETA, QuadrotorParams
@@ -47,6 +48,9 @@ def test_settings_refuse_bad_values():
         ({"max_iterations": 0}, "max_iterations"),
         ({"tolerance": float("nan")}, "tolerance"),
         ({"time_budget": -1.0}, "time_budget"),
+        ({"gauss_newton_start": -1}, "gauss_newton_start"),
+        ({"gauss_newton_start": 1.5}, "gauss_newton_start"),
+        ({"gauss_newton_start": True}, "gauss_newton_start"),
     ]:
         with pytest.raises(InvalidParameterError, match=name):
             SQPSettings(**kwargs)
@@ -102,6 +106,24 @@ def test_loop_plan_matches_ipopt(loop_plan):
     cost, z = solve_plan_with_ipopt(loop_plan.problem, np.zeros(loop_plan.problem.n_z))
     assert loop_plan.sqp.cost == pytest.approx(cost, rel=1e-3)
     assert z[loop_plan.problem.state_index[-1, THETA]] > 2 * math.pi
+
+
+def test_one_gauss_newton_step_first_puts_the_exact_plan_on_the_loop(loop_plan):
+    """From y = 0 the exact Hessian alone converges to the minimum that stops at θ ≈ 3.7
+    rad; after one Gauss-Newton iteration (the planner's default) it flies the loop, to
+    the same optimum as the default plan (OSQP) within the SQP's tolerance."""
+    problem = build_plan_problem(PlanConfig())
+    z0 = problem.initial_guess("zero")
+    alone = solve_sqp(
+        problem, z0, SQPSettings(max_iterations=500, hessian="exact"), ActiveSetBackend()
+    )
+    started = solve_sqp(problem, z0, PlanConfig().sqp, ActiveSetBackend())
+    assert alone.converged and started.converged
+    assert alone.x[-1, THETA] < 2 * math.pi < started.x[-1, THETA]
+    assert started.cost < alone.cost
+    assert started.cost == pytest.approx(loop_plan.sqp.cost, rel=1e-4)
+    hessians = [h.hessian for h in started.history]
+    assert hessians[0] == "gauss-newton" and "exact" in hessians[1:]
 
 
 def test_identity_weights_and_hover_guess_also_converge():

@@ -48,8 +48,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--hessian",
         choices=list(HESSIANS),
         default=PlanConfig().sqp.hessian,
-        help="QP Hessian (default gauss-newton: it reaches the loop optimum from y = 0; exact "
-        "converges in fewer iterations where it is started near one)",
+        help="QP Hessian (default exact, after --gauss-newton-start Gauss-Newton iterations)",
+    )
+    parser.add_argument(
+        "--gauss-newton-start",
+        type=int,
+        default=PlanConfig().sqp.gauss_newton_start,
+        help="iterations that take the Gauss-Newton QP first (default 1: from y = 0 the exact "
+        "Hessian alone ends at the minimum that stops instead of looping)",
     )
     parser.add_argument("--reference-mode", choices=["repeat", "hold"], default="repeat")
     parser.add_argument(
@@ -150,7 +156,11 @@ def main(argv: list[str] | None = None) -> int:
             altitude=not args.no_altitude,
             solver=args.solver,
             reference_mode=args.reference_mode,
-            sqp=SQPSettings(max_iterations=args.max_iterations, hessian=args.hessian),
+            sqp=SQPSettings(
+                max_iterations=args.max_iterations,
+                hessian=args.hessian,
+                gauss_newton_start=args.gauss_newton_start,
+            ),
         )
         result = plan_loop(config)
     except Quad2dError as exc:
