@@ -386,3 +386,36 @@ def test_mpc_refuses_bad_states_and_restarts_cold_on_a_time_jump(ctx):
         assert mpc.ticker.counters.duplicates == 0
     finally:
         g.close()
+
+
+def test_mpc_holds_a_state_until_its_thrust_readers_match_then_answers_it(ctx):
+    """``wait_for_subscribers: 2``: with one thrust reader the first state is held, not
+    answered; when a second reader matches, the held state is answered without a new
+    one (the MPC's retry timer, which runs only while a state waits)."""
+    mpc = MpcNode(
+        context=ctx,
+        parameter_overrides=[
+            Parameter("lockstep", value=True),
+            Parameter("wait_for_subscribers", value=2),
+        ],
+    )
+    g = Graph(ctx, mpc)
+    t = g.tester
+    second = None
+    try:
+        g.until(lambda: t.state_pub.get_subscription_count() >= 1, "state match", MATCH_TIMEOUT)
+        g.until(lambda: mpc.thrust_pub.get_subscription_count() >= 1, "thrust match", MATCH_TIMEOUT)
+        t.state_pub.publish(odometry(hover_state(0.0, 0.0), 0))
+        g.until(lambda: mpc._pending is not None, "the state taken and held")
+        spin_until(g.executor, lambda: False, 0.3)
+        assert t.thrusts == [] and mpc.ticker.counters.ticks == 0
+        second = Node("second_thrust_reader", context=ctx)
+        second.create_subscription(Float64MultiArray, THRUST_TOPIC, lambda m: None, CONTROL_QOS)
+        g.executor.add_node(second)
+        g.until(lambda: len(t.thrusts) == 1, "the held state answered", MATCH_TIMEOUT)
+        assert mpc.ticker.counters.ticks == 1 and mpc._pending is None
+    finally:
+        if second is not None:
+            g.executor.remove_node(second)
+            second.destroy_node()
+        g.close()

@@ -265,8 +265,10 @@ class MpcNode(Node):
         state_qos = loop_reader_qos(values["state_reliability"], values["lockstep"], 1)
         self.create_subscription(Odometry, STATE_TOPIC, self._on_state, state_qos)
         # A command published before the simulator's subscription has matched
-        # would be lost and stall a lockstep run: hold the state until then.
-        self.create_timer(0.02, self._retry_unmatched)
+        # would be lost and stall a lockstep run: hold the state until then.  The
+        # retry timer runs only while a state waits (a 50 Hz wake-up costs CPU).
+        self._retry_timer = self.create_timer(0.02, self._retry_unmatched)
+        self._retry_timer.cancel()
         self.get_logger().info(
             f"mpc ready: horizon {self.ticker.controller.config.horizon}, "
             f"{'lockstep' if self.ticker.lockstep else 'realtime'}, "
@@ -300,14 +302,16 @@ class MpcNode(Node):
         self._solve_gc.trigger()
 
     def _retry_unmatched(self) -> None:
+        self._retry_timer.cancel()  # _solve_pending starts it again if still unmatched
         if self._pending is not None:
             self._solve_gc.trigger()
 
     def _solve_pending(self) -> None:
         wanted = self._params.values["wait_for_subscribers"]
-        if self._pending is None or not enough_subscribers(
-            self.thrust_pub, wanted, self.ticker.counters.ticks > 0
-        ):
+        if self._pending is None:
+            return
+        if not enough_subscribers(self.thrust_pub, wanted, self.ticker.counters.ticks > 0):
+            self._retry_timer.reset()
             return
         msg, self._pending = self._pending, None
         ticker = self.ticker
