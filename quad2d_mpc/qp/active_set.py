@@ -176,7 +176,9 @@ class ActiveSetBackend:
         to the largest count as zero.
         """
         box = m.box[self._bounded]
-        zero = MULTIPLIER_ZERO * (1.0 + float(np.abs(m.box).max(initial=0.0)))
+        # relative to the bounds' own multipliers: the slacks' (about the L1 penalty,
+        # 1e4) would make every thrust's look like zero
+        zero = MULTIPLIER_ZERO * (1.0 + float(np.abs(box).max(initial=0.0)))
         self._bound_state = np.where(
             box < -zero, AT_LOWER, np.where(box > zero, AT_UPPER, FREE)
         ).astype(np.int64)
