@@ -684,7 +684,7 @@ def test_late_commands_pair_equal_commands_in_order():
     from pathlib import Path as FsPath
 
     from quad2d_mpc.report.bag import DiagnosticRecord, Run
-    from quad2d_mpc.report.summary import late_commands
+    from quad2d_mpc.report.summary import late_commands, response_times_ms
 
     dt, n = 0.04, 6
     stamps_ns = np.arange(n) * DT_NS
@@ -718,3 +718,6 @@ def test_late_commands_pair_equal_commands_in_order():
         diagnostics=ticks,
     )
     assert late_commands(run, dt) == 1
+    # state k arrives at k dt: each tick's command less its state's arrival, no repeat
+    expected = [10.0, 10.0, 10.0, 45.0, 10.0, 10.0]
+    np.testing.assert_allclose(response_times_ms(run, dt), expected, atol=1e-9)

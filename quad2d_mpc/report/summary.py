@@ -115,6 +115,9 @@ class RunSummary:
     # late messages (docs/two_hosts.md); None where the bag does not say
     late_states: int | None = None  # the MPC's count: older than the newest, not answered
     late_commands: int | None = None  # recorded after the state following theirs
+    # state -> command at the recorder (an outside subscriber), ms
+    response_ms_median: float | None = None
+    response_ms_p99: float | None = None
     superseded_commands: int | None = None  # the simulator's: replaced before a step held them
 
     def to_dict(self) -> dict:
@@ -127,20 +130,19 @@ class RunSummary:
         return cls(**json.loads(Path(path).read_text()))
 
 
-def late_commands(run: Run, dt: float) -> int | None:
-    """Commands recorded after the state that follows the one they answer.
+def answered_commands(run: Run, dt: float) -> list[tuple[int, float, bool]] | None:
+    """Each recorded command with the step it answers: (step, bag time, repeat).
 
     The thrust message has no stamp (design §6); the MPC's tick status names the
     step it answered and carries the command (``u1``, ``u2``, exact: floats are
     written with ``repr``).  Commands and tick statuses are both in the MPC's
     publishing order, so each recorded command is paired with the next tick
     status, in order, that sent those values (equal values, e.g. at a thrust
-    bound, pair in order, not with the first tick that had them; a repeat for a
-    re-sent state pairs with the tick before it).  A command answering state k
-    recorded after state k + 1 was is *late*: a realtime simulator holds it for a
-    later state than its own.  Meaningful with the recorder on the simulator's
-    host.  Commands whose tick status was not recorded are left out; None
-    without any tick status.
+    bound, pair in order, not with the first tick that had them).  A command
+    equal to the last one, recorded before the next tick's state was, is a
+    repeat for a re-sent state (``repeat`` True, paired with the tick before).  Commands
+    whose tick status was not recorded are left out; None without any tick
+    status.
     """
     ticks: list[tuple[int, tuple[float, float]]] = []
     for record in run.mpc_diagnostics():
@@ -151,12 +153,20 @@ def late_commands(run: Run, dt: float) -> int | None:
     if not ticks:
         return None
     arrival = dict(zip(run.steps(dt).tolist(), run.state_receive_times.tolist()))
-    late, next_tick, last = 0, 0, None
+
+    out: list[tuple[int, float, bool]] = []
+    next_tick, last = 0, None
     for u, received in zip(run.commands.tolist(), run.command_receive_times.tolist()):
         u = (u[0], u[1])
-        if next_tick < len(ticks) and ticks[next_tick][1] == u:
-            found = next_tick  # the next tick's command (also when equal to the last one)
-        elif last is not None and last[1] == u:
+        repeat_possible = last is not None and last[1] == u
+        if (
+            next_tick < len(ticks)
+            and ticks[next_tick][1] == u
+            # equal to the last command too: the next tick's only if its state is in
+            and not (repeat_possible and arrival.get(ticks[next_tick][0], -math.inf) > received)
+        ):
+            found = next_tick
+        elif repeat_possible:
             found = None  # the same command again, for a re-sent state
         else:
             found = next((i for i in range(next_tick, len(ticks)) if ticks[i][1] == u), None)
@@ -164,10 +174,47 @@ def late_commands(run: Run, dt: float) -> int | None:
                 continue  # its tick status was not recorded
         if found is not None:
             last, next_tick = ticks[found], found + 1
-        step = last[0]
+        out.append((last[0], received, found is None))
+    return out
+
+
+def late_commands(run: Run, dt: float) -> int | None:
+    """Commands recorded after the state that follows the one they answer.
+
+    A command answering state k recorded after state k + 1 was is *late*: a
+    realtime simulator holds it for a later state than its own.  Meaningful with
+    the recorder on the simulator's host.  Pairing: :func:`answered_commands`.
+    """
+    answered = answered_commands(run, dt)
+    if answered is None:
+        return None
+    arrival = dict(zip(run.steps(dt).tolist(), run.state_receive_times.tolist()))
+    late = 0
+    for step, received, _ in answered:
         following = arrival.get(step + 1)
         late += int(following is not None and received > following)
     return late
+
+
+def response_times_ms(run: Run, dt: float) -> np.ndarray | None:
+    """State → command time at the recorder, ms, one per answered state (T',).
+
+    The bag time of each command less that of the first copy of the state it
+    answers, both taken by the recorder (the middleware's receive times), so
+    it is what an outside subscriber sees: the MPC's tick plus both messages'
+    delivery.  Repeats for re-sent states are left out; None without tick
+    statuses.
+    """
+    answered = answered_commands(run, dt)
+    if answered is None:
+        return None
+    arrival = dict(zip(run.steps(dt).tolist(), run.state_receive_times.tolist()))
+    times = [
+        1e3 * (received - arrival[step])
+        for step, received, repeat in answered
+        if not repeat and step in arrival
+    ]
+    return np.asarray(times, dtype=float)
 
 
 def _held_commands(run: Run, hover: float) -> np.ndarray:
@@ -357,6 +404,8 @@ def build_report(
     if not commands.size:
         metrics.update(thrust_min_N=None, thrust_max_N=None, thrust_bound_violations=0)
     mpc_last = ticks.last
+    response_ms = response_times_ms(run, dt)
+    response = _stats(response_ms if response_ms is not None else np.zeros(0))
     summary = RunSummary(
         bag=str(bag),
         storage=run.storage,
@@ -415,6 +464,8 @@ def build_report(
         out_dir=str(out),
         late_states=_counter(mpc_last, "late_states"),
         late_commands=late_commands(run, dt),
+        response_ms_median=response["median"],
+        response_ms_p99=response["p99"],
         superseded_commands=_counter(sim_last, "superseded_commands"),
     )
     json_path, md_path = out / "summary.json", out / "summary.md"
@@ -514,6 +565,10 @@ def summary_markdown(s: RunSummary) -> str:
         ("stale ticks (simulator stepped without a fresh command)", _fmt(s.stale_ticks, "d")),
         ("late states (older than the newest; not answered)", _fmt(s.late_states, "d")),
         ("late commands (recorded after the next state)", _fmt(s.late_commands, "d")),
+        (
+            "state → command at the recorder, median / p99",
+            f"{_fmt(s.response_ms_median, '.3f')} / {_fmt(s.response_ms_p99, '.3f')} ms",
+        ),
         (
             "superseded commands (two in one realtime period, the older never held)",
             _fmt(s.superseded_commands, "d"),
