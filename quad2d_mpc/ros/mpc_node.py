@@ -2,9 +2,9 @@
 
 Thin adapter around :class:`quad2d_mpc.tick.MPCTicker`: parameters in,
 messages converted by :mod:`quad2d_msgs_util`, one ``on_state`` per state,
-command, plan, reference and diagnostics out.  The state callback only
-stores the message and triggers a guard condition; the solve runs in that
-guard condition's callback.
+command, plan, reference and diagnostics out.  The state callback solves at
+once (its reader keeps only the newest state); a state that waits for the
+thrust readers to match is retried by a timer.
 """
 
 from __future__ import annotations
@@ -256,7 +256,6 @@ class MpcNode(Node):
         self.plan_pub = self.create_publisher(Path, PLAN_TOPIC, DEFAULT_QOS)
         self.reference_pub = self.create_publisher(Path, REFERENCE_TOPIC, DEFAULT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
-        self._solve_gc = self.create_guard_condition(self._solve_pending)
         self._last_command = None  # realtime: sent again for a re-sent state
         # Overwritten every tick (building a Path's PoseStamped messages costs more
         # than publishing them: docs/benchmarks.md).
@@ -298,13 +297,14 @@ class MpcNode(Node):
         self.get_logger().info("parameters changed: controller rebuilt, warm start reset")
 
     def _on_state(self, msg: Odometry) -> None:
-        self._pending = msg  # the newest state wins; the solve runs in _solve_pending
-        self._solve_gc.trigger()
+        # Solved here, not through a guard condition: the reader keeps only the
+        # newest state (depth 1), and a second executor wake per tick cost 0.25 ms.
+        self._pending = msg
+        self._solve_pending()
 
     def _retry_unmatched(self) -> None:
         self._retry_timer.cancel()  # _solve_pending starts it again if still unmatched
-        if self._pending is not None:
-            self._solve_gc.trigger()
+        self._solve_pending()
 
     def _solve_pending(self) -> None:
         wanted = self._params.values["wait_for_subscribers"]
