@@ -48,6 +48,16 @@ def _best(score, threshold, scalar_threshold, use_scalar, best_score):
 
 
 @njit(cache=True)
+def _consider(score, threshold, scalar_threshold, use_scalar, kind, target, best, single):
+    """``single`` = (kind, index, target) if ``score``'s largest beats ``best``; the new best."""
+    k = _best(score, threshold, scalar_threshold, use_scalar, best)
+    if k < 0:
+        return best
+    single[0], single[1], single[2] = kind, k, target
+    return score[k]
+
+
+@njit(cache=True)
 def block_correction(
     hb,
     g_qp,
@@ -198,28 +208,14 @@ def block_correction(
     # the single worst correction: a crossed bound or floor first, else a multiplier sign
     single[0] = -1
     best = -np.inf
-    k = _best(crossed_lb, eps, 0.0, False, best)
-    if k >= 0:
-        best, single[0], single[1], single[2] = crossed_lb[k], 0, k, AT_LOWER
-    k = _best(crossed_ub, eps, 0.0, False, best)
-    if k >= 0:
-        best, single[0], single[1], single[2] = crossed_ub[k], 0, k, AT_UPPER
-    k = _best(floor_crossed, eps, PRIMAL_MARGIN, True, best)
-    if k >= 0:
-        best, single[0], single[1], single[2] = floor_crossed[k], 1, k, AT
-    k = _best(slack_negative, eps, PRIMAL_MARGIN, True, best)
-    if k >= 0:
-        best, single[0], single[1], single[2] = slack_negative[k], 1, k, AT
+    best = _consider(crossed_lb, eps, 0.0, False, 0, AT_LOWER, best, single)
+    best = _consider(crossed_ub, eps, 0.0, False, 0, AT_UPPER, best, single)
+    best = _consider(floor_crossed, eps, PRIMAL_MARGIN, True, 1, AT, best, single)
+    best = _consider(slack_negative, eps, PRIMAL_MARGIN, True, 1, AT, best, single)
     if single[0] < 0:
-        k = _best(wrong_sign, eps, tol, True, best)
-        if k >= 0:
-            best, single[0], single[1], single[2] = wrong_sign[k], 0, k, FREE
-        k = _best(mu_negative, eps, tol, True, best)
-        if k >= 0:
-            best, single[0], single[1], single[2] = mu_negative[k], 1, k, ABOVE
-        k = _best(nu_positive, eps, tol, True, best)
-        if k >= 0:
-            best, single[0], single[1], single[2] = nu_positive[k], 1, k, BELOW
+        best = _consider(wrong_sign, eps, tol, True, 0, FREE, best, single)
+        best = _consider(mu_negative, eps, tol, True, 1, ABOVE, best, single)
+        best = _consider(nu_positive, eps, tol, True, 1, BELOW, best, single)
 
     for i in range(nbd):
         if new_bstate[i] != bstate[i]:
