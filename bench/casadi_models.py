@@ -10,6 +10,7 @@ independent check of it (the offline plan in the tests, both problems in
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -202,6 +203,7 @@ class IpoptNMPC:
             "success": bool(st["success"]),
             "status": st["return_status"],
             "cost": float(res["f"]),
+            "finite": bool(np.all(np.isfinite(v))),
         }
 
 
@@ -336,3 +338,57 @@ class FatropNMPC:
             "status": str(st.get("return_status", "")),
             "cost": float("nan"),
         }
+
+
+@dataclass
+class IpoptTickResult:
+    """What the closed loop reads of an Ipopt tick: iterations and convergence."""
+
+    iterations: int
+    converged: bool
+    status: str
+
+
+@dataclass
+class IpoptTick:
+    """One Ipopt tick in :class:`quad2d_mpc.mpc.MPCOutput`'s terms (the fields the loop reads).
+
+    Attributes:
+        command: thrusts [u1, u2], N, clipped into the bounds.
+        solve_time: wall time of the tick, s.
+        result: Ipopt's iteration count and success.
+        fallback: True when Ipopt returned a non-finite point (hover sent).
+    """
+
+    command: np.ndarray
+    solve_time: float
+    result: IpoptTickResult
+    fallback: bool
+
+
+class IpoptController:
+    """:class:`IpoptNMPC` behind the MPC controller's interface, for the offline closed loop.
+
+    ``step(x, k)`` returns an :class:`IpoptTick`; ``reference`` and ``params``
+    are those of the MPC it stands in for.  Primal warm start (the previous
+    solution shifted by one step), as ``bench_compare``'s NMPC.
+    """
+
+    def __init__(self, mpc: MPCConfig, params: QuadrotorParams, tol: float):
+        self.params = params
+        self.config = mpc
+        self.nmpc = IpoptNMPC(mpc, params, tol, warm_duals=False)
+        mode = mpc.reference_mode
+        self.reference = lambda start, count: loop_reference(start, count, mode)
+
+    def reset(self) -> None:
+        self.nmpc.reset()
+
+    def step(self, x: np.ndarray, k: int) -> IpoptTick:
+        r = self.nmpc.step(np.asarray(x, dtype=float), k)
+        return IpoptTick(
+            command=r["command"],
+            solve_time=r["tick_time"],
+            result=IpoptTickResult(r["iterations"], r["success"], r["status"]),
+            fallback=not r["finite"],
+        )

@@ -57,7 +57,11 @@ from quad2d_sim.simulation import disturbance_schedule
 
 STEPS, PERIOD = 300, 25
 DT = 0.04
-MODES = ("sqp", "rti")
+# The controllers compared: our MPC with its defaults (full SQP, or RTI), the
+# report's plain formulation with our SQP, and the same plain formulation solved
+# by CasADi + Ipopt every tick (the peer).
+MODES = ("sqp", "rti", "plain", "ipopt-plain")
+IPOPT_TOL = 1e-4  # Ipopt's tolerance per tick, as bench_compare's NMPC
 
 
 class RunTimeCap(Exception):
@@ -84,6 +88,23 @@ class CappedController:
 BENCH_GROUND = GroundConfig(enabled=True, after_crash="continue")
 
 
+def mpc_config(mode: str) -> MPCConfig:
+    """The MPC settings of a benchmark mode (``ipopt-plain``: the plain problem Ipopt solves)."""
+    if mode in ("plain", "ipopt-plain"):
+        return MPCConfig.plain()
+    return MPCConfig(mode=mode)
+
+
+def make_controller(mode: str):
+    """The controller of ``mode``: an :class:`MPCController`, or the Ipopt NMPC behind its API."""
+    params = QuadrotorParams()
+    if mode == "ipopt-plain":
+        from bench.casadi_models import IpoptController  # CasADi: the crosscheck extra
+
+        return IpoptController(mpc_config(mode), params, IPOPT_TOL)
+    return MPCController(params, mpc_config(mode))
+
+
 def closed_loop(
     mode: str,
     seed: int | None,
@@ -91,7 +112,7 @@ def closed_loop(
     cap_s: float | None = None,
     ground: GroundConfig | None = None,
 ):
-    controller = MPCController(QuadrotorParams(), MPCConfig(mode=mode))
+    controller = make_controller(mode)
     deadline = None if cap_s is None else time.perf_counter() + cap_s
     pushes = None if seed is None else disturbance_schedule(STEPS, seed, amplitude, PERIOD)
     return run_closed_loop(
@@ -135,7 +156,7 @@ def evaluate(args) -> dict:
     in_bounds = bool(np.all((run.u >= 0.0) & (run.u <= 10.0)))
     min_py = float(run.x[:, PY].min())
     recovered = all(r is not None for r in recovery)
-    cap = MPCConfig().sqp.max_iterations
+    cap = mpc_config(mode).sqp.max_iterations
     if ground is not None and ground.enabled:
         crashed = run.counters.crashes > 0
         touched = run.ground_state.max_touchdown_speed > touch_speed
@@ -159,7 +180,10 @@ def evaluate(args) -> dict:
         "in_bounds": in_bounds,
         "fallbacks": run.fallbacks,
         "sqp_iterations_mean": float(run.sqp_iterations.mean()),
-        "ticks_at_iteration_cap": int(np.sum(run.sqp_iterations >= cap)) if mode == "sqp" else 0,
+        "ticks_at_iteration_cap": (
+            int(np.sum(run.sqp_iterations >= cap)) if mode in ("sqp", "plain") else 0
+        ),
+        "recovery_start_ticks": int(getattr(run, "recovery_start_ticks", 0)),
         "tick_ms_median": float(np.median(run.solve_time) * 1e3),
         "wall_s": wall,
     }
@@ -193,6 +217,7 @@ def summarize(rows: list[dict], amplitudes: list[float], ground_tol: float) -> l
                 "below_ground_runs": int(sum(r["min_py_m"] < -ground_tol for r in runs)),
                 "fallbacks": int(sum(r["fallbacks"] for r in runs)),
                 "ticks_at_iteration_cap": sum(r["ticks_at_iteration_cap"] for r in runs) / ticks,
+                "recovery_start_ticks": int(sum(r.get("recovery_start_ticks", 0) for r in runs)),
                 "wall_s_median": float(np.median([r["wall_s"] for r in runs])),
             }
         )
@@ -200,11 +225,12 @@ def summarize(rows: list[dict], amplitudes: list[float], ground_tol: float) -> l
 
 
 def markdown(results: dict[str, dict]) -> str:
+    """One table: per ground setting and amplitude, a row per controller (side by side)."""
     lines = []
-    for mode, res in results.items():
+    for name, res in results.items():
         a = res["args"]
         lines.append(
-            f"- `{mode}` (QP solver {res.get('solver', '?')}, ground model "
+            f"- `{name}` (QP solver {res.get('solver', '?')}, ground model "
             f"{'on' if a.get('ground') else 'off'}): {a['seeds']} seeds per amplitude, "
             f"{res['wall_s']:.0f} s "
             f"with {a['workers']} worker(s); `{res['command']}`"
@@ -223,33 +249,39 @@ def markdown(results: dict[str, dict]) -> str:
         "| mode | push amplitude | runs | crash rate | runs touching the ground | success "
         "| pushes recovered "
         "| recovery steps median / p90 | RMSE median / p90 m | worst min py m "
-        "| fallbacks | ticks at the SQP cap |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| fallbacks | ticks at the SQP cap | recovery-start ticks |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for mode, res in results.items():
-        for t in res["table"]:
-            if not t["runs"]:
-                lines.append(
-                    f"| {mode} | {t['amplitude']:g} | 0 (+{t['timed_out']} timed out) "
-                    "| - | - | - | - | - | - | - | - | - |"
-                )
-                continue
-            rec = (
-                f"{t['recovery_steps_median']:.0f} / {t['recovery_steps_p90']:.0f}"
-                if t["recovery_steps_median"] is not None
-                else "-"
-            )
-            runs = f"{t['runs']}" + (f" (+{t['timed_out']} timed out)" if t["timed_out"] else "")
-            cap = f"{100 * t['ticks_at_iteration_cap']:.1f} %" if mode.startswith("sqp") else "-"
-            crash = f"{100 * t['crash_rate']:.0f} %" if "crash_rate" in t else "-"
-            touching = str(t["touching_runs"]) if "touching_runs" in t else "-"
+    rows = [
+        (bool(res["args"].get("ground")), t["amplitude"], MODES.index(res["mode"]), name, t)
+        for name, res in results.items()
+        for t in res["table"]
+    ]
+    for _, _, _, name, t in sorted(rows, key=lambda r: r[:3]):
+        if not t["runs"]:
             lines.append(
-                f"| {mode} | {t['amplitude']:g} | {runs} | {crash} | {touching} "
-                f"| {100 * t['success_rate']:.0f} % "
-                f"| {100 * t['pushes_recovered']:.1f} % | {rec} "
-                f"| {t['rmse_median_m']:.3f} / {t['rmse_p90_m']:.3f} "
-                f"| {t['min_py_worst_m']:.3f} | {t['fallbacks']} | {cap} |"
+                f"| {name} | {t['amplitude']:g} | 0 (+{t['timed_out']} timed out) "
+                "| - | - | - | - | - | - | - | - | - | - |"
             )
+            continue
+        rec = (
+            f"{t['recovery_steps_median']:.0f} / {t['recovery_steps_p90']:.0f}"
+            if t["recovery_steps_median"] is not None
+            else "-"
+        )
+        runs = f"{t['runs']}" + (f" (+{t['timed_out']} timed out)" if t["timed_out"] else "")
+        sqp_like = name.startswith(("sqp", "plain"))
+        cap = f"{100 * t['ticks_at_iteration_cap']:.1f} %" if sqp_like else "-"
+        crash = f"{100 * t['crash_rate']:.0f} %" if "crash_rate" in t else "-"
+        touching = str(t["touching_runs"]) if "touching_runs" in t else "-"
+        starts = str(t["recovery_start_ticks"]) if "recovery_start_ticks" in t else "-"
+        lines.append(
+            f"| {name} | {t['amplitude']:g} | {runs} | {crash} | {touching} "
+            f"| {100 * t['success_rate']:.0f} % "
+            f"| {100 * t['pushes_recovered']:.1f} % | {rec} "
+            f"| {t['rmse_median_m']:.3f} / {t['rmse_p90_m']:.3f} "
+            f"| {t['min_py_worst_m']:.3f} | {t['fallbacks']} | {cap} | {starts} |"
+        )
     return "\n".join(lines)
 
 
@@ -308,7 +340,7 @@ def run_mode(mode: str, args, command: str) -> dict:
     return {
         "mode": mode,
         "ground": None if ground is None else asdict(ground),
-        "solver": MPCConfig(mode=mode).qp_solver,
+        "solver": "ipopt" if mode == "ipopt-plain" else mpc_config(mode).qp_solver,
         "machine": machine(),
         "command": command,
         "args": {
@@ -374,90 +406,73 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\nwritten: {args.out / 'robustness.md'}, {args.out / 'robustness.png'}")
 
 
+COLORS = {"sqp": "tab:blue", "rti": "tab:orange", "plain": "tab:gray", "ipopt-plain": "tab:red"}
+
+
 def figure(results: dict[str, dict], path: Path) -> None:
+    """A row per ground setting: crash and touching rates, pushes recovered, recovery time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    styles = {
-        "sqp": ("tab:blue", "o"),
-        "rti": ("tab:orange", "s"),
-        "sqp-ground": ("tab:green", "^"),
-        "rti-ground": ("tab:red", "v"),
-    }
+    settings = sorted({bool(res["args"].get("ground")) for res in results.values()})
+    fig, axes = plt.subplots(len(settings), 3, figsize=(15, 4 * len(settings)), squeeze=False)
     all_amps = sorted({t["amplitude"] for res in results.values() for t in res["table"]})
-    width = 0.8 / max(len(results), 1)
-    for i, (mode, res) in enumerate(results.items()):
-        color, marker = styles[mode]
-        table = [t for t in res["table"] if t["runs"]]
-        amps = [t["amplitude"] for t in table]
-        a.plot(
-            amps,
-            [100 * t["success_rate"] for t in table],
-            marker=marker,
-            color=color,
-            label=f"{mode}: runs succeeding",
-        )
-        a.plot(
-            amps,
-            [100 * t["pushes_recovered"] for t in table],
-            marker=marker,
-            color=color,
-            linestyle="--",
-            alpha=0.7,
-            label=f"{mode}: pushes recovered",
-        )
-        if all("crash_rate" in t for t in table):
-            a.plot(
-                amps,
-                [100 * t["crash_rate"] for t in table],
-                marker=marker,
-                color=color,
-                linestyle="-.",
-                linewidth=2.0,
-                label=f"{mode}: runs crashing",
-            )
-        a.plot(
-            amps,
-            [100 * t.get("touching_runs", t["below_ground_runs"]) / t["runs"] for t in table],
-            marker=marker,
-            color=color,
-            linestyle=":",
-            alpha=0.7,
-            label=f"{mode}: runs touching the ground",
-        )
-        data = [
-            [
-                s * DT
-                for r in res["runs"]
-                if r["amplitude"] == amp and not r["timed_out"]
-                for s in r["recovery_steps"]
-                if s is not None
+    for row, ground in zip(axes, settings):
+        mine = {n: r for n, r in results.items() if bool(r["args"].get("ground")) == ground}
+        names = sorted(mine, key=lambda n: MODES.index(mine[n]["mode"]))
+        width = 0.8 / max(len(names), 1)
+        a, b, c = row
+        where = "ground model on" if ground else "no ground model"
+        for i, name in enumerate(names):
+            res = mine[name]
+            color = COLORS[res["mode"]]
+            by_amp = {t["amplitude"]: t for t in res["table"] if t["runs"]}
+            offsets = [j + (i - (len(names) - 1) / 2) * width for j in range(len(all_amps))]
+            crash = [100 * by_amp[x]["crash_rate"] if x in by_amp else 0.0 for x in all_amps]
+            touch = [
+                100 * by_amp[x]["touching_runs"] / by_amp[x]["runs"] if x in by_amp else 0.0
+                for x in all_amps
             ]
-            for amp in all_amps
-        ]
-        positions = [j + (i - (len(results) - 1) / 2) * width for j in range(len(all_amps))]
-        box = b.boxplot(data, positions=positions, widths=width * 0.9, patch_artist=True)
-        for patch in box["boxes"]:
-            patch.set_facecolor(color)
-            patch.set_alpha(0.5)
-        b.plot([], [], color=color, linewidth=6, alpha=0.5, label=mode)
-    a.set_xlabel("push amplitude [m/s, m/s, rad/s]")
-    a.set_ylabel("%")
-    a.set_ylim(0, 105)
-    a.grid(True, alpha=0.4)
-    a.legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 0.03), framealpha=0.9)
-    a.set_title("success per run, recovery per push")
-    b.set_xticks(range(len(all_amps)), [f"{amp:g}" for amp in all_amps])
-    b.set_xlabel("push amplitude")
-    b.set_ylabel("recovery time [s] (recovered pushes)")
-    b.grid(True, alpha=0.4)
-    b.set_ylim(0, PERIOD * DT * 1.25)
-    b.legend(fontsize=8, loc="upper center", ncol=2)
-    recover_m = next(iter(results.values()))["args"]["recover_m"] if results else 0.0
-    b.set_title(f"time back to within {recover_m:g} m of the undisturbed run")
+            a.bar(offsets, touch, width * 0.9, color=color, alpha=0.35)
+            a.bar(offsets, crash, width * 0.9, color=color, label=res["mode"])
+            rec = [100 * by_amp[x]["pushes_recovered"] if x in by_amp else 0.0 for x in all_amps]
+            b.bar(offsets, rec, width * 0.9, color=color, label=res["mode"])
+            data = [
+                [
+                    s * DT
+                    for r in res["runs"]
+                    if r["amplitude"] == amp and not r["timed_out"]
+                    for s in r["recovery_steps"]
+                    if s is not None
+                ]
+                or [np.nan]
+                for amp in all_amps
+            ]
+            box = c.boxplot(data, positions=offsets, widths=width * 0.9, patch_artist=True)
+            for patch in box["boxes"]:
+                patch.set_facecolor(color)
+                patch.set_alpha(0.5)
+            c.plot([], [], color=color, linewidth=6, alpha=0.5, label=res["mode"])
+        labels = [f"{amp:g}" for amp in all_amps]
+        for ax in row:
+            ax.set_xticks(range(len(all_amps)), labels)
+            ax.set_xlabel("push amplitude [m/s, m/s, rad/s]")
+            ax.grid(True, axis="y", alpha=0.4)
+        a.set_ylabel("% of runs")
+        a.set_ylim(0, 105)
+        a.set_title(f"{where}: runs crashing (solid), touching the ground (light)")
+        a.legend(fontsize=8, loc="upper left")
+        b.set_ylabel("% of pushes")
+        b.set_ylim(0, 105)
+        b.set_title(f"{where}: pushes recovered")
+        b.legend(fontsize=8, loc="lower left")
+        c.set_ylabel("recovery time [s] (recovered pushes)")
+        c.set_ylim(0, PERIOD * DT * 1.25)
+        recover_m = next(iter(mine.values()))["args"]["recover_m"]
+        c.set_title(f"{where}: time back within {recover_m:g} m of the undisturbed run")
+        c.legend(fontsize=8, loc="upper left", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

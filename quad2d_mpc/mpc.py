@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from quad2d_mpc.ocp import TrajectoryProblem
-from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
+from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import make_backend
 from quad2d_mpc.qp.block_pdas import warm_up
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
@@ -84,6 +84,16 @@ class MPCConfig:
             raise InvalidParameterError(
                 "mode", f"{self.mode!r} is not one of {', '.join(MPC_MODES)}"
             )
+
+    @classmethod
+    def plain(cls, mode: str = "sqp") -> MPCConfig:
+        """The report's formulation as it was before issue 13, spelled out.
+
+        Soft altitude with w1 = 300, w2 = 30 (PLAIN_ALTITUDE) and nothing added
+        to the SQP tick; every other setting is the default.  Kept so the
+        benchmarks and the independent NMPC cross-checks can name it.
+        """
+        return cls(altitude=PLAIN_ALTITUDE, mode=mode)
 
     @property
     def qp_solver(self) -> str:

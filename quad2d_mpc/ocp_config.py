@@ -94,3 +94,8 @@ class AltitudeConstraint:
                 raise InvalidParameterError(name, f"must be a finite number, got {value!r}")
         if self.l1_penalty < 0.0 or self.l2_penalty < 0.0:
             raise InvalidParameterError("l1_penalty", "penalty weights must be >= 0")
+
+
+# The report's soft altitude constraint as the MPC had it before issue 13
+# (docs/ground.md measures that w1 = 300 is below the multipliers it meets).
+PLAIN_ALTITUDE = AltitudeConstraint(mode=AltitudeMode.SOFT, l1_penalty=300.0, l2_penalty=30.0)
