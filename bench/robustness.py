@@ -181,7 +181,7 @@ def evaluate(args) -> dict:
         "fallbacks": run.fallbacks,
         "sqp_iterations_mean": float(run.sqp_iterations.mean()),
         "ticks_at_iteration_cap": (
-            int(np.sum(run.sqp_iterations >= cap)) if mode in ("sqp", "plain") else 0
+            int(np.sum(run.sqp_iterations >= cap)) if mode not in ("rti", "ipopt-plain") else 0
         ),
         "recovery_start_ticks": int(getattr(run, "recovery_start_ticks", 0)),
         "tick_ms_median": float(np.median(run.solve_time) * 1e3),

@@ -7,6 +7,7 @@ is always finite and within the thrust bounds.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -20,7 +21,16 @@ from quad2d_mpc.qp.block_pdas import warm_up
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
+from quad2d_sim.model import (
+    CONTROL_DIM,
+    OMEGA,
+    STATE_DIM,
+    THETA,
+    VX,
+    VY,
+    QuadrotorParams,
+    euler_step,
+)
 
 MPC_MODES = ("sqp", "rti")
 
@@ -33,6 +43,14 @@ AUTO_SOLVER = {"sqp": "active-set", "rti": "piqp-persistent"}
 # The exact Hessian's Newton steps: about 3 SQP iterations per tick against
 # Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
 DEFAULT_HESSIAN = "exact"
+
+# Second starts of the SQP on a tick a push moved far from the shifted plan:
+# off, hover (every state the measured one, hover thrust) or righting (a
+# rollout of a level-and-stop-the-fall feedback from the measured state).
+RECOVERY_STARTS = ("off", "hover", "righting")
+# The righting rollout's feedback: attitude to the nearest upright angle
+# (1/s², 1/s) and vertical speed to zero (1/s).
+RIGHTING_GAINS = (40.0, 10.0, 4.0)
 
 # A reference provider maps (first step, count) to desired states (count, 6).
 ReferenceFn = Callable[[int, int], np.ndarray]
@@ -61,6 +79,13 @@ class MPCConfig:
             interior-point workspace: steady
             iteration counts, accurate steps), ``osqp-persistent`` (one
             warm-started OSQP workspace) or a qpsolvers solver name.
+        recovery_start: on a tick whose measured state is far from the
+            shifted plan's (a push), run the SQP a second time from this
+            guess and keep the better result (:func:`better_result`):
+            ``off``, ``hover`` or ``righting`` (RECOVERY_STARTS).
+        recovery_threshold: "far": the largest difference in vx, vy (m/s)
+            or omega (rad/s) between the measured state and the shifted
+            plan's first state, > 0.
     """
 
     horizon: int = 50
@@ -77,12 +102,29 @@ class MPCConfig:
     solver: str = "auto"
 
     mode: str = "sqp"
+    recovery_start: str = "off"
+    recovery_threshold: float = 0.5
 
     def __post_init__(self) -> None:
         parse_reference_mode(self.reference_mode)
         if self.mode not in MPC_MODES:
             raise InvalidParameterError(
                 "mode", f"{self.mode!r} is not one of {', '.join(MPC_MODES)}"
+            )
+        if self.recovery_start not in RECOVERY_STARTS:
+            raise InvalidParameterError(
+                "recovery_start",
+                f"{self.recovery_start!r} is not one of {', '.join(RECOVERY_STARTS)}",
+            )
+        threshold = self.recovery_threshold
+        if (
+            isinstance(threshold, bool)
+            or not isinstance(threshold, (int, float))
+            or not math.isfinite(threshold)
+            or threshold <= 0.0
+        ):
+            raise InvalidParameterError(
+                "recovery_threshold", f"must be a finite number > 0, got {threshold!r}"
             )
 
     @classmethod
@@ -93,7 +135,7 @@ class MPCConfig:
         to the SQP tick; every other setting is the default.  Kept so the
         benchmarks and the independent NMPC cross-checks can name it.
         """
-        return cls(altitude=PLAIN_ALTITUDE, mode=mode)
+        return cls(altitude=PLAIN_ALTITUDE, mode=mode, recovery_start="off")
 
     @property
     def qp_solver(self) -> str:
@@ -114,6 +156,8 @@ class MPCOutput:
         reason: why a fallback was used, or "".
         solve_time: wall time of the tick, s.
         clamped: True when the command had to be clamped into bounds.
+        recovery_start: True when the SQP also ran from the recovery guess.
+        recovery_won: True when that second start's result was kept.
     """
 
     command: np.ndarray
@@ -124,6 +168,8 @@ class MPCOutput:
     reason: str
     solve_time: float
     clamped: bool
+    recovery_start: bool = False
+    recovery_won: bool = False
 
 
 class MPCController:
@@ -171,8 +217,10 @@ class MPCController:
     def _warm_start(self, x: np.ndarray, step: int) -> np.ndarray:
         p = self.problem
         gap = self._steps_since_last(step)
+        self._predicted_state = None
         if gap is not None:
             z0 = p.shift(self._last_z, gap)
+            self._predicted_state = z0[p.state_index[0]].copy()
         else:
             xs = np.repeat(x[None, :], p.horizon + 1, axis=0)
             us = np.full((p.horizon, CONTROL_DIM), self.params.hover_thrust)
@@ -219,6 +267,24 @@ class MPCController:
         if self.config.mode == "rti":
             settings = replace(settings, max_iterations=1)
         result = solve_sqp(p, z0, settings, self.backend, multipliers)
+        recovery_start = recovery_won = False
+        if self._wants_recovery_start(x):
+            remaining = None
+            if settings.time_budget is not None:
+                remaining = settings.time_budget - (time.perf_counter() - start)
+            if remaining is None or remaining > 0.0:
+                recovery_start = True
+                # an active set from another plan says nothing about this start
+                self.backend.reset()
+                alternative = solve_sqp(
+                    p,
+                    self._recovery_guess(x),
+                    replace(settings, time_budget=remaining),
+                    self.backend,
+                )
+                self.backend.reset()
+                if better_result(alternative, result) is alternative:
+                    result, recovery_won = alternative, True
         # The SQP's iterate is usable unless it failed before accepting any
         # step: a budget that ran out first still leaves the warm start, the
         # best iterate there is (its first control is the shifted plan's).
@@ -247,7 +313,66 @@ class MPCController:
             reason=reason,
             solve_time=time.perf_counter() - start,
             clamped=bool(np.any(clamped_command != command)),
+            recovery_start=recovery_start,
+            recovery_won=recovery_won,
         )
+
+    def _wants_recovery_start(self, x: np.ndarray) -> bool:
+        """A recovery start is on and the measured velocities left the shifted plan's."""
+        if self.config.recovery_start == "off" or self._predicted_state is None:
+            return False
+        velocities = [VX, VY, OMEGA]
+        gap = np.abs(x[velocities] - self._predicted_state[velocities])
+        return bool(np.max(gap) > self.config.recovery_threshold)
+
+    def _recovery_guess(self, x: np.ndarray) -> np.ndarray:
+        """The second start: ``hover`` or the ``righting`` rollout from ``x``."""
+        p = self.problem
+        if self.config.recovery_start == "hover":
+            return p.initial_guess("hover")
+        return p.pack(*righting_rollout(x, p.horizon, self.params))
+
+
+def better_result(candidate: SQPResult, incumbent: SQPResult) -> SQPResult:
+    """The result to keep of two SQP runs on the same tick's problem.
+
+    A converged result beats one that did not converge; of two converged
+    ones (or two that did not), the one with the lower cost (the soft
+    problem's, altitude penalty included) wins; a tie keeps ``incumbent``.
+    """
+    if candidate.converged != incumbent.converged:
+        return candidate if candidate.converged else incumbent
+    if not np.all(np.isfinite(candidate.z)):
+        return incumbent
+    return candidate if candidate.cost < incumbent.cost else incumbent
+
+
+def righting_rollout(
+    x0: np.ndarray, horizon: int, params: QuadrotorParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """States (H+1, 6) and thrusts (H, 2) of a feedback that levels the body and stops the fall.
+
+    The attitude goes to the nearest upright angle (a multiple of 2 pi) and
+    the vertical speed to zero, with the gains of RIGHTING_GAINS; the
+    thrusts are clipped into their bounds, so the rollout is dynamically
+    consistent (every Euler step holds exactly).
+    """
+    k_theta, k_omega, k_vy = RIGHTING_GAINS
+    xs = np.empty((horizon + 1, STATE_DIM))
+    us = np.empty((horizon, CONTROL_DIM))
+    xs[0] = x0
+    m, inertia, r = params.mass, params.inertia, params.arm_length
+    for k in range(horizon):
+        x = xs[k]
+        upright = 2.0 * math.pi * round(x[THETA] / (2.0 * math.pi))
+        torque = inertia * (-k_theta * (x[THETA] - upright) - k_omega * x[OMEGA])
+        tilt = max(math.cos(x[THETA]), 0.2)
+        total = m * (params.gravity - k_vy * x[VY]) / tilt
+        difference = torque / r
+        u = np.array([0.5 * (total + difference), 0.5 * (total - difference)])
+        us[k] = np.clip(u, params.thrust_min, params.thrust_max)
+        xs[k + 1] = euler_step(x, us[k], params)
+    return xs, us
 
 
 def clamp_command(u: np.ndarray, params: QuadrotorParams) -> np.ndarray:

@@ -39,6 +39,8 @@ class TickCounters:
     rejected_states: int = 0
     late_states: int = 0
     repeated_answers: int = 0  # realtime: the last command sent again for a re-sent state
+    recovery_starts: int = 0  # ticks that also ran the SQP from the recovery guess
+    recovery_wins: int = 0  # of those, ticks whose command came from that second start
 
 
 @dataclass
@@ -123,6 +125,8 @@ class MPCTicker:
         self._last_step, self._last_theta, self._last_omega = step, float(x[THETA]), float(x[OMEGA])
         self.counters.ticks += 1
         self.counters.fallbacks += int(output.fallback)
+        self.counters.recovery_starts += int(output.recovery_start)
+        self.counters.recovery_wins += int(output.recovery_won)
         converged = output.result is not None and output.result.converged
         rti = self.controller.config.mode == "rti"  # one iteration by design
         self.counters.not_converged += int(not converged and not rti)

@@ -17,7 +17,13 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from quad2d_mpc.mpc import MPC_MODES, MPCConfig, MPCController, trajectory_reference
+from quad2d_mpc.mpc import (
+    MPC_MODES,
+    RECOVERY_STARTS,
+    MPCConfig,
+    MPCController,
+    trajectory_reference,
+)
 from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
 from quad2d_mpc.qp import (
     OsqpBackend,
@@ -152,6 +158,22 @@ def mpc_param_specs() -> list[ParamSpec]:
             "sqp (iterate to tolerance/budget) or rti (one QP per tick)",
             choices=MPC_MODES,
         ),
+        ParamSpec(
+            "recovery_start",
+            d.recovery_start,
+            "after a push (the state far from the shifted plan) also run the SQP from this "
+            "guess and keep the better result: off, hover or righting (a level-and-stop-the-fall "
+            "rollout); off with altitude penalties 300 / 30 is the plain formulation",
+            choices=RECOVERY_STARTS,
+        ),
+        ParamSpec(
+            "recovery_threshold",
+            d.recovery_threshold,
+            "a push: the largest difference in vx, vy (m/s) or omega (rad/s) between the "
+            "measured state and the shifted plan's",
+            1e-3,
+            100.0,
+        ),
         ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
         ParamSpec(
             "tick_budget_fraction",
@@ -226,6 +248,8 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         sqp,
         values["solver"],
         values["mode"],
+        values["recovery_start"],
+        values["recovery_threshold"],
     )
     reference = None
     if values["trajectory_file"]:
@@ -374,6 +398,8 @@ class MpcNode(Node):
             "duplicate_states": c.duplicates,
             "late_states": c.late_states,
             "repeated_answers": c.repeated_answers,
+            "recovery_starts": c.recovery_starts,
+            "recovery_wins": c.recovery_wins,
             "ticks": c.ticks,
         }
 
@@ -394,6 +420,7 @@ class MpcNode(Node):
             "state_stamp_ns": tick.stamp_ns,
             "solve_time_ms": out.solve_time * 1e3,
             "sqp_iterations": r.iterations,
+            "recovery_start": out.recovery_start,
             "sqp_status": r.status.value,
             "qp_status": r.qp_status,
             "cost": r.cost,
