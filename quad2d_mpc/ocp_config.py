@@ -75,10 +75,9 @@ class AltitudeConstraint:
 
     mode: AltitudeMode = AltitudeMode.HARD
     py_min: float = 0.0
-    # 300 exceeds the largest py-bound multiplier we measured on the loop
-    # (about 108 on the offline plan), so the penalty is exact there; larger
-    # values made OSQP's iteration counts grow on the MPC QPs.
-    l1_penalty: float = 300.0
+    # w1: docs/ground.md measures the multipliers it must exceed; the report's
+    # 300 / 30 is PLAIN_ALTITUDE.
+    l1_penalty: float = 1e4
     l2_penalty: float = 30.0
 
     def __post_init__(self) -> None:

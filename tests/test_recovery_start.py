@@ -5,6 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from quad2d_mpc.closed_loop import run_closed_loop
 from quad2d_mpc.mpc import (
     RECOVERY_STARTS,
     MPCConfig,
@@ -16,6 +17,7 @@ from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, AltitudeMo
 from quad2d_mpc.sqp import SQPResult, SQPStatus
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import OMEGA, PY, THETA, VY, QuadrotorParams, euler_step
+from quad2d_sim.simulation import disturbance_schedule
 
 
 def fake_result(cost: float, converged: bool) -> SQPResult:
@@ -126,3 +128,17 @@ def test_fallback_plan_state_is_not_a_push():
     x = np.zeros(6)
     x[PY], x[VY] = 1.0, -3.0
     assert not controller.step(x, 0).recovery_start
+
+
+def test_the_exact_penalty_keeps_seed_8_above_the_ground_where_plain_does_not():
+    """Amplitude 1 (the report's pushes), seed 8, ground model off: the push at
+    step 75 takes the plain formulation (w1 = 300) below -0.05 m by step 100;
+    the default penalty (docs/ground.md) keeps it above."""
+    pushes = disturbance_schedule(100, 8, 1.0)
+
+    def lowest(config: MPCConfig) -> float:
+        run = run_closed_loop(MPCController(QuadrotorParams(), config), np.zeros(6), 100, pushes)
+        return float(run.x[:, PY].min())
+
+    assert lowest(MPCConfig.plain()) < -0.05
+    assert lowest(MPCConfig()) >= -0.05
