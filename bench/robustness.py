@@ -23,6 +23,14 @@ touchdown is faster than ``--touch-speed`` (the undisturbed run rides the
 ground-level reference with touchdowns below 1 mm/s).  Its results go to
 ``robustness_<mode>-ground.json``, beside the runs without it.
 
+Modes (controllers): ``sqp`` and ``rti``, our MPC with its defaults (full
+SQP or one QP per tick); ``plain``, the report's formulation with our SQP
+(``MPCConfig.plain()``: altitude penalty w1 = 300, w2 = 30, no recovery
+start, spelled out so it does not follow the defaults); ``ipopt-plain``, the
+same plain problem solved by CasADi + Ipopt every tick (``bench.casadi_models``,
+primal warm start from the shifted solution, tolerance 1e-4 as bench_compare's
+NMPC; needs the ``crosscheck`` extra).
+
 Each mode's runs go to ``robustness_<mode>.json`` in ``--out``; the table
 (``robustness.md``) and the figure (``robustness.png``) are rebuilt from every
 mode's file there, so a long ``sqp`` run and a short ``rti`` run made one
@@ -33,6 +41,7 @@ stops a run that takes longer (wall clock) and reports it as timed out
     python -m bench.robustness --seeds 100 --amplitudes 0.5 1 2 3 --mode rti --workers 1
     python -m bench.robustness --seeds 100 --modes sqp rti [--run-time-cap 60]
     python -m bench.robustness --seeds 100 --mode sqp --ground
+    python -m bench.robustness --seeds 100 --modes sqp plain ipopt-plain --workers 1 [--ground]
 """
 
 from __future__ import annotations
@@ -183,7 +192,6 @@ def evaluate(args) -> dict:
         "ticks_at_iteration_cap": (
             int(np.sum(run.sqp_iterations >= cap)) if mode not in ("rti", "ipopt-plain") else 0
         ),
-        "recovery_start_ticks": int(getattr(run, "recovery_start_ticks", 0)),
         "tick_ms_median": float(np.median(run.solve_time) * 1e3),
         "wall_s": wall,
     }
@@ -217,7 +225,6 @@ def summarize(rows: list[dict], amplitudes: list[float], ground_tol: float) -> l
                 "below_ground_runs": int(sum(r["min_py_m"] < -ground_tol for r in runs)),
                 "fallbacks": int(sum(r["fallbacks"] for r in runs)),
                 "ticks_at_iteration_cap": sum(r["ticks_at_iteration_cap"] for r in runs) / ticks,
-                "recovery_start_ticks": int(sum(r.get("recovery_start_ticks", 0) for r in runs)),
                 "wall_s_median": float(np.median([r["wall_s"] for r in runs])),
             }
         )
@@ -249,8 +256,8 @@ def markdown(results: dict[str, dict]) -> str:
         "| mode | push amplitude | runs | crash rate | runs touching the ground | success "
         "| pushes recovered "
         "| recovery steps median / p90 | RMSE median / p90 m | worst min py m "
-        "| fallbacks | ticks at the SQP cap | recovery-start ticks |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| fallbacks | ticks at the SQP cap |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows = [
         (bool(res["args"].get("ground")), t["amplitude"], MODES.index(res["mode"]), name, t)
@@ -261,7 +268,7 @@ def markdown(results: dict[str, dict]) -> str:
         if not t["runs"]:
             lines.append(
                 f"| {name} | {t['amplitude']:g} | 0 (+{t['timed_out']} timed out) "
-                "| - | - | - | - | - | - | - | - | - | - |"
+                "| - | - | - | - | - | - | - | - | - |"
             )
             continue
         rec = (
@@ -274,13 +281,12 @@ def markdown(results: dict[str, dict]) -> str:
         cap = f"{100 * t['ticks_at_iteration_cap']:.1f} %" if sqp_like else "-"
         crash = f"{100 * t['crash_rate']:.0f} %" if "crash_rate" in t else "-"
         touching = str(t["touching_runs"]) if "touching_runs" in t else "-"
-        starts = str(t["recovery_start_ticks"]) if "recovery_start_ticks" in t else "-"
         lines.append(
             f"| {name} | {t['amplitude']:g} | {runs} | {crash} | {touching} "
             f"| {100 * t['success_rate']:.0f} % "
             f"| {100 * t['pushes_recovered']:.1f} % | {rec} "
             f"| {t['rmse_median_m']:.3f} / {t['rmse_p90_m']:.3f} "
-            f"| {t['min_py_worst_m']:.3f} | {t['fallbacks']} | {cap} | {starts} |"
+            f"| {t['min_py_worst_m']:.3f} | {t['fallbacks']} | {cap} |"
         )
     return "\n".join(lines)
 
@@ -388,8 +394,13 @@ def main(argv: list[str] | None = None) -> None:
         "--run-time-cap", type=float, default=None, help="wall seconds per run (default: none)"
     )
     parser.add_argument("--out", type=Path, default=Path("runs/bench/robustness"))
+    parser.add_argument(
+        "--table-only",
+        action="store_true",
+        help="run nothing: rebuild the table and the figure from the results in --out",
+    )
     args = parser.parse_args(argv)
-    modes = args.modes or [args.mode or "sqp"]
+    modes = [] if args.table_only else args.modes or [args.mode or "sqp"]
     args.out.mkdir(parents=True, exist_ok=True)
     command = "python -m bench.robustness " + " ".join(argv if argv is not None else sys.argv[1:])
     for mode in modes:
@@ -399,6 +410,9 @@ def main(argv: list[str] | None = None) -> None:
         tmp.write_text(json.dumps(result, indent=1))
         os.replace(tmp, path)
     results = load_results(args.out)
+    if not results:
+        print(f"no robustness_*.json in {args.out}")
+        return
     text = f"machine: {machine()}\n\n" + markdown(results)
     print(text)
     (args.out / "robustness.md").write_text(text + "\n")
