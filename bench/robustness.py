@@ -52,14 +52,14 @@ import multiprocessing
 import os
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from bench.bench_plan import machine
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
-from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_mpc.mpc import RECOVERY_STARTS, MPCConfig, MPCController
 from quad2d_sim.ground import GroundConfig
 from quad2d_sim.model import PX, PY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
@@ -97,21 +97,33 @@ class CappedController:
 BENCH_GROUND = GroundConfig(enabled=True, after_crash="continue")
 
 
-def mpc_config(mode: str) -> MPCConfig:
+# --l1-penalty etc.: MPC settings changed from the defaults (sqp and rti only),
+# for measuring a change before it becomes the default.
+ALTITUDE_OVERRIDES = ("py_min", "l1_penalty", "l2_penalty")
+CONFIG_OVERRIDES = ("horizon", "recovery_start", "recovery_threshold")
+
+
+def mpc_config(mode: str, overrides: dict | None = None) -> MPCConfig:
     """The MPC settings of a benchmark mode (``ipopt-plain``: the plain problem Ipopt solves)."""
+    overrides = overrides or {}
     if mode in ("plain", "ipopt-plain"):
+        if overrides:
+            raise ValueError(f"mode {mode} is fixed: no {', '.join(overrides)}")
         return MPCConfig.plain()
-    return MPCConfig(mode=mode)
+    config = MPCConfig(mode=mode)
+    altitude = {k: v for k, v in overrides.items() if k in ALTITUDE_OVERRIDES}
+    rest = {k: v for k, v in overrides.items() if k in CONFIG_OVERRIDES}
+    return replace(config, altitude=replace(config.altitude, **altitude), **rest)
 
 
-def make_controller(mode: str):
+def make_controller(mode: str, overrides: dict | None = None):
     """The controller of ``mode``: an :class:`MPCController`, or the Ipopt NMPC behind its API."""
     params = QuadrotorParams()
     if mode == "ipopt-plain":
         from bench.casadi_models import IpoptController  # CasADi: the crosscheck extra
 
-        return IpoptController(mpc_config(mode), params, IPOPT_TOL)
-    return MPCController(params, mpc_config(mode))
+        return IpoptController(mpc_config(mode, overrides), params, IPOPT_TOL)
+    return MPCController(params, mpc_config(mode, overrides))
 
 
 def closed_loop(
@@ -120,8 +132,9 @@ def closed_loop(
     amplitude: float,
     cap_s: float | None = None,
     ground: GroundConfig | None = None,
+    overrides: dict | None = None,
 ):
-    controller = make_controller(mode)
+    controller = make_controller(mode, overrides)
     deadline = None if cap_s is None else time.perf_counter() + cap_s
     pushes = None if seed is None else disturbance_schedule(STEPS, seed, amplitude, PERIOD)
     return run_closed_loop(
@@ -141,10 +154,11 @@ def evaluate(args) -> dict:
         ground,
         crash_depth,
         touch_speed,
+        overrides,
     ) = args
     start = time.perf_counter()
     try:
-        run = closed_loop(mode, seed, amplitude, cap_s, ground)
+        run = closed_loop(mode, seed, amplitude, cap_s, ground, overrides)
     except RunTimeCap:
         return {"seed": seed, "amplitude": amplitude, "timed_out": True, "wall_s": cap_s}
     wall = time.perf_counter() - start
@@ -165,7 +179,7 @@ def evaluate(args) -> dict:
     in_bounds = bool(np.all((run.u >= 0.0) & (run.u <= 10.0)))
     min_py = float(run.x[:, PY].min())
     recovered = all(r is not None for r in recovery)
-    cap = mpc_config(mode).sqp.max_iterations
+    cap = mpc_config(mode, overrides).sqp.max_iterations
     if ground is not None and ground.enabled:
         crashed = run.counters.crashes > 0
         touched = run.ground_state.max_touchdown_speed > touch_speed
@@ -236,8 +250,11 @@ def markdown(results: dict[str, dict]) -> str:
     lines = []
     for name, res in results.items():
         a = res["args"]
+        changed = ", ".join(f"{k} {v}" for k, v in res.get("overrides", {}).items())
         lines.append(
-            f"- `{name}` (QP solver {res.get('solver', '?')}, ground model "
+            f"- `{name}` (QP solver {res.get('solver', '?')}, "
+            + (f"changed from the defaults: {changed}, " if changed else "")
+            + "ground model "
             f"{'on' if a.get('ground') else 'off'}): {a['seeds']} seeds per amplitude, "
             f"{res['wall_s']:.0f} s "
             f"with {a['workers']} worker(s); `{res['command']}`"
@@ -309,7 +326,8 @@ def load_results(out: Path) -> dict[str, dict]:
 def run_mode(mode: str, args, command: str) -> dict:
     start = time.perf_counter()
     ground = BENCH_GROUND if args.ground else None
-    nominal = closed_loop(mode, None, 0.0, ground=ground).x
+    overrides = config_overrides(args)
+    nominal = closed_loop(mode, None, 0.0, ground=ground, overrides=overrides).x
     jobs = [
         (
             mode,
@@ -322,6 +340,7 @@ def run_mode(mode: str, args, command: str) -> dict:
             ground,
             args.crash_depth,
             args.touch_speed,
+            overrides,
         )
         for amp in args.amplitudes
         for seed in range(args.seeds)
@@ -346,7 +365,8 @@ def run_mode(mode: str, args, command: str) -> dict:
     return {
         "mode": mode,
         "ground": None if ground is None else asdict(ground),
-        "solver": "ipopt" if mode == "ipopt-plain" else mpc_config(mode).qp_solver,
+        "solver": "ipopt" if mode == "ipopt-plain" else mpc_config(mode, overrides).qp_solver,
+        "overrides": overrides,
         "machine": machine(),
         "command": command,
         "args": {
@@ -364,6 +384,12 @@ def run_mode(mode: str, args, command: str) -> dict:
         "table": summarize(rows, args.amplitudes, args.ground_tol),
         "runs": rows,
     }
+
+
+def config_overrides(args) -> dict:
+    """The MPC settings given on the command line (``--l1-penalty`` ...), by field name."""
+    names = ALTITUDE_OVERRIDES + CONFIG_OVERRIDES
+    return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -393,6 +419,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--run-time-cap", type=float, default=None, help="wall seconds per run (default: none)"
     )
+    parser.add_argument("--py-min", type=float, help="sqp/rti: MPC py_min, m")
+    parser.add_argument("--l1-penalty", type=float, help="sqp/rti: altitude L1 penalty w1")
+    parser.add_argument("--l2-penalty", type=float, help="sqp/rti: altitude quadratic w2")
+    parser.add_argument("--horizon", type=int, help="sqp/rti: MPC horizon, steps")
+    parser.add_argument("--recovery-start", choices=RECOVERY_STARTS, help="sqp/rti")
+    parser.add_argument("--recovery-threshold", type=float, help="sqp/rti: m/s or rad/s")
     parser.add_argument("--out", type=Path, default=Path("runs/bench/robustness"))
     parser.add_argument(
         "--table-only",
@@ -476,16 +508,16 @@ def figure(results: dict[str, dict], path: Path) -> None:
             ax.grid(True, axis="y", alpha=0.4)
         a.set_ylabel("% of runs")
         a.set_ylim(0, 105)
-        a.set_title(f"{where}: runs crashing (solid), touching the ground (light)")
+        a.set_title(f"{where}: runs crashing (dark), touching (light)", fontsize=10)
         a.legend(fontsize=8, loc="upper left")
         b.set_ylabel("% of pushes")
         b.set_ylim(0, 105)
-        b.set_title(f"{where}: pushes recovered")
+        b.set_title(f"{where}: pushes recovered", fontsize=10)
         b.legend(fontsize=8, loc="lower left")
         c.set_ylabel("recovery time [s] (recovered pushes)")
         c.set_ylim(0, PERIOD * DT * 1.25)
         recover_m = next(iter(mine.values()))["args"]["recover_m"]
-        c.set_title(f"{where}: time back within {recover_m:g} m of the undisturbed run")
+        c.set_title(f"{where}: recovery time (within {recover_m:g} m of undisturbed)", fontsize=10)
         c.legend(fontsize=8, loc="upper left", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
