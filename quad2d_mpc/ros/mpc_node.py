@@ -94,7 +94,14 @@ def mpc_param_specs() -> list[ParamSpec]:
             "py >= py_min: soft (exact penalty), hard, off",
             choices=("soft", "hard", "off"),
         ),
-        ParamSpec("py_min", d.altitude.py_min, "lowest allowed altitude, m", -100.0, 100.0),
+        ParamSpec(
+            "py_min",
+            d.altitude.py_min,
+            "lowest allowed altitude of the plan, m (default a 0.05 m margin above the "
+            "ground; the plain formulation: 0.0)",
+            -100.0,
+            100.0,
+        ),
         ParamSpec(
             "altitude_l1_penalty",
             d.altitude.l1_penalty,
@@ -163,7 +170,8 @@ def mpc_param_specs() -> list[ParamSpec]:
             d.recovery_start,
             "after a push (the state far from the shifted plan) also run the SQP from this "
             "guess and keep the better result: off, hover or righting (a level-and-stop-the-fall "
-            "rollout); off with altitude penalties 300 / 30 is the plain formulation",
+            "rollout); off, with py_min 0.0 and altitude penalties 300 / 30, is the plain "
+            "formulation",
             choices=RECOVERY_STARTS,
         ),
         ParamSpec(
