@@ -7,7 +7,7 @@ import pytest
 
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import TrajectoryProblem
-from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
+from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp import PiqpBackend, make_backend
 from quad2d_mpc.qp.active_set import ABOVE, AT, BELOW, ActiveSetBackend
@@ -22,10 +22,11 @@ def assert_kkt(qp, res, tol=1e-8):
         assert value < tol * (1.0 + np.abs(qp.g).max()), (name, value)
 
 
-def closed_loop_qps(steps=60, amplitude=2.0, seed=3):
+def closed_loop_qps(steps=60, amplitude=2.0, seed=3, config: MPCConfig | None = None):
     """QPs met by the MPC along a pushed closed loop: at each converged point and its shift."""
     params = QuadrotorParams()
-    controller = MPCController(params, MPCConfig(solver="piqp-persistent"))
+    config = replace(config or MPCConfig(), solver="piqp-persistent")
+    controller = MPCController(params, config)
     pushes = disturbance_schedule(steps, seed, amplitude)
     sim = SimulatorCore(params, np.zeros(6))
     qps = []
@@ -41,10 +42,14 @@ def closed_loop_qps(steps=60, amplitude=2.0, seed=3):
     return qps
 
 
-def ground_qp():
-    """A soft-altitude QP whose py must go below 0: falling fast just above the ground."""
+def ground_qp(altitude: AltitudeConstraint = PLAIN_ALTITUDE):
+    """A soft-altitude QP whose py must go below 0: falling fast just above the ground.
+
+    With the plain penalty (w1 = 300) by default: from this cold start the
+    active set settles on it; with the MPC's default w1 = 1e4 it does not
+    within 25 corrections and PIQP takes it (test below)."""
     cfg = MPCConfig()
-    problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, cfg.altitude)
+    problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, altitude)
     problem.set_reference(loop_reference(0, cfg.horizon + 1))
     x0 = np.array([0.0, 0.5, 0.01, -2.0, 0.3, 1.0])
     problem.set_initial_state(x0)
@@ -108,6 +113,13 @@ def test_a_floor_segment_in_flux_goes_to_the_fallback_at_once():
     np.testing.assert_allclose(res.step, patient.step, atol=2e-3)
 
 
+def test_ground_qp_with_the_default_penalty_is_solved_to_kkt():
+    qp = ground_qp(MPCConfig().altitude)
+    res = ActiveSetBackend(max_iterations=25).solve(qp)
+    assert res.found
+    assert_kkt(qp, res)
+
+
 def test_hard_altitude_plan_qp_matches_piqp():
     problem = build_plan_problem(PlanConfig(horizon=30))
     qp = problem.qp(problem.initial_guess("hover"))
@@ -120,9 +132,12 @@ def test_hard_altitude_plan_qp_matches_piqp():
     assert_objective_not_above(qp, a, b.step)
 
 
-def test_warm_start_from_own_multipliers_takes_one_solve(qps):
+def test_warm_start_from_own_multipliers_takes_one_solve():
+    # The plain penalty (w1 = 300): with w1 = 1e4 the slacks' bound multipliers
+    # (about w1) set the scale below which the thrust bounds' count as zero, and
+    # the warm start takes a second correction.
+    qp = closed_loop_qps(steps=6, config=MPCConfig.plain())[10]
     backend = ActiveSetBackend()
-    qp = qps[10]
     first = backend.solve(qp)
     again = ActiveSetBackend().solve(qp, warm_multipliers=first.multipliers)
     assert again.iterations == 1
