@@ -15,6 +15,7 @@ from quad2d_mpc.mpc import (
 )
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, AltitudeMode
 from quad2d_mpc.sqp import SQPResult, SQPStatus
+from quad2d_mpc.tick import MPCTicker
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import OMEGA, PY, THETA, VY, QuadrotorParams, euler_step
 from quad2d_sim.simulation import disturbance_schedule
@@ -142,3 +143,18 @@ def test_the_exact_penalty_keeps_seed_8_above_the_ground_where_plain_does_not():
 
     assert lowest(MPCConfig.plain()) < -0.05
     assert lowest(MPCConfig()) >= -0.05
+
+
+def test_the_ticker_counts_recovery_starts_and_wins():
+    controller = MPCController(QuadrotorParams(), MPCConfig(horizon=30, recovery_start="hover"))
+    ticker = MPCTicker(controller, lockstep=True)
+    dt_ns = int(round(controller.params.dt * 1e9))
+    x = np.zeros(6)
+    for k in range(6):
+        if k == 5:
+            x = x.copy()
+            x[VY] -= 2.0  # a push
+        out = ticker.on_state(k * dt_ns, x).output
+        x = euler_step(x, out.command, controller.params)
+    assert ticker.counters.recovery_starts == 1
+    assert ticker.counters.recovery_wins == int(out.recovery_won)
