@@ -149,9 +149,10 @@ def test_markers_show_the_applied_thrusts(graph_run):
             assert length == pytest.approx(THRUST_ARROW_SCALE * thrust, abs=1e-12)
 
 
-# Seed 8 at amplitude 1 touches down at 0.87 m/s at step 93 (bench/ground_touchdowns.py):
-# with crash_speed 0.5 that is a crash, and after_crash stop ends the run there.
-GROUND_SEED, GROUND_STEPS, GROUND_CRASH_SPEED = 8, 120, 0.5
+# With the MPC's defaults no run of seeds 0-19 at amplitude 1 touches the ground in
+# 120 steps (issue 13's margin); seed 0 at amplitude 2 touches down at 3.9 m/s near
+# step 111: above crash_speed 2.5, a crash, and after_crash stop ends the run there.
+GROUND_SEED, GROUND_AMPLITUDE, GROUND_STEPS, GROUND_CRASH_SPEED = 0, 2.0, 120, 2.5
 
 
 def test_graph_equals_offline_simulation_with_the_ground_on():
@@ -159,6 +160,7 @@ def test_graph_equals_offline_simulation_with_the_ground_on():
     run = run_graph(
         GROUND_SEED,
         GROUND_STEPS,
+        GROUND_AMPLITUDE,
         sim_params={
             "ground_enabled": True,
             "crash_speed": GROUND_CRASH_SPEED,
@@ -166,7 +168,9 @@ def test_graph_equals_offline_simulation_with_the_ground_on():
         },
     )
     cores: list = []
-    x_off, u_off = offline_run(GROUND_SEED, GROUND_STEPS, ground=ground, core=cores)
+    x_off, u_off = offline_run(
+        GROUND_SEED, GROUND_STEPS, GROUND_AMPLITUDE, ground=ground, core=cores
+    )
     x_graph = unwrapped_states(run["states"])
     assert x_graph.shape == x_off.shape and x_off.shape[0] < GROUND_STEPS + 1  # stopped early
     np.testing.assert_allclose(x_graph, x_off, atol=1e-9, rtol=0)
