@@ -22,11 +22,10 @@ def assert_kkt(qp, res, tol=1e-8):
         assert value < tol * (1.0 + np.abs(qp.g).max()), (name, value)
 
 
-def closed_loop_qps(steps=60, amplitude=2.0, seed=3, config: MPCConfig | None = None):
+def closed_loop_qps(steps=60, amplitude=2.0, seed=3):
     """QPs met by the MPC along a pushed closed loop: at each converged point and its shift."""
     params = QuadrotorParams()
-    config = replace(config or MPCConfig(), solver="piqp-persistent")
-    controller = MPCController(params, config)
+    controller = MPCController(params, MPCConfig(solver="piqp-persistent"))
     pushes = disturbance_schedule(steps, seed, amplitude)
     sim = SimulatorCore(params, np.zeros(6))
     qps = []
@@ -46,8 +45,8 @@ def ground_qp(altitude: AltitudeConstraint = PLAIN_ALTITUDE):
     """A soft-altitude QP whose py must go below 0: falling fast just above the ground.
 
     With the plain penalty (w1 = 300) by default: from this cold start the
-    active set settles on it; with the MPC's default w1 = 1e4 it does not
-    within 25 corrections and PIQP takes it (test below)."""
+    patient active set settles on it; with the MPC's default (w1 = 1e4, py_min
+    0.05) it does not within 25 corrections and PIQP takes it (test below)."""
     cfg = MPCConfig()
     problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, altitude)
     problem.set_reference(loop_reference(0, cfg.horizon + 1))
@@ -132,12 +131,9 @@ def test_hard_altitude_plan_qp_matches_piqp():
     assert_objective_not_above(qp, a, b.step)
 
 
-def test_warm_start_from_own_multipliers_takes_one_solve():
-    # The plain penalty (w1 = 300): with w1 = 1e4 the slacks' bound multipliers
-    # (about w1) set the scale below which the thrust bounds' count as zero, and
-    # the warm start takes a second correction.
-    qp = closed_loop_qps(steps=6, config=MPCConfig.plain())[10]
+def test_warm_start_from_own_multipliers_takes_one_solve(qps):
     backend = ActiveSetBackend()
+    qp = qps[10]
     first = backend.solve(qp)
     again = ActiveSetBackend().solve(qp, warm_multipliers=first.multipliers)
     assert again.iterations == 1
@@ -264,9 +260,12 @@ class RecordingBackend:
 
 
 def first_exact_qp_of_tick(tick: int, seed: int = 3):
-    """The MPC's first QP of ``tick`` on the report's pushes, with its warm multipliers."""
+    """The MPC's first QP of ``tick`` on the report's pushes, with its warm multipliers.
+
+    The plain formulation's MPC (the default when these QPs were found; the
+    new default's closed loop meets other QPs at these ticks)."""
     params = QuadrotorParams()
-    controller = MPCController(params, MPCConfig())
+    controller = MPCController(params, MPCConfig.plain())
     controller.backend = RecordingBackend(controller.backend)
     pushes = disturbance_schedule(tick, seed)
     sim = SimulatorCore(params, np.zeros(6))
