@@ -6,7 +6,7 @@ warm-started from the shifted previous solution, iteration cap as in lockstep
 Prints tick median / p99 / max, SQP iterations per tick, the converged
 fraction and the closed-loop figures, without and with unit pushes.
 
-    python bench/bench_mpc.py [--seed 3] [--solver osqp-persistent] [--json out.json]
+    python bench/bench_mpc.py [--seed 3] [--solver osqp-persistent] [--plain] [--json out.json]
 """
 
 from __future__ import annotations
@@ -24,9 +24,11 @@ from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
 
-def run(mode: str, solver: str, seed: int | None, steps: int, max_iterations: int) -> dict:
+def run(
+    mode: str, solver: str, seed: int | None, steps: int, max_iterations: int, plain: bool = False
+) -> dict:
     params = QuadrotorParams()
-    config = MPCConfig(solver=solver, mode=mode)
+    config = replace(MPCConfig.plain(mode) if plain else MPCConfig(mode=mode), solver=solver)
     config = replace(config, sqp=replace(config.sqp, max_iterations=max_iterations))
     controller = MPCController(params, config)
     pushes = disturbance_schedule(steps, seed) if seed is not None else None
@@ -54,10 +56,13 @@ def main() -> None:
     parser.add_argument("--solver", default=MPCConfig().solver)
     parser.add_argument("--max-iterations", type=int, default=MPCConfig().sqp.max_iterations)
     parser.add_argument("--modes", nargs="+", default=["sqp", "rti"], choices=["sqp", "rti"])
+    parser.add_argument(
+        "--plain", action="store_true", help="the plain formulation (MPCConfig.plain())"
+    )
     parser.add_argument("--json")
     args = parser.parse_args()
     rows = [
-        run(mode, args.solver, s, args.steps, args.max_iterations)
+        run(mode, args.solver, s, args.steps, args.max_iterations, args.plain)
         for mode in args.modes
         for s in (None, args.seed)
     ]
