@@ -44,10 +44,6 @@ AUTO_SOLVER = {"sqp": "active-set", "rti": "piqp-persistent"}
 # Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
 DEFAULT_HESSIAN = "exact"
 
-# The MPC's py_min, m: the plan keeps this far above the ground (py = 0), so a
-# push there has a few centimetres before it reaches it (docs/ground.md).
-GROUND_MARGIN = 0.05
-
 # Second starts of the SQP on a tick a push moved far from the shifted plan:
 # off, hover (every state the measured one, hover thrust) or righting (a
 # rollout of a level-and-stop-the-fall feedback from the measured state).
@@ -69,8 +65,9 @@ class MPCConfig:
         weights: Q, R and the terminal weight (default Q; the report had none).
         altitude: ``py >= py_min``, soft by default (exact L1 + quadratic
             penalty): after a downward push near the ground the hard version
-            has no solution at the first predicted steps.  Default py_min is
-            GROUND_MARGIN (0.05 m), w1 = 1e4, w2 = 30.
+            has no solution at the first predicted steps.  Default py_min 0
+            (design §4), w1 = 1e4 (exact at the multipliers the closed loop
+            meets), w2 = 30; docs/ground.md measures py_min 0.05 as a margin.
         reference_mode: ``repeat`` or ``hold``.
         sqp: SQP settings per tick; ``max_iterations`` is the iteration
             budget and ``time_budget`` the wall-clock one (None in lockstep).
@@ -96,7 +93,7 @@ class MPCConfig:
     horizon: int = 50
     weights: CostWeights = field(default_factory=CostWeights)
     altitude: AltitudeConstraint = field(
-        default_factory=lambda: AltitudeConstraint(mode=AltitudeMode.SOFT, py_min=GROUND_MARGIN)
+        default_factory=lambda: AltitudeConstraint(mode=AltitudeMode.SOFT)
     )
     reference_mode: str = "repeat"
     sqp: SQPSettings = field(

@@ -134,7 +134,7 @@ def test_fallback_plan_state_is_not_a_push():
 def test_the_exact_penalty_keeps_seed_8_above_the_ground_where_plain_does_not():
     """Amplitude 1 (the report's pushes), seed 8, ground model off: the push at
     step 75 takes the plain formulation (w1 = 300, py_min 0) below -0.05 m by
-    step 100; the default (w1 = 1e4, a 0.05 m margin: docs/ground.md) keeps it above."""
+    step 100; the default (the exact penalty w1 = 1e4, docs/ground.md) keeps it above."""
     pushes = disturbance_schedule(100, 8, 1.0)
 
     def lowest(config: MPCConfig) -> float:

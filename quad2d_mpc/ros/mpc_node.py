@@ -97,8 +97,8 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec(
             "py_min",
             d.altitude.py_min,
-            "lowest allowed altitude of the plan, m (default a 0.05 m margin above the "
-            "ground; the plain formulation: 0.0)",
+            "lowest allowed altitude of the plan, m (default 0: the ground; 0.05 keeps a "
+            "margin above it, docs/ground.md)",
             -100.0,
             100.0,
         ),
