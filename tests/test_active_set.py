@@ -305,3 +305,24 @@ def test_cycling_exact_qp_settles_one_change_at_a_time():
     piqp = PiqpBackend().solve(qp)
     np.testing.assert_allclose(res.step, piqp.step, atol=2e-3)
     assert_objective_not_above(qp, res, piqp.step)
+
+
+def test_one_backend_takes_exact_qps_of_two_problems_with_the_same_horizon():
+    """A soft-altitude MPC QP (slacks, thrust bounds) and a hard-altitude plan QP (py
+    bounds, no slacks) of the same horizon, both with the exact Hessian's blocks: the
+    compiled correction's arrays follow the problem, and each answer is its QP's."""
+    params = QuadrotorParams()
+    controller = MPCController(params, MPCConfig(horizon=30))
+    x = np.zeros(6)
+    out = controller.step(x, 0)
+    soft = controller.problem.exact_qp(out.result.z, out.result.multipliers)
+    hard_problem = build_plan_problem(PlanConfig(horizon=30))
+    z = hard_problem.initial_guess("hover")
+    hard = hard_problem.exact_qp(z, hard_problem.zero_multipliers())
+    assert soft is not None and hard is not None
+    assert soft.layout.n_slack > 0 and hard.layout.n_slack == 0
+    backend = ActiveSetBackend()
+    for qp in (soft, hard, soft):
+        res = backend.solve(qp)
+        assert res.found
+        assert_kkt(qp, res, tol=1e-6 if res.extras["fallback"] else 1e-8)

@@ -95,6 +95,7 @@ class ActiveSetBackend:
         self.fallbacks = 0  # QPs handed to the fallback, for diagnostics and tests
         self.fallback_reason = ""
         self._layout_key = None
+        self._work: dict | None = None  # the compiled correction's arrays, per set-up
         self._bound_state: np.ndarray | None = None
         self._altitude_state: np.ndarray | None = None
 
@@ -147,6 +148,7 @@ class ActiveSetBackend:
         if self._slack.size == 0:
             self._alt_py = self._alt_py[:0]
         self._layout_key = self._key_of(qp)
+        self._work = None  # sized by this problem's bounds and slacks
         self._bound_state = None
         self._altitude_state = None
 
@@ -368,9 +370,9 @@ class ActiveSetBackend:
         return prep
 
     def _block_work(self, nb: int) -> dict:
-        """The compiled correction's output arrays, kept between QPs of one size."""
-        work = getattr(self, "_work", None)
-        if work is None or work["step"].shape[0] != nb:
+        """The compiled correction's output arrays, kept until the next set-up."""
+        work = self._work
+        if work is None:
             na, nbd = self._slack.size, self._bounded.size
             work = {
                 "step": np.zeros((nb, STAGE_DIM)),
