@@ -86,3 +86,16 @@ def test_a_broken_run_fails_naming_what_is_missing(tmp_path, broken, named):
     done = run_demo(tmp_path, "--steps", "150", "--no-animation", "--break", broken)
     assert done.returncode == 1, done.stdout + done.stderr
     assert re.search(named, done.stderr), done.stderr
+
+
+def test_mpc_params_reach_the_mpc_node_and_a_malformed_one_is_refused(tmp_path, capsys):
+    from quad2d_mpc.cli.demo import build_parser, main, node_args
+
+    args = build_parser().parse_args(["--mpc-param", "solver:=piqp", "--mpc-param", "horizon:=30"])
+    mpc = node_args("mpc", args, tmp_path)
+    assert mpc[-4:] == ["-p", "solver:=piqp", "-p", "horizon:=30"]
+    assert "solver:=piqp" not in node_args("simulator", args, tmp_path)
+    for bad, said in [("solver=piqp", "NAME:=VALUE"), ("solvr:=piqp", "no such parameter")]:
+        with pytest.raises(SystemExit) as exited:
+            main(["--mpc-param", bad])
+        assert exited.value.code == 2 and said in capsys.readouterr().err

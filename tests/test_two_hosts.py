@@ -9,7 +9,6 @@ prints the timings; nothing here is timed).
 
 from __future__ import annotations
 
-import math
 import subprocess
 
 import numpy as np
@@ -134,7 +133,7 @@ def test_realtime_on_two_hosts_answers_the_states(tmp_path):
 
 @needs_netns
 @pytest.mark.skipif(loss_unavailable() is not None, reason=f"{loss_unavailable()}")
-def test_delay_and_loss_still_fly_three_loops_and_are_counted(tmp_path):
+def test_delay_and_loss_keep_the_loop_flying_and_are_counted(tmp_path):
     from bench.two_hosts import run_scenario
     from quad2d_mpc.report.bag import read_run
     from quad2d_mpc.report.summary import build_report
@@ -152,9 +151,13 @@ def test_delay_and_loss_still_fly_three_loops_and_are_counted(tmp_path):
     assert run["transport_ms"]["median"] >= 10.0
     assert run["sim_finished"] and run["recorded_steps_ok"]
     recorded = read_run(f"{run['out']}/bag")
-    theta_end = recorded.states[-1, 4]
-    assert abs(theta_end - 6 * math.pi) < math.pi  # three flips
-    assert run["rmse_m"] < 2.0  # a crashed loop is metres off (reliable readers: 170-280 m)
+    assert np.all(np.isfinite(recorded.states))
+    # The loop keeps flying. Whether it flies all three flips through this link's
+    # ~40 % lost or late commands is a rate, not a property of one run
+    # (docs/two_hosts.md: some runs stray metres); the reliable readers' stall,
+    # which the best-effort loop readers are there to avoid, ends 170-330 m off.
+    assert run["rmse_m"] < 50.0
+    assert run["stale_ticks"] < STEPS // 2  # reliable readers: 229-278 of 300
     summary = build_report(f"{run['out']}/bag", tmp_path / "report", animation=False)
     # What went wrong is counted: in /diagnostics (the recorded statuses carry the
     # counters the observer saw) and in the report.

@@ -74,6 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="give up after this many seconds of running (default: generous)",
     )
     p.add_argument(
+        "--mpc-param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="an MPC node parameter, repeatable (e.g. --mpc-param solver:=piqp)",
+    )
+    p.add_argument(
         "--break",
         dest="break_run",
         choices=BREAKS,
@@ -97,6 +104,7 @@ def node_args(name: str, args, out: Path) -> list[str]:
             f"lockstep:={lockstep}",
             "-p",
             f"wait_for_subscribers:={1 + recorder}",
+            *(arg for param in args.mpc_param for arg in ("-p", param)),
         ]
     if name == "disturbance":
         enabled = "false" if args.no_disturbance else "true"
@@ -350,7 +358,17 @@ def _report(args, out: Path) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.mpc_param:
+        from quad2d_mpc.ros.mpc_node import mpc_param_specs
+
+        names = {spec.name for spec in mpc_param_specs()}
+        for param in args.mpc_param:
+            if ":=" not in param:
+                parser.error(f"--mpc-param {param!r}: expected NAME:=VALUE")
+            if param.split(":=", 1)[0] not in names:  # ROS would ignore it silently
+                parser.error(f"--mpc-param {param!r}: the MPC node has no such parameter")
     try:
         out = run_demo(args)
     except DemoError as exc:
