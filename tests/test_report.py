@@ -681,25 +681,67 @@ def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_ru
 def test_late_commands_pair_equal_commands_in_order():
     """Saturated commands repeat the same values tick after tick: each pairs with its
     own tick (in order), a repeat for a re-sent state with the tick before it."""
-    from pathlib import Path as FsPath
-
-    from quad2d_mpc.report.bag import DiagnosticRecord, Run
     from quad2d_mpc.report.summary import late_commands, response_times_ms
 
     dt, n = 0.04, 6
-    stamps_ns = np.arange(n) * DT_NS
     u = [(10.0, 0.0)] * 4 + [(2.0, 2.0), (2.5, 2.0)]
-    ticks = [
-        DiagnosticRecord(
-            k * dt, k * dt + 0.01, "mpc", 0, "", {"step": str(k), "u1": repr(a), "u2": repr(b)}
-        )
-        for k, (a, b) in enumerate(u)
-    ]
+    # tick 0's command was sent again for a re-sent state 0: tick 1's status counts it
+    ticks = _tick_statuses(u, dt, repeated=[0, 1, 1, 1, 1, 1])
     # commands as recorded: tick 0's, its repeat (state 0 re-sent), ticks 1..5;
     # tick 3's arrives after state 4 (late), every other one within its step
     commands = [u[0], u[0], *u[1:]]
     received = [0.01, 0.02, 0.05, 0.09, 0.165, 0.17, 0.21]
-    run = Run(
+    run = _run_of(n, dt, commands, received, ticks)
+    assert late_commands(run, dt) == 1
+    # state k arrives at k dt: each tick's command less its state's arrival, no repeat
+    expected = [10.0, 10.0, 10.0, 45.0, 10.0, 10.0]
+    np.testing.assert_allclose(response_times_ms(run, dt), expected, atol=1e-9)
+
+
+def test_a_command_recorded_before_its_state_is_not_taken_for_a_repeat():
+    """Free fall: zero thrust tick after tick.  The recorder got state 3 a little after
+    the command answering it (the MPC got the state first); with no repeat counted in
+    the statuses, that command is tick 3's, and every later one keeps its own tick."""
+    from quad2d_mpc.report.summary import answered_commands, late_commands, response_times_ms
+
+    dt, n = 0.04, 6
+    u = [(0.0, 0.0)] * 5 + [(1.0, 2.0)]
+    ticks = _tick_statuses(u, dt, repeated=[0] * n)
+    received = [k * dt + 0.004 for k in range(n)]
+    state_arrival = np.arange(n) * dt
+    state_arrival[3] = received[3] + 0.0001
+    run = _run_of(n, dt, u, received, ticks, state_arrival)
+    assert [(step, repeat) for step, _, repeat in answered_commands(run, dt)] == [
+        (k, False) for k in range(n)
+    ]
+    assert late_commands(run, dt) == 0
+    expected = [4.0, 4.0, 4.0, -0.1, 4.0, 4.0]
+    np.testing.assert_allclose(response_times_ms(run, dt), expected, atol=1e-9)
+
+
+def _tick_statuses(u, dt, repeated):
+    from quad2d_mpc.report.bag import DiagnosticRecord
+
+    return [
+        DiagnosticRecord(
+            k * dt,
+            k * dt + 0.01,
+            "mpc",
+            0,
+            "",
+            {"step": str(k), "u1": repr(a), "u2": repr(b), "repeated_answers": str(r)},
+        )  # fmt: skip
+        for k, ((a, b), r) in enumerate(zip(u, repeated))
+    ]
+
+
+def _run_of(n, dt, commands, received, ticks, state_arrival=None):
+    from pathlib import Path as FsPath
+
+    from quad2d_mpc.report.bag import Run
+
+    stamps_ns = np.arange(n) * DT_NS
+    return Run(
         bag=FsPath("none"),
         storage="",
         namespace="",
@@ -709,7 +751,7 @@ def test_late_commands_pair_equal_commands_in_order():
         stamps_ns=stamps_ns,
         stamps=stamps_ns / 1e9,
         states=np.zeros((n, STATE_DIM)),
-        state_receive_times=np.arange(n) * dt,
+        state_receive_times=np.arange(n) * dt if state_arrival is None else state_arrival,
         commands=np.array(commands),
         command_receive_times=np.array(received),
         command_stamps=np.full(len(commands), np.nan),
@@ -717,7 +759,3 @@ def test_late_commands_pair_equal_commands_in_order():
         pushes=np.zeros((0, 3)),
         diagnostics=ticks,
     )
-    assert late_commands(run, dt) == 1
-    # state k arrives at k dt: each tick's command less its state's arrival, no repeat
-    expected = [10.0, 10.0, 10.0, 45.0, 10.0, 10.0]
-    np.testing.assert_allclose(response_times_ms(run, dt), expected, atol=1e-9)

@@ -135,46 +135,41 @@ def answered_commands(run: Run, dt: float) -> list[tuple[int, float, bool]] | No
 
     The thrust message has no stamp (design §6); the MPC's tick status names the
     step it answered and carries the command (``u1``, ``u2``, exact: floats are
-    written with ``repr``).  Commands and tick statuses are both in the MPC's
-    publishing order, so each recorded command is paired with the next tick
-    status, in order, that sent those values (equal values, e.g. at a thrust
-    bound, pair in order, not with the first tick that had them).  A command
-    equal to the last one, recorded before the next tick's state was, is a
-    repeat for a re-sent state (``repeat`` True, paired with the tick before).  Commands
-    whose tick status was not recorded are left out; None without any tick
-    status.
+    written with ``repr``) and the count of commands it sent again for re-sent
+    states (``repeated_answers``; a status without it comes from an MPC that never
+    repeats).  So the MPC's publishing order is known: tick k's command, then as
+    many repeats of it as the next status's count rose.  Recorded commands are
+    matched to that sequence in order, by value (equal values, e.g. at a thrust
+    bound, pair in order), with no use of arrival times: the recorder may get a
+    command before the state it answers.  A command equal to the last one after
+    the last status is a repeat; commands whose tick status was not recorded are
+    left out; None without any tick status.
     """
-    ticks: list[tuple[int, tuple[float, float]]] = []
+    ticks: list[tuple[int, tuple[float, float], float]] = []
     for record in run.mpc_diagnostics():
         u = (record.number("u1"), record.number("u2"))
         step = record.number("step")
         if math.isfinite(step) and all(math.isfinite(v) for v in u):
-            ticks.append((int(step), u))
+            repeats = record.number("repeated_answers")
+            ticks.append((int(step), u, repeats if math.isfinite(repeats) else 0.0))
     if not ticks:
         return None
-    arrival = dict(zip(run.steps(dt).tolist(), run.state_receive_times.tolist()))
+    sent: list[tuple[int, tuple[float, float], bool]] = []  # (step, u, repeat), in order
+    for i, (step, u, repeats) in enumerate(ticks):
+        sent.append((step, u, False))
+        if i + 1 < len(ticks):
+            sent.extend([(step, u, True)] * max(0, int(ticks[i + 1][2] - repeats)))
 
     out: list[tuple[int, float, bool]] = []
-    next_tick, last = 0, None
+    position = 0
     for u, received in zip(run.commands.tolist(), run.command_receive_times.tolist()):
         u = (u[0], u[1])
-        repeat_possible = last is not None and last[1] == u
-        if (
-            next_tick < len(ticks)
-            and ticks[next_tick][1] == u
-            # equal to the last command too: the next tick's only if its state is in
-            and not (repeat_possible and arrival.get(ticks[next_tick][0], -math.inf) > received)
-        ):
-            found = next_tick
-        elif repeat_possible:
-            found = None  # the same command again, for a re-sent state
-        else:
-            found = next((i for i in range(next_tick, len(ticks)) if ticks[i][1] == u), None)
-            if found is None:
-                continue  # its tick status was not recorded
+        found = next((i for i in range(position, len(sent)) if sent[i][1] == u), None)
         if found is not None:
-            last, next_tick = ticks[found], found + 1
-        out.append((last[0], received, found is None))
+            position = found + 1
+            out.append((sent[found][0], received, sent[found][2]))
+        elif position == len(sent) and sent[-1][1] == u:
+            out.append((sent[-1][0], received, True))  # repeated after the last status
     return out
 
 
@@ -526,8 +521,7 @@ def summary_markdown(s: RunSummary) -> str:
         ("dt", f"{s.dt_s:g} s ({s.dt_source})"),
         (
             "sim time",
-            f"{s.sim_time_start_s:.3f} – {s.sim_time_end_s:.3f} s "
-            f"(span {s.sim_time_span_s:.3f} s)",
+            f"{s.sim_time_start_s:.3f} – {s.sim_time_end_s:.3f} s (span {s.sim_time_span_s:.3f} s)",
         ),
         ("RMSE (px, py), overall", _fmt(s.rmse_m, unit="m")),
     ]
