@@ -80,12 +80,13 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
     warm_up()  # numba's compile (or cache load), untimed like CasADi's build
     settings = PlanConfig().sqp
     rows = []
-    plan_configs = [(name, GN) for name in PLAN_BACKENDS]
-    plan_configs += [("active-set", EXACT), ("piqp-persistent", EXACT)]
-    for name, hessian in plan_configs:
+    plan_configs = [(name, GN, settings.indefinite) for name in PLAN_BACKENDS]
+    plan_configs += [(name, EXACT, "shift") for name in ("active-set", "piqp-persistent")]
+    plan_configs += [("active-set", EXACT, "gauss-newton")]
+    for name, hessian, indefinite in plan_configs:
         MONITOR.sample()
         walls, split = [], []
-        run_settings = replace(settings, hessian=hessian)
+        run_settings = replace(settings, hessian=hessian, indefinite=indefinite)
         for _ in range(repeats):
             backend = make_backend(name)
             t0 = time.perf_counter()
@@ -105,7 +106,8 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
                     f" after {run_settings.gauss_newton_start} Gauss-Newton"
                     if hessian != GN and run_settings.gauss_newton_start
                     else ""
-                ),
+                )
+                + (f", indefinite: {indefinite}" if hessian != GN else ""),
                 "status": r.status.value,
                 "iterations": r.iterations,
                 "cost": r.cost,

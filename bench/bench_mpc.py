@@ -20,16 +20,24 @@ import numpy as np
 from bench.bench_plan import machine
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
+from quad2d_mpc.sqp import INDEFINITE
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
 
 def run(
-    mode: str, solver: str, seed: int | None, steps: int, max_iterations: int, plain: bool = False
+    mode: str,
+    solver: str,
+    seed: int | None,
+    steps: int,
+    max_iterations: int,
+    plain: bool = False,
+    indefinite: str | None = None,
 ) -> dict:
     params = QuadrotorParams()
     config = replace(MPCConfig.plain(mode) if plain else MPCConfig(mode=mode), solver=solver)
-    config = replace(config, sqp=replace(config.sqp, max_iterations=max_iterations))
+    sqp = replace(config.sqp, max_iterations=max_iterations)
+    config = replace(config, sqp=replace(sqp, indefinite=indefinite or sqp.indefinite))
     controller = MPCController(params, config)
     pushes = disturbance_schedule(steps, seed) if seed is not None else None
     run = run_closed_loop(controller, np.zeros(6), steps, pushes)
@@ -59,10 +67,13 @@ def main() -> None:
     parser.add_argument(
         "--plain", action="store_true", help="the plain formulation (MPCConfig.plain())"
     )
+    parser.add_argument(
+        "--indefinite", choices=INDEFINITE, help="SQPSettings.indefinite (default: the MPC's)"
+    )
     parser.add_argument("--json")
     args = parser.parse_args()
     rows = [
-        run(mode, args.solver, s, args.steps, args.max_iterations, args.plain)
+        run(mode, args.solver, s, args.steps, args.max_iterations, args.plain, args.indefinite)
         for mode in args.modes
         for s in (None, args.seed)
     ]

@@ -47,6 +47,9 @@ from quad2d_sim.model import (
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM  # one (x_k, u_k) block of y
 
+# Ipopt's inertia-correction constants for δ_w (Wächter & Biegler 2006, §3.1)
+SHIFT_FIRST, SHIFT_MIN, SHIFT_MAX = 1e-4, 1e-20, 1e40
+
 
 def jacobian_pattern(params: QuadrotorParams) -> tuple[np.ndarray, np.ndarray]:
     """Boolean masks of the structural nonzeros of the discrete Jacobians.
@@ -443,14 +446,20 @@ class TrajectoryProblem:
         floor: float = 1e-3,
         shift: float = CONVEXIFY_SHIFT,
         project: bool = False,
+        shift_from: float | None = None,
     ) -> QPData | None:
         """The SQP subproblem at z with the exact Lagrangian Hessian, made convex.
 
         The reduced Hessian's Riccati pivots below ``floor`` are lifted and the
         QP is rewritten with positive definite stage blocks and the same
         solution (:func:`~quad2d_mpc.newton.riccati_convexify`, ``shift`` its
-        margin w).  ``None`` when that fails (the caller takes a Gauss-Newton
-        step instead).
+        margin w).  With ``shift_from`` (the last δ used, 0 for none yet), a
+        reduced Hessian that needs a lift is instead shifted: the Hessian plus
+        δ I on every state and thrust (not the slacks), δ from Ipopt's
+        inertia-correction sequence (Wächter & Biegler 2006, §3.1: 1e-4, then
+        x100; after a δ_last, δ_last / 3, then x8), the first that needs no
+        lift (``hessian_shift``).
+        ``None`` when that fails (the caller takes a Gauss-Newton step instead).
         """
         base = self.qp(z)
         ad, bd = base.stage_jacobians
@@ -468,22 +477,27 @@ class TrajectoryProblem:
         nu = multipliers.box[self.control_index]
         nu_zero = 1e-9 * (1.0 + float(np.abs(nu).max(initial=0.0)))
         active = (u_lb > -1e-9) | (u_ub < 1e-9) | (np.abs(nu) > nu_zero)
-        lifted = riccati_convexify(
-            hs,
-            ht,
-            ad,
-            bd,
-            b,
-            shift * weights,
-            floor,
-            active,
-            project,
-            lift,
-            h_out,
-            ht_out,
-            p_out,
-            g_out,
-        )
+
+        stage_diag, state_diag = np.arange(STAGE_DIM), np.arange(STATE_DIM)
+
+        def convexify(delta: float) -> int:
+            hs_d, ht_d = hs, ht
+            if delta > 0.0:
+                hs_d, ht_d = hs.copy(), ht.copy()
+                hs_d[:, stage_diag, stage_diag] += delta
+                ht_d[state_diag, state_diag] += delta
+            return riccati_convexify(
+                hs_d, ht_d, ad, bd, b, shift * weights, floor, active, project,
+                lift, h_out, ht_out, p_out, g_out,
+            )  # fmt: skip
+
+        delta = 0.0
+        lifted = convexify(delta)
+        if lifted > 0 and shift_from is not None:
+            delta = max(SHIFT_MIN, shift_from / 3.0) if shift_from > 0.0 else SHIFT_FIRST
+            grow = 8.0 if shift_from > 0.0 else 100.0
+            while delta <= SHIFT_MAX and (lifted := convexify(delta)) > 0:
+                delta *= grow
         if lifted < 0 or not np.all(np.isfinite(h_out)):
             return None
         if not hasattr(self, "_block_perm"):
@@ -516,6 +530,7 @@ class TrajectoryProblem:
             eq_multiplier_shift=p_out,
             lifted_stages=int(lifted),
             pinned=active,
+            hessian_shift=delta if lifted == 0 else 0.0,
         )
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:

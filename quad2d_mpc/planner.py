@@ -28,6 +28,8 @@ class PlanConfig:
             ``piqp-persistent``.
         x_init: initial state, 6 numbers.
         reference_mode: ``repeat`` or ``hold`` beyond the first loop.
+        sqp: the SQP settings; ``None`` takes :func:`plan_settings` of ``solver``
+            when the config is built (``dataclasses.replace`` keeps the resolved ones).
     """
 
     horizon: int = 100
@@ -38,18 +40,33 @@ class PlanConfig:
     x_init: tuple[float, ...] = (0.0,) * STATE_DIM
     reference_mode: str = ReferenceMode.REPEAT.value
     params: QuadrotorParams = field(default_factory=QuadrotorParams)
-    # exact Hessian after one Gauss-Newton step: the loop optimum in 78 iterations
-    # against Gauss-Newton's 169 (docs/exact_hessian.md, "Offline plan")
-    sqp: SQPSettings = field(
-        default_factory=lambda: SQPSettings(
-            max_iterations=500, hessian="exact", gauss_newton_start=1
-        )
-    )
+    sqp: SQPSettings | None = None  # None: plan_settings(solver)
+
+    def __post_init__(self) -> None:
+        if self.sqp is None:
+            object.__setattr__(self, "sqp", plan_settings(self.solver))
 
     def as_dict(self) -> dict:
         d = asdict(self)
         d["x_init"] = list(self.x_init)
         return d
+
+
+# The solvers whose QPs keep the inertia-corrected exact steps cheap (measured,
+# docs/exact_hessian.md "Offline plan"); OSQP's ADMM needs more iterations on them.
+SHIFT_SOLVERS = ("active-set", "piqp-persistent")
+
+
+def plan_settings(solver: str) -> SQPSettings:
+    """The planner's SQP settings: the exact Hessian after one Gauss-Newton step
+    (from y = 0 the exact Hessian alone ends at the minimum that stops), and an
+    indefinite iteration shifted (Ipopt's inertia correction, 36 iterations to the
+    loop optimum with the active set) or, with the other solvers, the Gauss-Newton
+    QP for that iteration (78 iterations, faster with OSQP)."""
+    indefinite = "shift" if solver in SHIFT_SOLVERS else "gauss-newton"
+    return SQPSettings(
+        max_iterations=500, hessian="exact", gauss_newton_start=1, indefinite=indefinite
+    )
 
 
 @dataclass

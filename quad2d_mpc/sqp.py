@@ -32,6 +32,7 @@ class SQPStatus(str, Enum):
 
 HESSIANS = ("gauss-newton", "theta-curvature", "exact")
 GN = HESSIANS[0]
+INDEFINITE = ("gauss-newton", "lift", "shift")
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,15 @@ class SQPSettings:
             end at the same KKT points.
         regularization: the floor of the exact Hessian's reduced-Hessian
             pivots (a pivot's eigenvalue l below it becomes max(floor, |l|)).
-        lift_indefinite: where the exact Hessian's reduced Hessian on the free
-            thrusts is not positive definite, take the lifted QP (True) or the
-            Gauss-Newton QP for that iteration (False, the default: the lifted
-            directions' steps shrink by |l| / lift and the SQP crawled there,
-            measured on the MPC's ground-contact ticks).
+        indefinite: what an iteration does where the exact Hessian's reduced
+            Hessian on the free thrusts is not positive definite:
+            ``gauss-newton`` (the default: the Gauss-Newton QP for that
+            iteration), ``lift`` (the QP with the low pivots lifted: their
+            steps shrink by |l| / lift, and the SQP crawled there on the MPC's
+            ground-contact ticks) or ``shift`` (Ipopt's inertia correction:
+            the exact Hessian plus δ I on every state and thrust, the smallest δ of
+            Ipopt's sequence that makes the reduced Hessian positive definite,
+            :meth:`TrajectoryProblem.exact_qp`).
         gauss_newton_start: the first this many iterations take the
             Gauss-Newton QP whatever ``hessian`` says (the same filter goes
             on).  From the offline plan's flat guess the exact Hessian's first
@@ -77,10 +82,14 @@ class SQPSettings:
     time_budget: float | None = None
     hessian: str = "gauss-newton"
     regularization: float = 1e-3
-    lift_indefinite: bool = False
+    indefinite: str = "gauss-newton"
     gauss_newton_start: int = 0
 
     def __post_init__(self) -> None:
+        if self.indefinite not in INDEFINITE:
+            raise InvalidParameterError(
+                "indefinite", f"{self.indefinite!r} is not one of {', '.join(INDEFINITE)}"
+            )
         if self.hessian not in HESSIANS:
             raise InvalidParameterError(
                 "hessian", f"{self.hessian!r} is not one of {', '.join(HESSIANS)}"
@@ -163,6 +172,7 @@ class IterationRecord:
     line_search_time: float
     hessian: str = ""  # the Hessian this iteration's QP had (exact falls back to gauss-newton)
     lifted_stages: int = 0  # exact: stages whose reduced-Hessian pivot was lifted
+    hessian_shift: float = 0.0  # exact, indefinite "shift": the δ of the δ I added
 
 
 @dataclass
@@ -228,6 +238,7 @@ def solve_sqp(
     status = SQPStatus.MAX_ITERATIONS
     qp_status = "not run"
     warm_step = None
+    hessian_shift = 0.0  # the last δ of the inertia correction (0: none yet)
 
     for _ in range(settings.max_iterations):
         time_limit = None
@@ -240,8 +251,11 @@ def solve_sqp(
         qp = None
         hessian = settings.hessian if len(history) >= settings.gauss_newton_start else GN
         if hessian == "exact":
-            qp = problem.exact_qp(z, lam, settings.regularization)
-            if qp is not None and qp.lifted_stages and not settings.lift_indefinite:
+            shift_from = hessian_shift if settings.indefinite == "shift" else None
+            qp = problem.exact_qp(z, lam, settings.regularization, shift_from=shift_from)
+            if qp is not None and qp.hessian_shift > 0.0:
+                hessian_shift = qp.hessian_shift
+            if qp is not None and qp.lifted_stages and settings.indefinite != "lift":
                 qp = None  # indefinite on the free thrusts: Gauss-Newton is the safer step
             if qp is None:
                 hessian = "gauss-newton"  # the defined fallback: this iteration only
@@ -318,6 +332,7 @@ def solve_sqp(
                 line_search_time=t3 - t2,
                 hessian=hessian,
                 lifted_stages=qp.lifted_stages,
+                hessian_shift=qp.hessian_shift,
             )
         )
         if violation < settings.tolerance and stationarity < settings.tolerance:

@@ -63,6 +63,8 @@ def regularized_hessian(p, qp):
 def p0_of(p, qp):
     """P'_0 again (exact_qp zeroes it in the multiplier map): rerun the sweep."""
     hs, ht = p.exact_stage_hessians(qp.point, qp.curvature_multipliers.eq)
+    hs += qp.hessian_shift * np.eye(STAGE)
+    ht += qp.hessian_shift * np.eye(6)
     N = p.horizon
     weights = np.maximum(p.hessian_diag[p.state_index], 1e-6 * (1 + p.hessian_diag.max()))
     out = [np.empty((N, 2, 2)), np.empty((N, 8, 8)), np.empty((6, 6))]
@@ -160,6 +162,33 @@ def test_regularized_reduced_hessian_is_pd_where_the_exact_one_is_not():
         break
     else:
         pytest.fail("no seed gave an indefinite reduced Hessian")
+
+
+def test_an_indefinite_reduced_hessian_is_shifted_by_ipopts_sequence():
+    """indefinite: shift: the exact Hessian plus δ I on every state and thrust, δ the
+    first of 1e-4, 1e-2, 1, ... that needs no lift; after a δ, from δ / 3 up by 8s."""
+    for seed in range(3, 8):
+        p, z, rng = horizon_problem(seed=seed)
+        z[p.control_index] = np.clip(z[p.control_index], 1.0, 9.0)
+        lam = Multipliers(60.0 * rng.normal(size=p.n_eq), np.zeros(0), np.zeros(p.n_z))
+        if p.exact_qp(z, lam).lifted_stages == 0:
+            continue
+        qp = p.exact_qp(z, lam, shift_from=0.0)
+        assert qp is not None and qp.lifted_stages == 0
+        delta = qp.hessian_shift
+        steps = np.log(delta / 1e-4) / np.log(100.0)
+        assert steps == pytest.approx(round(steps), abs=1e-9) and round(steps) >= 0
+        H_exact = dense_hessian(p, *p.exact_stage_hessians(z, lam.eq))
+        H_reg = regularized_hessian(p, qp)
+        shifted = H_exact + delta * np.eye(p.n_z)  # no slacks here: every variable
+        assert np.abs(H_reg - shifted).max() < 1e-7 * (1.0 + np.abs(shifted).max())
+        assert null_space_eigenvalues(qp, H_reg, p.n_y).min() > 0.0
+        again = p.exact_qp(z, lam, shift_from=delta)
+        steps = np.log(again.hessian_shift / (delta / 3.0)) / np.log(8.0)
+        assert steps == pytest.approx(round(steps), abs=1e-9) and round(steps) >= 0
+        break
+    else:
+        pytest.fail("no seed gave a reduced Hessian that needs a lift")
 
 
 def mpc_tick_problem(ticks=15, seed=3):

@@ -22,6 +22,8 @@ def test_quad2d_plan_writes_every_output(tmp_path, capsys):
         assert key in summary
     assert summary["status"] == "converged"
     assert summary["parameters"]["horizon"] == 100
+    assert summary["parameters"]["sqp"]["indefinite"] == "gauss-newton"  # OSQP's default
+    assert summary["cost"] == pytest.approx(2117.97, abs=0.01)  # the loop, not the stop
     data = np.load(out / "trajectory.npz")
     assert data["t"].shape == (101,) and data["x"].shape == (101, 6)
     assert data["u"].shape == (100, 2) and data["x_ref"].shape == (101, 6)
@@ -52,3 +54,5 @@ def test_quad2d_plan_reports_bad_options(tmp_path, capsys):
     assert "horizon" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--weights", "heavy"])
+    with pytest.raises(SystemExit):
+        main(["--indefinite", "mirror"])

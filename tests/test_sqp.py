@@ -51,6 +51,7 @@ def test_settings_refuse_bad_values():
         ({"gauss_newton_start": -1}, "gauss_newton_start"),
         ({"gauss_newton_start": 1.5}, "gauss_newton_start"),
         ({"gauss_newton_start": True}, "gauss_newton_start"),
+        ({"indefinite": "mirror"}, "indefinite"),
     ]:
         with pytest.raises(InvalidParameterError, match=name):
             SQPSettings(**kwargs)
@@ -117,13 +118,19 @@ def test_one_gauss_newton_step_first_puts_the_exact_plan_on_the_loop(loop_plan):
     alone = solve_sqp(
         problem, z0, SQPSettings(max_iterations=500, hessian="exact"), ActiveSetBackend()
     )
-    started = solve_sqp(problem, z0, PlanConfig().sqp, ActiveSetBackend())
+    started = solve_sqp(problem, z0, PlanConfig(solver="active-set").sqp, ActiveSetBackend())
     assert alone.converged and started.converged
     assert alone.x[-1, THETA] < 2 * math.pi < started.x[-1, THETA]
     assert started.cost < alone.cost
     assert started.cost == pytest.approx(loop_plan.sqp.cost, rel=1e-4)
     hessians = [h.hessian for h in started.history]
     assert hessians[0] == "gauss-newton" and "exact" in hessians[1:]
+    # where the reduced Hessian was indefinite the iteration took the shifted exact QP
+    # (the planner's inertia correction with the active set), not the Gauss-Newton QP
+    assert PlanConfig(solver="active-set").sqp.indefinite == "shift"
+    assert PlanConfig().sqp.indefinite == "gauss-newton"  # OSQP: faster that way
+    assert hessians[1:] == ["exact"] * (len(hessians) - 1)
+    assert any(h.hessian_shift > 0.0 for h in started.history)
 
 
 def test_identity_weights_and_hover_guess_also_converge():

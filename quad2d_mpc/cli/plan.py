@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop
-from quad2d_mpc.sqp import HESSIANS, SQPSettings
+from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop, plan_settings
+from quad2d_mpc.sqp import HESSIANS, INDEFINITE, SQPSettings
 from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
 
@@ -56,6 +56,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=PlanConfig().sqp.gauss_newton_start,
         help="iterations that take the Gauss-Newton QP first (default 1: from y = 0 the exact "
         "Hessian alone ends at the minimum that stops instead of looping)",
+    )
+    parser.add_argument(
+        "--indefinite",
+        choices=list(INDEFINITE),
+        default=None,
+        help="an exact iteration whose reduced Hessian is indefinite: shift (Ipopt's inertia "
+        "correction; the default with --solver active-set or piqp-persistent), gauss-newton "
+        "(its QP for that iteration; the default with OSQP, faster there) or lift",
     )
     parser.add_argument("--reference-mode", choices=["repeat", "hold"], default="repeat")
     parser.add_argument(
@@ -160,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                 max_iterations=args.max_iterations,
                 hessian=args.hessian,
                 gauss_newton_start=args.gauss_newton_start,
+                indefinite=args.indefinite or plan_settings(args.solver).indefinite,
             ),
         )
         result = plan_loop(config)
