@@ -170,6 +170,7 @@ def run_k(obs, spin_until, env, out: Path, mode: str, k: int, args) -> dict:
                 f"{ns}/mpc",
                 "quad2d_mpc.ros.mpc_node",
                 *("--ros-args", "-r", f"__ns:=/{ns}", "-p", f"mode:={mode}"),
+                *(arg for param in args.mpc_param for arg in ("-p", param)),
             )
         up = spin_until(
             lambda: all(obs.count_subscribers(f"/{ns}/quad2d/state") >= 1 for ns in names),
@@ -359,7 +360,8 @@ def markdown(results: list[dict], head: list[str], domain: int, args) -> str:
         f"- per K: {args.seconds:g} s window of wall time after every robot had stepped "
         f"{args.warmup_steps} steps; MPC node defaults (H = 50, solver "
         f"{' / '.join(f'{m}: {MPCConfig(mode=m).qp_solver}' for m in args.modes)}, "
-        "realtime budget 14 ms)",
+        "realtime budget 14 ms)"
+        + (f"; MPC parameters {', '.join(args.mpc_param)}" if args.mpc_param else ""),
         "",
         f"Largest K with no deadline miss and no stale tick: {largest('kept_deadline')}",
         "",
@@ -483,6 +485,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--keep-going", action="store_true", help="go on up to --max-k")
     parser.add_argument("--domain-id", type=int, default=None)
+    parser.add_argument(
+        "--mpc-param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="an MPC node parameter for every robot, repeatable (e.g. solver:=active-set)",
+    )
     parser.add_argument("--out", help="output folder (default runs/bench/many_robots)")
     args = parser.parse_args(argv)
     out = output_dir(args.out, "many_robots")
