@@ -34,11 +34,11 @@ from quad2d_sim.model import (
 
 MPC_MODES = ("sqp", "rti")
 
-# solver "auto": the full SQP's QPs are close to each other within a tick and
-# from tick to tick, so the active set carries over (p99 tick about half of
-# PIQP's); the RTI's one QP per tick moves further, where PIQP's steady dozen
-# interior-point iterations give the tighter tail (bench_compare).
-AUTO_SOLVER = {"sqp": "active-set", "rti": "piqp-persistent"}
+# solver "auto": the active set in both modes. Its warm-started corrections carry
+# the QPs over within and between ticks: the full SQP's p99 tick is a quarter of
+# PIQP's; an RTI tick's median half of PIQP's, and on a machine loaded with other
+# robots its p50 / p99 too (docs/exact_hessian.md, docs/reliability.md).
+AUTO_SOLVER = {"sqp": "active-set", "rti": "active-set"}
 
 # The exact Hessian's Newton steps: about 3 SQP iterations per tick against
 # Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).

@@ -80,9 +80,9 @@ def test_trajectory_file_reference(tmp_path):
 def test_auto_solver_resolves_per_mode():
     assert MPCConfig().solver == "auto"
     assert MPCConfig().qp_solver == "active-set"
-    assert MPCConfig(mode="rti").qp_solver == "piqp-persistent"
-    assert MPCConfig(mode="rti", solver="active-set").qp_solver == "active-set"
-    controller = MPCController(QuadrotorParams(), MPCConfig(mode="rti"))
+    assert MPCConfig(mode="rti").qp_solver == "active-set"
+    assert MPCConfig(mode="rti", solver="piqp-persistent").qp_solver == "piqp-persistent"
+    controller = MPCController(QuadrotorParams(), MPCConfig(mode="rti", solver="piqp-persistent"))
     assert controller.backend.solver == "piqp-persistent"
 
 

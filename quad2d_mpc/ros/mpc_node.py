@@ -193,8 +193,8 @@ def mpc_param_specs() -> list[ParamSpec]:
         ParamSpec(
             "solver",
             d.solver,
-            "QP solver: auto (active-set for sqp, piqp-persistent for rti), a persistent "
-            "workspace or a qpsolvers solver name",
+            "QP solver: auto (active-set, both modes), a persistent workspace or a qpsolvers "
+            "solver name",
             choices=("auto", *solver_choices()),
         ),
         wait_for_subscribers_spec(THRUST_TOPIC, "answer states"),
