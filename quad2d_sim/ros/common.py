@@ -5,6 +5,7 @@ Only node modules import this (it imports rclpy); the algorithm does not.
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import sys
@@ -217,6 +218,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = make_node()
+        # The start-up objects (rclpy, numpy, scipy, numba's registries) out of the
+        # collector's scans: a full collection of them took 50-60 ms (docs/reliability.md).
+        gc.collect()
+        gc.freeze()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while flag.received is None and rclpy.ok():
