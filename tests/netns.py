@@ -224,8 +224,12 @@ class NetnsLab:
 
 
 def fill(host: str, port: int, bits_per_s: float) -> None:
-    """Send UDP at ``bits_per_s`` to ``host:port`` until stopped (SIGTERM)."""
+    """Send UDP at ``bits_per_s`` to ``host:port`` until stopped (SIGTERM) or orphaned.
+
+    A lab killed before its ``close()`` (SIGKILL, or SIGTERM to a process without a
+    handler) leaves its fillers to init: they stop then instead of taking CPU for good."""
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    parent = os.getppid()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     payload = b"\0" * FILLER_PACKET
     per_s = bits_per_s / (8 * (FILLER_PACKET + 28))  # + IP and UDP headers
@@ -238,6 +242,8 @@ def fill(host: str, port: int, bits_per_s: float) -> None:
             except OSError:
                 pass  # a full queue (ENOBUFS) is what we want
             sent += 1
+        if os.getppid() != parent:
+            sys.exit(0)
         time.sleep(0.002)
 
 

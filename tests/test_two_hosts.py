@@ -67,6 +67,44 @@ def test_lab_hosts_reach_each_other_only_and_are_removed():
     assert our_namespaces() == before  # removed, even the veths with them
 
 
+@needs_netns
+def test_a_killed_labs_fillers_stop_by_themselves():
+    """A lab process that dies before close() (here: os._exit) leaves its queue
+    fillers orphaned; they stop within a few seconds instead of running on."""
+    import os
+    import signal
+    import sys
+    import time
+
+    child = (
+        "import os, sys, time\n"
+        "from tests.netns import NetnsLab\n"
+        "lab = NetnsLab(tag=sys.argv[1]).__enter__()\n"
+        "lab.delay(0, 10.0, 10.0)\n"
+        "print(lab.fillers[0].pid, flush=True)\n"
+        "time.sleep(0.5)\n"
+        "os._exit(0)\n"
+    )
+    tag = f"k{os.getpid() % 100000}"
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        out = subprocess.run(  # the filler inherits stderr: not a pipe to wait on
+            [sys.executable, "-c", child, tag], stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL, text=True, cwd=repo, timeout=60,
+        )  # fmt: skip
+        filler = int(out.stdout.split()[0])
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and os.path.exists(f"/proc/{filler}"):
+            time.sleep(0.05)
+        stopped = not os.path.exists(f"/proc/{filler}")
+        if not stopped:
+            os.kill(filler, signal.SIGKILL)
+        assert stopped, "the orphaned filler kept running"
+    finally:
+        for name in (f"q2d{tag}h0", f"q2d{tag}h1"):
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
 def _assert_clean_exits(run):
     assert run["ok"], run.get("error")
     bad = {name: code for name, code in (run["exits"] or {}).items() if code != 0}
