@@ -219,7 +219,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = make_node()
         # The start-up objects (rclpy, numpy, scipy, numba's registries) out of the
-        # collector's scans: a full collection of them took 50-60 ms (docs/reliability.md).
+        # collector's scans: a full collection of them took 13-58 ms (docs/reliability.md).
         gc.collect()
         gc.freeze()
         executor = SingleThreadedExecutor()
