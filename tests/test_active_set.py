@@ -45,8 +45,9 @@ def ground_qp(altitude: AltitudeConstraint = PLAIN_ALTITUDE):
     """A soft-altitude QP whose py must go below 0: falling fast just above the ground.
 
     With the plain penalty (w1 = 300) by default: from this cold start the
-    patient active set settles on it; with the MPC's default (w1 = 1e4, py_min
-    0.05) it does not within 25 corrections and PIQP takes it (test below)."""
+    patient active set (no floor-in-flux rule) settles on it; with the MPC's
+    default w1 = 1e4 it does not within 25 corrections. The default backend
+    hands either to PIQP at once (a floor in flux); solved to KKT (test below)."""
     cfg = MPCConfig()
     problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, altitude)
     problem.set_reference(loop_reference(0, cfg.horizon + 1))

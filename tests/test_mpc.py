@@ -6,6 +6,7 @@ import pytest
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import MPCConfig, MPCController, clamp_command, trajectory_reference
 from quad2d_mpc.qp import OsqpBackend
+from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import QuadrotorParams
@@ -82,6 +83,8 @@ def test_auto_solver_resolves_per_mode():
     assert MPCConfig().qp_solver == "active-set"
     assert MPCConfig(mode="rti").qp_solver == "active-set"
     assert MPCConfig(mode="rti", solver="piqp-persistent").qp_solver == "piqp-persistent"
+    controller = MPCController(QuadrotorParams(), MPCConfig(mode="rti"))
+    assert isinstance(controller.backend, ActiveSetBackend)
     controller = MPCController(QuadrotorParams(), MPCConfig(mode="rti", solver="piqp-persistent"))
     assert controller.backend.solver == "piqp-persistent"
 

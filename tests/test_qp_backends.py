@@ -1,5 +1,7 @@
 """The persistent workspaces and the qpsolvers path agree on the same QPs."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -33,8 +35,7 @@ def mpc_qps(count=4):
     With the plain penalty (w1 = 300): at the default w1 = 1e4 OSQP's ADMM
     steps are several times less accurate (0.05 from PIQP's, against 0.008)
     and two OSQP workspaces no longer agree to the tolerance here."""
-    cfg = MPCConfig.plain()
-    cfg = MPCConfig(horizon=20, weights=cfg.weights, altitude=cfg.altitude)
+    cfg = replace(MPCConfig.plain(), horizon=20)
     problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, cfg.altitude)
     rng = np.random.default_rng(5)
     out = []
