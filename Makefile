@@ -24,7 +24,7 @@ $(STAMP): setup.cfg setup.py package.xml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e ".[ros,test,crosscheck]"
 	$(PY) tools/install_ros_layout.py --prefix $(VENV) > /dev/null
 	# compile the numba kernels once into their cache (else the first MPC process pays ~10 s)
-	$(PY) -c "from quad2d_mpc.newton import warm_up; warm_up()"
+	$(PY) -c "from quad2d_mpc.compiled import warm_up; warm_up()"
 	touch $(STAMP)
 
 demo: $(STAMP)

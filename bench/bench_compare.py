@@ -45,8 +45,8 @@ from bench.common import (
     write_outputs,
 )
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
+from quad2d_mpc.compiled import warm_up
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.newton import warm_up
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp import make_backend
 from quad2d_mpc.reference import loop_reference

@@ -14,10 +14,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from quad2d_mpc.compiled import warm_up
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import make_backend
-from quad2d_mpc.qp.block_pdas import warm_up
 from quad2d_mpc.reference import loop_reference, parse_reference_mode
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
@@ -193,8 +193,7 @@ class MPCController:
             lambda start, count: loop_reference(start, count, mode)
         )
         self.backend = make_backend(self.config.qp_solver)
-        if self.config.sqp.hessian == "exact":
-            warm_up()  # compile (or load) the Riccati and block solve before the first tick
+        warm_up()  # compile (or load) the numba kernels before the first tick
         self.reset()
 
     def reset(self) -> None:

@@ -25,6 +25,13 @@ import copy
 import numpy as np
 import scipy.sparse as sp
 
+from quad2d_mpc.dynamics_kernels import (
+    add_jacobian_transpose_product,
+    bound_and_row_violation,
+    euler_jacobians,
+    euler_residuals,
+    model_constants,
+)
 from quad2d_mpc.newton import (
     CONVEXIFY_SHIFT,
     lagrangian_curvature,
@@ -44,6 +51,8 @@ from quad2d_sim.model import (
     discrete_jacobians,
     euler_step,
 )
+
+NO_INDEX = np.zeros(0, dtype=np.int64)
 
 STAGE_DIM = STATE_DIM + CONTROL_DIM  # one (x_k, u_k) block of y
 
@@ -88,6 +97,7 @@ class TrajectoryProblem:
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 2:
             raise InvalidParameterError("horizon", f"must be an integer >= 2, got {horizon!r}")
         self.params = params
+        self._model_constants = model_constants(params)
         self.horizon = N = int(horizon)
         self.weights = weights or CostWeights()
         self.altitude = altitude or AltitudeConstraint()
@@ -191,7 +201,6 @@ class TrajectoryProblem:
         self.A_eq = tagged
         self.A_eq.data = np.zeros(nnz)
         self._jacobian_at: np.ndarray | None = None
-        self._eq_columns = np.repeat(np.arange(self.n_z), np.diff(self.A_eq.indptr))
 
     def _build_ineq(self) -> None:
         if self.n_ineq == 0:
@@ -280,10 +289,8 @@ class TrajectoryProblem:
             and np.array_equal(cached[0], z)
         ):
             return cached[2]
-        x, u = self.split(z)
         c = np.empty((self.horizon + 1, STATE_DIM))
-        c[0] = x[0] - self.x_init
-        c[1:] = x[1:] - euler_step(x[:-1], u, self.params)
+        euler_residuals(z, self.x_init, self.horizon, self._model_constants, c)
         c = c.ravel()
         c.flags.writeable = False
         self._constraints_at = (np.array(z, copy=True), self.x_init.copy(), c)
@@ -297,12 +304,15 @@ class TrajectoryProblem:
 
     def violation(self, z: np.ndarray) -> float:
         """Total violation ``||c||_1 + Σ max(0, bound excess)`` (design §2)."""
-        v = float(np.abs(self.constraints(z)).sum())
-        v += float(np.maximum(0.0, self.lb_violation - z).sum())
-        v += float(np.maximum(0.0, z - self.ub_qp).sum())
-        if self.n_ineq:
-            v += float(np.maximum(0.0, self.inequalities(z) + self.altitude.py_min).sum())
-        return v
+        c = self.constraints(z).reshape(self.horizon + 1, STATE_DIM)
+        py_cols, slack_cols = (
+            (self._ineq_py_cols, self.slack_index) if self.n_ineq else (NO_INDEX, NO_INDEX)
+        )
+        return float(
+            bound_and_row_violation(
+                z, c, self.lb_violation, self.ub_qp, py_cols, slack_cols, self.altitude.py_min
+            )
+        )
 
     def eq_jacobian(self, z: np.ndarray) -> sp.csc_matrix:
         """∇c(z) as CSC, a matrix of its own (the index arrays, never written, are shared).
@@ -315,8 +325,9 @@ class TrajectoryProblem:
         if self._jacobian_at is not None and np.array_equal(self._jacobian_at, z):
             return self.A_eq
         self._jacobian_at = np.array(z, copy=True)
-        x, u = self.split(z)
-        ad, bd = discrete_jacobians(x[:-1], u, self.params)
+        N = self.horizon
+        ad, bd = np.empty((N, STATE_DIM, STATE_DIM)), np.empty((N, STATE_DIM, CONTROL_DIM))
+        euler_jacobians(z, N, self._model_constants, ad, bd)
         self._stage_jacobians = (ad, bd)
         values = self._eq_values
         values[self._eq_slices[0]] = -ad[:, self._a_rows, self._a_cols].ravel()
@@ -535,12 +546,9 @@ class TrajectoryProblem:
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:
         """``||∇J + ∇cᵀ λ + Gᵀ μ + ν||_∞`` at z: the KKT stationarity residual."""
-        A = self.eq_jacobian(z)
-        # Aᵀλ column by column on the fixed CSC pattern, without building Aᵀ.
-        r = np.bincount(
-            self._eq_columns, weights=A.data * multipliers.eq[A.indices], minlength=self.n_z
-        )
-        r += self.gradient(z) + multipliers.box
+        self.eq_jacobian(z)  # the stage Jacobians at z (kept for the next QP)
+        r = self.gradient(z) + multipliers.box
+        add_jacobian_transpose_product(*self._stage_jacobians, multipliers.eq, r)
         if self.n_ineq:
             # Gᵀμ: every row of G is -1 on one py and -1 on its slack
             r[self._ineq_py_cols] -= multipliers.ineq

@@ -14,8 +14,8 @@ os.environ.setdefault("ROS_HOME", _ros_home)
 os.environ.setdefault("ROS_LOG_DIR", os.path.join(_ros_home, "log"))
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-# The exact Hessian's numba kernels: compiled (or loaded from their cache) once here, so
+# The SQP's numba kernels: compiled (or loaded from their cache) once here, so
 # no test's MPC process, and no timed tick, pays for the compilation.
-from quad2d_mpc.newton import warm_up  # noqa: E402
+from quad2d_mpc.compiled import warm_up  # noqa: E402
 
 warm_up()

@@ -70,6 +70,46 @@ def test_sparse_qp_equals_dense_construction(weights):
     assert problem.A_eq.nnz == nnz
 
 
+def test_stationarity_and_violation_equal_the_dense_formulas():
+    """The compiled ∇cᵀλ and violation against the dense c, ∇c of the model's functions."""
+    params = QuadrotorParams()
+    weights = CostWeights()
+    alt = AltitudeConstraint(mode="soft", l1_penalty=10.0, l2_penalty=4.0, py_min=0.1)
+    problem = TrajectoryProblem(params, N, weights, alt)
+    rng = np.random.default_rng(3)
+    x_ref = loop_reference(30, N + 1)
+    problem.set_reference(x_ref)
+    problem.set_initial_state(rng.normal(size=6))
+    for _ in range(3):
+        z = rng.normal(size=problem.n_z) * 3
+        z[problem.control_index] = rng.uniform(-2.0, 12.0, size=(N, 2))  # some out of bounds
+        m = Multipliers(
+            rng.normal(size=problem.n_eq),
+            rng.normal(size=problem.n_ineq),
+            rng.normal(size=problem.n_z),
+        )
+        _, _, _, c, A = dense_reference(params, weights, x_ref, problem.x_init, z[: problem.n_y])
+        grad = problem.gradient(z)
+        r = grad + m.box
+        r[: problem.n_y] += A.T @ m.eq
+        py = z[problem._ineq_py_cols]
+        r[problem._ineq_py_cols] -= m.ineq
+        r[problem.slack_index] -= m.ineq
+        assert problem.stationarity(z, m) == pytest.approx(np.abs(r).max(), rel=1e-12)
+        u = z[problem.control_index]
+        s = z[problem.slack_index]
+        expected = (
+            np.abs(c).sum()
+            + np.maximum(0.0, params.thrust_min - u).sum()
+            + np.maximum(0.0, u - params.thrust_max).sum()
+            + np.maximum(0.0, -s).sum()
+            + np.maximum(0.0, 0.1 - py - s).sum()
+        )
+        assert problem.violation(z) == pytest.approx(expected, rel=1e-12)
+    z[problem.slack_index[0]] = np.nan  # NaN is not hidden by the bound terms
+    assert np.isnan(problem.violation(z))
+
+
 def test_bounds_skip_the_steps_fixed_by_x_init():
     params = QuadrotorParams()
     problem = TrajectoryProblem(params, N)
