@@ -3,16 +3,21 @@
 Full SQP (``sqp``) and the real-time iteration (``rti``, one QP per tick),
 warm-started from the shifted previous solution, iteration cap as in lockstep
 (no wall-clock budget, so the numbers show the real cost).
+Back to back by default; ``--period-ms 40`` starts each tick one period after the
+last one started, sleeping between them as the 25 Hz loop does (a tick after an
+idle wait costs more on this VM: docs/exact_hessian.md, "Paced ticks").
 Prints tick median / p99 / max, SQP iterations per tick, the converged
 fraction and the closed-loop figures, without and with unit pushes.
 
-    python bench/bench_mpc.py [--seed 3] [--solver osqp-persistent] [--plain] [--json out.json]
+    python bench/bench_mpc.py [--seed 3] [--solver osqp-persistent] [--plain] [--period-ms 40]
+        [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -33,12 +38,15 @@ def run(
     max_iterations: int,
     plain: bool = False,
     indefinite: str | None = None,
+    period: float = 0.0,
 ) -> dict:
     params = QuadrotorParams()
     config = replace(MPCConfig.plain(mode) if plain else MPCConfig(mode=mode), solver=solver)
     sqp = replace(config.sqp, max_iterations=max_iterations)
     config = replace(config, sqp=replace(sqp, indefinite=indefinite or sqp.indefinite))
     controller = MPCController(params, config)
+    if period > 0.0:
+        pace(controller, period)
     pushes = disturbance_schedule(steps, seed) if seed is not None else None
     run = run_closed_loop(controller, np.zeros(6), steps, pushes)
     ms = run.solve_time * 1e3
@@ -53,8 +61,25 @@ def run(
         "sqp_iterations_p99": float(np.percentile(run.sqp_iterations, 99)),
         "converged_fraction": float(run.converged.mean()),
         "fallbacks": run.fallbacks,
+        "period_ms": 1e3 * period,
         **loop_metrics(run.x, run.u, run.x_ref, (params.thrust_min, params.thrust_max)),
     }
+
+
+def pace(controller: MPCController, period: float) -> None:
+    """Start each of ``controller``'s ticks ``period`` s after the last one started."""
+    step = controller.step
+    next_start = time.perf_counter()
+
+    def paced_step(x, k):
+        nonlocal next_start
+        wait = next_start - time.perf_counter()
+        if wait > 0.0:
+            time.sleep(wait)
+        next_start = time.perf_counter() + period
+        return step(x, k)
+
+    controller.step = paced_step
 
 
 def main() -> None:
@@ -70,14 +95,29 @@ def main() -> None:
     parser.add_argument(
         "--indefinite", choices=INDEFINITE, help="SQPSettings.indefinite (default: the MPC's)"
     )
+    parser.add_argument(
+        "--period-ms", type=float, default=0.0,
+        help="start a tick this long after the last one started (0: back to back)",
+    )  # fmt: skip
     parser.add_argument("--json")
     args = parser.parse_args()
     rows = [
-        run(mode, args.solver, s, args.steps, args.max_iterations, args.plain, args.indefinite)
+        run(
+            mode,
+            args.solver,
+            s,
+            args.steps,
+            args.max_iterations,
+            args.plain,
+            args.indefinite,
+            1e-3 * args.period_ms,
+        )  # fmt: skip
         for mode in args.modes
         for s in (None, args.seed)
     ]
     print(f"machine: {machine()}")
+    pacing = f"each tick {args.period_ms:g} ms after the last" if args.period_ms else "back to back"
+    print(f"ticks: {pacing}")
     print(
         "| mode | pushes | tick median ms | p99 ms | max ms | SQP iters median / p99 | converged "
         "| RMSE m | RMSE per loop m | max abs theta err rad | final theta | min py m "

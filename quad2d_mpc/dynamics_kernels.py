@@ -134,4 +134,5 @@ def warm_up() -> None:
     euler_jacobians(z, n, consts, ad, bd)
     add_jacobian_transpose_product(ad, bd, np.zeros(NX * (n + 1)), np.zeros(z.size))
     cols = np.array([NZ * n + PY], dtype=np.int64)
+    c.flags.writeable = False  # as TrajectoryProblem.constraints returns it
     bound_and_row_violation(z, c, z - 1.0, z + 1.0, cols, cols + 1, 0.0)

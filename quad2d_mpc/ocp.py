@@ -310,7 +310,13 @@ class TrajectoryProblem:
         )
         return float(
             bound_and_row_violation(
-                z, c, self.lb_violation, self.ub_qp, py_cols, slack_cols, self.altitude.py_min
+                z,
+                c,
+                self.lb_violation,
+                self.ub_qp,
+                py_cols,
+                slack_cols,
+                float(self.altitude.py_min),
             )
         )
 
