@@ -46,8 +46,10 @@ class SQPSettings:
             also counts as stationary once V < tolerance.
         rho: step reduction factor of the line search, in (0, 1).
         alpha_min: smallest step tried before the line search gives up.
-        time_budget: wall-clock seconds after which the SQP returns its
-            current iterate (``None``: no limit).
+        time_budget: wall-clock seconds within which the SQP returns its
+            current iterate (``None``: no limit): no iteration starts once the
+            time spent plus the last iteration's would pass it (the first
+            always runs), and the QP gets what is left.
         hessian: the QP's Hessian: ``gauss-newton`` (design §2: the cost's P)
             or ``theta-curvature`` (P plus the dynamics' curvature on the θ
             diagonal, :meth:`TrajectoryProblem.theta_curvature`, from the
@@ -239,15 +241,16 @@ def solve_sqp(
     qp_status = "not run"
     warm_step = None
     hessian_shift = 0.0  # the last δ of the inertia correction (0: none yet)
+    last_iteration = 0.0  # s, the budget's estimate of the next iteration
 
     for _ in range(settings.max_iterations):
         time_limit = None
+        t0 = time.perf_counter()
         if settings.time_budget is not None:
-            time_limit = settings.time_budget - (time.perf_counter() - start)
-            if time_limit <= 0.0:
+            time_limit = settings.time_budget - (t0 - start)
+            if time_limit <= 0.0 or time_limit < last_iteration:
                 status = SQPStatus.BUDGET_EXHAUSTED
                 break
-        t0 = time.perf_counter()
         qp = None
         hessian = settings.hessian if len(history) >= settings.gauss_newton_start else GN
         if hessian == "exact":
@@ -319,6 +322,7 @@ def solve_sqp(
         z, cost, violation = trial, trial_cost, trial_violation
         lam = lam.blend(res.multipliers, alpha)
         stationarity = problem.stationarity(z, lam)
+        last_iteration = time.perf_counter() - t0
         history.append(
             IterationRecord(
                 alpha=alpha,

@@ -1,4 +1,5 @@
 import math
+import time
 
 import numpy as np
 import pytest
@@ -153,6 +154,27 @@ def test_max_iterations_status():
     problem = build_plan_problem(PlanConfig(horizon=40))
     r = solve_sqp(problem, problem.initial_guess("zero"), SQPSettings(max_iterations=3))
     assert r.status is SQPStatus.MAX_ITERATIONS and r.iterations == 3
+
+
+class SlowBackend:
+    """An active-set backend whose every QP takes at least ``delay`` s."""
+
+    def __init__(self, delay: float):
+        self.inner, self.delay = ActiveSetBackend(), delay
+
+    def solve(self, qp, *args):
+        time.sleep(self.delay)
+        return self.inner.solve(qp, *args)
+
+
+def test_budget_starts_no_iteration_that_would_pass_it():
+    """20 ms iterations, a 55 ms budget: the third would end past it, so it never starts."""
+    problem = build_plan_problem(PlanConfig(horizon=40))
+    settings = SQPSettings(max_iterations=50, time_budget=0.055)
+    r = solve_sqp(problem, problem.initial_guess("zero"), settings, SlowBackend(0.02))
+    assert r.status is SQPStatus.BUDGET_EXHAUSTED
+    assert r.iterations == 2
+    assert r.wall_time < 0.055
 
 
 def test_equilibrium_problem_converges_at_once():
