@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from quad2d_sim.model import CONTROL_DIM, STATE_DIM, VX, VY
+from quad2d_sim.model import CONTROL_DIM, STATE_DIM, THETA, VX, VY
 
 try:  # compiled when numba is there; the same code runs (slowly) without it
     from numba import njit
@@ -60,18 +60,68 @@ CONVEXIFY_SHIFT = 1e-1
 ACTIVE_PIN = 30
 
 
-def lagrangian_curvature(
-    theta: np.ndarray, total_thrust: np.ndarray, lam: np.ndarray, dt: float, mass: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """``∂²(λᵀc)/∂θ_k²`` and ``∂²(λᵀc)/∂θ_k ∂u_k`` (the same for both rotors), each (N,).
+@njit(cache=True)
+def stage_hessian_blocks(z, lam_eq, stage_cost, terminal_cost, dt_m, delta, hs, ht):
+    """``∇²_yy L`` at z (+ ``delta`` on every diagonal entry) as stage blocks, compiled.
 
-    ``lam`` (N, 6) are the multipliers of c(1) .. c(N).
+    ``z`` the decision vector (stages of (x_k, u_k), then x_N), ``lam_eq``
+    (6 (N+1),) the dynamics' multipliers, ``stage_cost`` (N, 8) and
+    ``terminal_cost`` (6,) the cost's diagonal, ``dt_m`` = dt / mass.  Writes
+    ``hs`` (N, 8, 8) and ``ht`` (6, 6): the cost's diagonal plus, on each
+    stage's (θ_k, u1_k, u2_k), ``∂²(λᵀc)/∂θ_k² = -dt_m T_k (λ_vx sin θ_k -
+    λ_vy cos θ_k)`` and ``∂²(λᵀc)/∂θ_k ∂u_k = dt_m (λ_vx cos θ_k + λ_vy sin
+    θ_k)`` (both rotors), with λ the multipliers of c(k+1), T_k = u1 + u2.
     """
-    s, c = np.sin(theta), np.cos(theta)
-    dt_m = dt / mass
-    theta_theta = -dt_m * total_thrust * (lam[:, VX] * s - lam[:, VY] * c)
-    theta_thrust = dt_m * (lam[:, VX] * c + lam[:, VY] * s)
-    return theta_theta, theta_thrust
+    n = hs.shape[0]
+    hs[:] = 0.0
+    ht[:] = 0.0
+    for k in range(n):
+        o = NZ * k
+        for i in range(NZ):
+            hs[k, i, i] = stage_cost[k, i] + delta
+        theta = z[o + THETA]
+        total = z[o + NX] + z[o + NX + 1]
+        l_vx, l_vy = lam_eq[NX * (k + 1) + VX], lam_eq[NX * (k + 1) + VY]
+        s, c = np.sin(theta), np.cos(theta)
+        hs[k, THETA, THETA] += -dt_m * total * (l_vx * s - l_vy * c)
+        cross = dt_m * (l_vx * c + l_vy * s)
+        for i in range(NU):
+            hs[k, THETA, NX + i] = cross
+            hs[k, NX + i, THETA] = cross
+    for i in range(NX):
+        ht[i, i] = terminal_cost[i] + delta
+
+
+@njit(cache=True)
+def block_values(h_out, ht_out, slack_diag, perm, data, diag):
+    """The convexified blocks as a CSC ``data`` (through ``perm``) and their diagonal.
+
+    Values are ordered as h_out, ht_out, slack_diag, flattened; ``data[i] =
+    values[perm[i]]``, ``diag`` (n_z,) the Hessian's diagonal.  False if a
+    block holds a non-finite value.
+    """
+    n = h_out.shape[0]
+    n_stage, n_term = n * NZ * NZ, NX * NX
+    for i in range(perm.shape[0]):
+        v = perm[i]
+        if v < n_stage:
+            k, r = v // (NZ * NZ), v % (NZ * NZ)
+            data[i] = h_out[k, r // NZ, r % NZ]
+        elif v < n_stage + n_term:
+            r = v - n_stage
+            data[i] = ht_out[r // NX, r % NX]
+        else:
+            data[i] = slack_diag[v - n_stage - n_term]
+        if not np.isfinite(data[i]):
+            return False
+    for k in range(n):
+        for i in range(NZ):
+            diag[NZ * k + i] = h_out[k, i, i]
+    for i in range(NX):
+        diag[NZ * n + i] = ht_out[i, i]
+    for i in range(slack_diag.shape[0]):
+        diag[NZ * n + NX + i] = slack_diag[i]
+    return True
 
 
 @njit(cache=True)

@@ -34,8 +34,9 @@ from quad2d_mpc.dynamics_kernels import (
 )
 from quad2d_mpc.newton import (
     CONVEXIFY_SHIFT,
-    lagrangian_curvature,
+    block_values,
     riccati_convexify,
+    stage_hessian_blocks,
 )
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp_data import Multipliers, QPData
@@ -408,33 +409,29 @@ class TrajectoryProblem:
         )
 
     def exact_stage_hessians(
-        self, z: np.ndarray, eq_multipliers: np.ndarray
+        self, z: np.ndarray, eq_multipliers: np.ndarray, delta: float = 0.0
     ) -> tuple[np.ndarray, np.ndarray]:
         """``∇²_yy L`` at z as stage blocks: (N, 8, 8) of (x_k, u_k) and (6, 6) of x_N.
 
         ``L = J + λᵀc`` (the stationarity's sign): the cost's diagonal plus the
-        dynamics' curvature on each stage's (θ_k, u1_k, u2_k).
+        dynamics' curvature on each stage's (θ_k, u1_k, u2_k)
+        (:func:`~quad2d_mpc.newton.stage_hessian_blocks`); ``delta`` is added
+        on every state and thrust.
         """
         N = self.horizon
-        x, u = self.split(z)
-        lam = np.asarray(eq_multipliers, dtype=float).reshape(N + 1, STATE_DIM)[1:]
-        theta_theta, theta_thrust = lagrangian_curvature(
-            x[:-1, THETA], u[:, 0] + u[:, 1], lam, self.params.dt, self.params.mass
-        )
-        if not hasattr(self, "_stage_cost_blocks"):  # the cost's part never changes
-            stage_diag = self.hessian_diag[: STAGE_DIM * N].reshape(N, STAGE_DIM)
-            self._stage_cost_blocks = np.zeros((N, STAGE_DIM, STAGE_DIM))
-            idx = np.arange(STAGE_DIM)
-            self._stage_cost_blocks[:, idx, idx] = stage_diag
-            self._terminal_cost_block = np.diag(self.hessian_diag[self.state_index[-1]])
+        if not hasattr(self, "_stage_cost_diag"):  # the cost's part never changes
+            self._stage_cost_diag = self.hessian_diag[: STAGE_DIM * N].reshape(N, STAGE_DIM)
+            self._terminal_cost_diag = self.hessian_diag[self.state_index[-1]]
             self._shift_weights = np.maximum(
                 self.hessian_diag[self.state_index], 1e-6 * (1.0 + float(self.hessian_diag.max()))
             )
-        hs = self._stage_cost_blocks.copy()
-        hs[:, THETA, THETA] += theta_theta
-        hs[:, THETA, STATE_DIM:] = theta_thrust[:, None]
-        hs[:, STATE_DIM:, THETA] = theta_thrust[:, None]
-        return hs, self._terminal_cost_block.copy()
+        hs = np.empty((N, STAGE_DIM, STAGE_DIM))
+        ht = np.empty((STATE_DIM, STATE_DIM))
+        stage_hessian_blocks(
+            z, np.asarray(eq_multipliers, dtype=float), self._stage_cost_diag,
+            self._terminal_cost_diag, self.params.dt / self.params.mass, float(delta), hs, ht,
+        )  # fmt: skip
+        return hs, ht
 
     def _block_pattern(self) -> None:
         """CSC pattern of a P with full stage blocks, and the map from the blocks' values."""
@@ -480,9 +477,7 @@ class TrajectoryProblem:
         """
         base = self.qp(z)
         ad, bd = base.stage_jacobians
-        hs, ht = self.exact_stage_hessians(z, multipliers.eq)
         N = self.horizon
-        weights = self._shift_weights  # (N+1, 6): W_k's scale, the state weights
         b = base.b.reshape(N + 1, STATE_DIM)
         lift = np.empty((N, CONTROL_DIM, CONTROL_DIM))
         h_out = np.empty((N, STAGE_DIM, STAGE_DIM))
@@ -495,16 +490,11 @@ class TrajectoryProblem:
         nu_zero = 1e-9 * (1.0 + float(np.abs(nu).max(initial=0.0)))
         active = (u_lb > -1e-9) | (u_ub < 1e-9) | (np.abs(nu) > nu_zero)
 
-        stage_diag, state_diag = np.arange(STAGE_DIM), np.arange(STATE_DIM)
-
         def convexify(delta: float) -> int:
-            hs_d, ht_d = hs, ht
-            if delta > 0.0:
-                hs_d, ht_d = hs.copy(), ht.copy()
-                hs_d[:, stage_diag, stage_diag] += delta
-                ht_d[state_diag, state_diag] += delta
+            hs, ht = self.exact_stage_hessians(z, multipliers.eq, delta)
+            weights = self._shift_weights  # (N+1, 6): W_k's scale, the state weights
             return riccati_convexify(
-                hs_d, ht_d, ad, bd, b, shift * weights, floor, active, project,
+                hs, ht, ad, bd, b, shift * weights, floor, active, project,
                 lift, h_out, ht_out, p_out, g_out,
             )  # fmt: skip
 
@@ -515,19 +505,18 @@ class TrajectoryProblem:
             grow = 8.0 if shift_from > 0.0 else 100.0
             while delta <= SHIFT_MAX and (lifted := convexify(delta)) > 0:
                 delta *= grow
-        if lifted < 0 or not np.all(np.isfinite(h_out)):
+        if lifted < 0:
             return None
         if not hasattr(self, "_block_perm"):
             self._block_pattern()
         slack_diag = self.hessian_diag[self.slack_index]
-        values = np.concatenate([h_out.ravel(), ht_out.ravel(), slack_diag])
         P = copy.copy(self._block_P)  # shares the (never written) index arrays
-        P.data = values[self._block_perm]
+        P.data = np.empty(self._block_perm.size)
+        diag = np.empty(self.n_z)
+        if not block_values(h_out, ht_out, slack_diag, self._block_perm, P.data, diag):
+            return None
         g = base.g.copy()
         g[: STAGE_DIM * N] += g_out[:N].ravel()
-        diag = np.concatenate(
-            [np.diagonal(h_out, axis1=1, axis2=2).ravel(), np.diagonal(ht_out), slack_diag]
-        )
         p_out[0] = 0.0  # the x_0 term has no gradient where c0 holds
         return QPData(
             P=P,
