@@ -378,21 +378,6 @@ def _chol(a, n):
 
 
 @njit(cache=True)
-def _chol_solve(l, n, v):
-    """``v`` <- (L Lᵀ)⁻¹ v for the leading n entries (L lower, from _chol)."""
-    for i in range(n):
-        s = v[i]
-        for q in range(i):
-            s -= l[i, q] * v[q]
-        v[i] = s / l[i, i]
-    for i in range(n - 1, -1, -1):
-        s = v[i]
-        for q in range(i + 1, n):
-            s -= l[q, i] * v[q]
-        v[i] = s / l[i, i]
-
-
-@njit(cache=True)
 def _apply_a(v, ad, bd, out):
     """``out = A v`` (rows c0 = x0, c(k+1) = x(k+1) - A_k x(k) - B_k u(k)); v (N+1, 8)."""
     nb = v.shape[0]
@@ -496,31 +481,34 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
         if not _chol(hl, nf):
             return False
         for c in range(nf):
+            # column c of (L Lᵀ)⁻¹: L y = e_c is zero above row c
             for a in range(nf):
-                col[a] = 1.0 if a == c else 0.0
-            _chol_solve(hl, nf, col)
+                col[a] = 0.0
+            col[c] = 1.0 / hl[c, c]
+            for a in range(c + 1, nf):
+                s = 0.0
+                for q in range(c, a):
+                    s -= hl[a, q] * col[q]
+                col[a] = s / hl[a, a]
+            for a in range(nf - 1, -1, -1):
+                s = col[a]
+                for q in range(a + 1, nf):
+                    s -= hl[q, a] * col[q]
+                col[a] = s / hl[a, a]
             for a in range(nf):
                 d[j, idx[a], idx[c]] = col[a]
-    # S's blocks, factored as they come: L_jj L_jjᵀ = S_jj - L_j,j-1 L_j,j-1ᵀ
+    # S's blocks, factored as they come: L_jj L_jjᵀ = S_jj - L_j,j-1 L_j,j-1ᵀ, with
+    # S_jj = D_j[:6, :6] + M_(j-1) D_(j-1) M_(j-1)ᵀ and S_j+1,j = -M_j D_j[:, :6]
     lf = np.zeros((nb, NX, NX))
     lo = np.zeros((nb, NX, NX))  # lo[j] = L_{j+1, j}
-    md = np.empty((NX, NZ))
+    md = np.empty((NX, NZ))  # M_(j-1) D_(j-1), from the stage before
     for j in range(nb):
         for a in range(NX):
             for c in range(NX):
                 lf[j, a, c] = d[j, a, c]
-        if j > 0:
-            # + M_{j-1} D_{j-1} M_{j-1}ᵀ
+        if j > 0:  # the lower triangle only: _chol reads no other
             for a in range(NX):
-                for c in range(NZ):
-                    s = 0.0
-                    for q in range(NX):
-                        s += ad[j - 1, a, q] * d[j - 1, q, c]
-                    for q in range(NU):
-                        s += bd[j - 1, a, q] * d[j - 1, NX + q, c]
-                    md[a, c] = s
-            for a in range(NX):
-                for c in range(NX):
+                for c in range(a + 1):
                     s = 0.0
                     for q in range(NX):
                         s += md[a, q] * ad[j - 1, c, q]
@@ -528,7 +516,7 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
                         s += md[a, NX + q] * bd[j - 1, c, q]
                     lf[j, a, c] += s
             for a in range(NX):
-                for c in range(NX):
+                for c in range(a + 1):
                     s = 0.0
                     for q in range(NX):
                         s += lo[j - 1, a, q] * lo[j - 1, c, q]
@@ -536,18 +524,17 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
         if not _chol(lf[j], NX):
             return False
         if j < nb - 1:
-            # S_j+1,j = S_j,j+1ᵀ = -M_j D_j[:, :6]; L_j+1,j = S_j+1,j L_jj⁻ᵀ
             for a in range(NX):
-                for c in range(NX):
+                for c in range(NZ):
                     s = 0.0
                     for q in range(NX):
                         s += ad[j, a, q] * d[j, q, c]
                     for q in range(NU):
                         s += bd[j, a, q] * d[j, NX + q, c]
-                    lo[j, a, c] = -s
+                    md[a, c] = s
             for a in range(NX):  # row a of lo[j] solves L_jj x = row, forward
                 for c in range(NX):
-                    s = lo[j, a, c]
+                    s = -md[a, c]
                     for q in range(c):
                         s -= lo[j, a, q] * lf[j, c, q]
                     lo[j, a, c] = s / lf[j, c, c]
