@@ -75,6 +75,21 @@ def euler_jacobians(z, n_steps, consts, ad, bd):
 
 
 @njit(cache=True)
+def jacobian_csc_values(ad, bd, a_rows, a_cols, a_position, b_rows, b_cols, b_position, data):
+    """``-A_k`` and ``-B_k``'s structural entries into ∇c's CSC ``data``.
+
+    Entry m of stage k (row ``a_rows[m]``, column ``a_cols[m]``) goes to
+    ``data[a_position[k, m]]``, likewise for B; the identity entries are not
+    written.
+    """
+    for k in range(ad.shape[0]):
+        for m in range(a_rows.shape[0]):
+            data[a_position[k, m]] = -ad[k, a_rows[m], a_cols[m]]
+        for m in range(b_rows.shape[0]):
+            data[b_position[k, m]] = -bd[k, b_rows[m], b_cols[m]]
+
+
+@njit(cache=True)
 def add_jacobian_transpose_product(ad, bd, lam, out):
     """``out[:8N+6] += ∇cᵀ λ`` for ``λ`` (6 (N+1),), from the stage Jacobians.
 
@@ -132,6 +147,9 @@ def warm_up() -> None:
     euler_residuals(z, np.zeros(NX), n, consts, c)
     ad, bd = np.empty((n, NX, NX)), np.empty((n, NX, NU))
     euler_jacobians(z, n, consts, ad, bd)
+    rows = np.zeros(1, dtype=np.int64)
+    position = np.zeros((n, 1), dtype=np.int64)
+    jacobian_csc_values(ad, bd, rows, rows, position, rows, rows, position, np.zeros(1))
     add_jacobian_transpose_product(ad, bd, np.zeros(NX * (n + 1)), np.zeros(z.size))
     cols = np.array([NZ * n + PY], dtype=np.int64)
     c.flags.writeable = False  # as TrajectoryProblem.constraints returns it

@@ -321,6 +321,13 @@ def warm_up() -> None:
     hs = np.tile(np.eye(NZ), (n, 1, 1))
     ad = np.tile(np.eye(NX), (n, 1, 1))
     bd = np.zeros((n, NX, NU))
+    ht = np.eye(NX)
+    z, lam = np.zeros(NZ * n + NX), np.zeros(NX * (n + 1))
+    stage_cost = np.ones((n, NZ))
+    stage_cost.flags.writeable = False  # a view of the problem's read-only cost diagonal
+    stage_hessian_blocks(z, lam, stage_cost, np.ones(NX), 0.1, 0.0, hs, ht)
+    perm = np.arange(n * NZ * NZ + NX * NX + 1)
+    block_values(hs, ht, np.ones(1), perm, np.empty(perm.size), np.empty(z.size + 1))
     riccati_convexify(
         hs,
         np.eye(NX),

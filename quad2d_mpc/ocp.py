@@ -30,6 +30,7 @@ from quad2d_mpc.dynamics_kernels import (
     bound_and_row_violation,
     euler_jacobians,
     euler_residuals,
+    jacobian_csc_values,
     model_constants,
 )
 from quad2d_mpc.newton import (
@@ -163,8 +164,9 @@ class TrajectoryProblem:
     def _build_eq_pattern(self) -> None:
         N = self.horizon
         mask_a, mask_b = jacobian_pattern(self.params)
-        self._a_rows, self._a_cols = np.nonzero(mask_a)
-        self._b_rows, self._b_cols = np.nonzero(mask_b)
+        # contiguous copies: the compiled Jacobian fill takes them (np.nonzero's are views)
+        self._a_rows, self._a_cols = (np.ascontiguousarray(i) for i in np.nonzero(mask_a))
+        self._b_rows, self._b_cols = (np.ascontiguousarray(i) for i in np.nonzero(mask_b))
         k = np.arange(N)[:, None]
         row0 = STATE_DIM * (k + 1)
         eye = np.arange(STATE_DIM)[None, :]
@@ -191,14 +193,12 @@ class TrajectoryProblem:
         ).tocsc()
         if tagged.nnz != nnz:
             raise AssertionError("duplicate entries in the constraint Jacobian pattern")
-        self._eq_perm = tagged.data.astype(np.int64) - 1
-        n_block = N * STATE_DIM
-        # The identity entries (c0 and the +I on x(k+1)) never change.
-        self._eq_values = np.ones(nnz)
-        self._eq_slices = (
-            slice(STATE_DIM + n_block, STATE_DIM + n_block + N * self._a_rows.size),
-            slice(STATE_DIM + n_block + N * self._a_rows.size, nnz),
-        )
+        position = np.empty(nnz, dtype=np.int64)  # COO entry -> its place in the CSC data
+        position[tagged.data.astype(np.int64) - 1] = np.arange(nnz)
+        start_a = STATE_DIM + N * STATE_DIM  # after c0's and the +I entries, which stay 1
+        start_b = start_a + N * self._a_rows.size
+        self._eq_a_position = position[start_a:start_b].reshape(N, self._a_rows.size)
+        self._eq_b_position = position[start_b:].reshape(N, self._b_rows.size)
         self.A_eq = tagged
         self.A_eq.data = np.zeros(nnz)
         self._jacobian_at: np.ndarray | None = None
@@ -336,13 +336,15 @@ class TrajectoryProblem:
         ad, bd = np.empty((N, STATE_DIM, STATE_DIM)), np.empty((N, STATE_DIM, CONTROL_DIM))
         euler_jacobians(z, N, self._model_constants, ad, bd)
         self._stage_jacobians = (ad, bd)
-        values = self._eq_values
-        values[self._eq_slices[0]] = -ad[:, self._a_rows, self._a_cols].ravel()
-        values[self._eq_slices[1]] = -bd[:, self._b_rows, self._b_cols].ravel()
+        data = np.ones(self.A_eq.data.size)
+        jacobian_csc_values(
+            ad, bd, self._a_rows, self._a_cols, self._eq_a_position,
+            self._b_rows, self._b_cols, self._eq_b_position, data,
+        )  # fmt: skip
         # a matrix of its own; the index arrays (never written) are shared, which
         # skips scipy's format checks
         self.A_eq = copy.copy(self.A_eq)
-        self.A_eq.data = values[self._eq_perm]
+        self.A_eq.data = data
         return self.A_eq
 
     def theta_curvature(self, z: np.ndarray, eq_multipliers: np.ndarray) -> np.ndarray:
