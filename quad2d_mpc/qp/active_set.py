@@ -39,6 +39,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
+from quad2d_mpc.dynamics_kernels import linearized_residual
 from quad2d_mpc.ocp import jacobian_pattern
 from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, there
     ABOVE,
@@ -302,8 +303,8 @@ class ActiveSetBackend:
         return res
 
     def _satisfies_equalities(self, qp: QPData, step: np.ndarray, prep: dict) -> bool:
-        residual = np.abs(self._apply_a(step, prep["ad"], prep["bd"]) - qp.b).max()
-        return float(residual) <= EQUALITY_TOLERANCE * (1.0 + float(np.abs(qp.b).max()))
+        residual = linearized_residual(step, prep["ad"], prep["bd"], qp.b)
+        return residual <= EQUALITY_TOLERANCE * (1.0 + float(np.abs(qp.b).max()))
 
     def _apply_a(self, v: np.ndarray, ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
         """``A v`` from the stage blocks: rows c0 = x0, c(k+1) = x(k+1) - A_k x(k) - B_k u(k)."""

@@ -66,6 +66,7 @@ __all__ = ["DiagnosticRecord", "MpcTicks", "ReportError", "Run", "mpc_ticks", "r
 MPC_STATUS_SUFFIX = "mpc"
 SIMULATOR_STATUS_SUFFIX = "simulator"
 
+
 class ReportError(Quad2dError):
     """The bag cannot be reported on (missing, unreadable, no state topic)."""
 
