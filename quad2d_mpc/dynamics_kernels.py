@@ -52,6 +52,20 @@ def euler_residuals(z, x_init, n_steps, consts, out):
 
 
 @njit(cache=True)
+def euler_step_into(z, state_start, control_start, consts, out):
+    """``out = x + dt f(x, u)`` for x at ``z[state_start:+6]`` and u at ``z[control_start:+2]``."""
+    dt, mass, gravity, arm_inertia = consts[0], consts[1], consts[2], consts[3]
+    x, u1, u2 = z[state_start : state_start + NX], z[control_start], z[control_start + 1]
+    total = u1 + u2
+    out[PX] = x[PX] + dt * x[VX]
+    out[VX] = x[VX] + dt * (-total * math.sin(x[THETA]) / mass)
+    out[PY] = x[PY] + dt * x[VY]
+    out[VY] = x[VY] + dt * (total * math.cos(x[THETA]) / mass - gravity)
+    out[THETA] = x[THETA] + dt * x[OMEGA]
+    out[OMEGA] = x[OMEGA] + dt * (arm_inertia * (u1 - u2))
+
+
+@njit(cache=True)
 def euler_jacobians(z, n_steps, consts, ad, bd):
     """The Euler step's Jacobians ``I + dt df/dx`` (N, 6, 6) and ``dt df/du`` (N, 6, 2)."""
     dt, mass, arm_inertia = consts[0], consts[1], consts[3]
@@ -169,6 +183,7 @@ def warm_up() -> None:
     consts = model_constants(QuadrotorParams())
     c = np.empty((n + 1, NX))
     euler_residuals(z, np.zeros(NX), n, consts, c)
+    euler_step_into(z, NZ * n, NZ * (n - 1) + NX, consts, np.empty(NX))
     ad, bd = np.empty((n, NX, NX)), np.empty((n, NX, NU))
     euler_jacobians(z, n, consts, ad, bd)
     rows = np.zeros(1, dtype=np.int64)

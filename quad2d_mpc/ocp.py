@@ -30,6 +30,7 @@ from quad2d_mpc.dynamics_kernels import (
     bound_and_row_violation,
     euler_jacobians,
     euler_residuals,
+    euler_step_into,
     jacobian_csc_values,
     model_constants,
 )
@@ -51,7 +52,6 @@ from quad2d_sim.model import (
     VY,
     QuadrotorParams,
     discrete_jacobians,
-    euler_step,
 )
 
 NO_INDEX = np.zeros(0, dtype=np.int64)
@@ -574,29 +574,28 @@ class TrajectoryProblem:
         consistent.  ``steps = 0`` gives a copy.
         """
         z = np.array(z, dtype=float, copy=True)
+        n_y, s = self.n_y, self.slack_index
+        x_next = np.empty(STATE_DIM)
         for _ in range(steps):
-            x, u = self.split(z)
-            x_last = euler_step(x[-1], u[-1], self.params)
-            x_next = np.vstack([x[1:], x_last[None, :]])
-            u_next = np.vstack([u[1:], u[-1:]])
-            slack = None
+            # x_N's Euler step under u_(N-1), which both stay in place as the new
+            # x_(N-1), u_(N-1) once stages 1..N-1 and x_N move up one stage
+            euler_step_into(z, n_y - STATE_DIM, n_y - STATE_DIM - CONTROL_DIM,
+                            self._model_constants, x_next)  # fmt: skip
+            z[: n_y - STAGE_DIM] = z[STAGE_DIM:n_y].copy()
+            z[n_y - STATE_DIM : n_y] = x_next
             if self.n_slack:
-                slack = np.r_[z[self.slack_index][1:], z[self.slack_index][-1:]]
-            z = self.pack(x_next, u_next, slack)
+                z[s[:-1]] = z[s[1:]].copy()
         return z
 
     def shift_multipliers(self, m: Multipliers, steps: int = 1) -> Multipliers:
         """The multipliers matching :meth:`shift` (first stages dropped, last one repeated)."""
-        eq = m.eq.reshape(self.horizon + 1, STATE_DIM).copy()
-        ineq = m.ineq.copy()
-        box = m.box.copy()
-        y_box = box[: self.n_y].reshape(-1)  # stages of (x, u), then x_N
-        s = self.slack_index
+        eq, ineq, box = m.eq.copy(), m.ineq.copy(), m.box.copy()
+        n_y, s = self.n_y, self.slack_index
         for _ in range(steps):
-            eq = np.vstack([eq[1:], eq[-1:]])
+            eq[:-STATE_DIM] = eq[STATE_DIM:].copy()
             if self.n_ineq:
-                ineq = np.r_[ineq[1:], ineq[-1:]]
-            y_box[: self.n_y - STAGE_DIM] = y_box[STAGE_DIM : self.n_y].copy()
+                ineq[:-1] = ineq[1:].copy()
+            box[: n_y - STAGE_DIM] = box[STAGE_DIM:n_y].copy()
             if self.n_slack:
-                box[s] = np.r_[box[s][1:], box[s][-1:]]
-        return Multipliers(eq.ravel(), ineq, box)
+                box[s[:-1]] = box[s[1:]].copy()
+        return Multipliers(eq, ineq, box)
