@@ -264,10 +264,12 @@ def test_mpc_killed_and_restarted_mid_run(graph):
     assert float(error.values["seconds_since_command"]) < ERROR_TIMEOUT + 2 * DT + 0.1
     assert error.wall - t_kill < ERROR_TIMEOUT + 0.3, "the ERROR came late"
 
-    # Stale ticks: one per step without a command.
+    # Stale ticks: one per step without a command.  Fresh ones in (k_kill, k_ok]: the
+    # states the simulator sent before the kill that this observer had not seen yet
+    # (up to 2 steps behind it) and mpc1 answered, and the 1-2 around the takeover.
     k_ok = int(ok.values["step"])
     stale_grown = int(ok.values["stale_ticks"]) - int(before_kill.values["stale_ticks"])
-    assert k_ok - k_kill - 3 <= stale_grown <= k_ok - int(before_kill.values["step"])
+    assert k_ok - k_kill - 4 <= stale_grown <= k_ok - int(before_kill.values["step"])
     assert int(error.values["stale_ticks"]) > int(before_kill.values["stale_ticks"])
     assert ok.values["rejected_commands"] == "0"
 
