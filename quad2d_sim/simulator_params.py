@@ -66,9 +66,7 @@ def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpe
             1e-3,
             3600.0,
         ),
-        wait_for_subscribers_spec(
-            state_topic, "publish state 0 and start", read_only=False, low=0
-        ),
+        wait_for_subscribers_spec(state_topic, "publish state 0 and start", read_only=False, low=0),
         ParamSpec(
             "wait_for_controller",
             False,
@@ -86,6 +84,13 @@ def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpe
         loop_reliability_spec("command_reliability", "quad2d/thrust"),
         ParamSpec("publish_markers", True, "publish quad2d/markers (body, rotors, thrusts)"),
         ParamSpec("diagnostics_period", 25, "steps between diagnostics messages", 1, 10**6),
+        ParamSpec(
+            "events_executor",
+            True,
+            "realtime: spin on rclpy's EventsExecutor (rclpy.experimental; about half the "
+            "CPU of the SingleThreadedExecutor); lockstep always uses the latter",
+            read_only=True,
+        ),
         *ground_param_specs(),
     ]
 

@@ -24,6 +24,7 @@ from rcl_interfaces.msg import (
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -209,8 +210,16 @@ class SignalFlag:
         self.received = signum
 
 
-def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Spin one node until SIGINT / SIGTERM; a bad parameter exits 2 with a message."""
+def run_node(
+    make_node: Callable[[], Node],
+    args: list[str] | None = None,
+    events_executor: Callable[[Node], bool] | None = None,
+) -> int:
+    """Spin one node until SIGINT / SIGTERM; a bad parameter exits 2 with a message.
+
+    ``events_executor(node)`` True: spin on rclpy's ``EventsExecutor`` (C++, fewer
+    wake-up costs; it refuses guard conditions), else a ``SingleThreadedExecutor``.
+    """
     flag = SignalFlag()
     flag.install()
     node = executor = None
@@ -222,7 +231,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         # collector's scans: a full collection of them took 13-58 ms (docs/reliability.md).
         gc.collect()
         gc.freeze()
-        executor = SingleThreadedExecutor()
+        if events_executor is not None and events_executor(node):
+            executor = EventsExecutor()
+        else:
+            executor = SingleThreadedExecutor()
         executor.add_node(node)
         while flag.received is None and rclpy.ok():
             executor.spin_once(timeout_sec=STOP_POLL_PERIOD)

@@ -73,7 +73,10 @@ class SimulatorNode(Node):
         )
         self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
         self.stepper = SimulatorStepper(cfg, self, log=self.get_logger())
-        self._advance_gc = self.create_guard_condition(self.stepper.advance)
+        # lockstep steps on a guard condition (EventsExecutor refuses them: run_node)
+        self._advance_gc = (
+            self.create_guard_condition(self.stepper.advance) if self.stepper.lockstep else None
+        )
         dt = cfg["params"].dt
         # Diagnostics also go out at 1 Hz of wall time (the diagnostic_updater
         # convention), so a late subscriber still learns the state, e.g. finished.
@@ -105,7 +108,7 @@ class SimulatorNode(Node):
         except InvalidInputError as exc:
             self.stepper.reject_command(exc)
             return
-        if self.stepper.on_command(u):
+        if self.stepper.on_command(u):  # True in lockstep only
             self._advance_gc.trigger()
 
     def _on_disturbance(self, msg: TwistStamped) -> None:
@@ -115,7 +118,7 @@ class SimulatorNode(Node):
             msg_to_disturbance(msg)  # refuses a non-finite field by its name
         except InvalidInputError as exc:
             read_error = exc
-        if self.stepper.on_push(step, disturbance_values(msg), read_error):
+        if self.stepper.on_push(step, disturbance_values(msg), read_error):  # lockstep only
             self._advance_gc.trigger()
 
     # ------------------------------------------------- SimulatorPorts (out)
@@ -148,7 +151,12 @@ class SimulatorNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(SimulatorNode, args)
+    return run_node(SimulatorNode, args, events_executor=uses_events_executor)
+
+
+def uses_events_executor(node: SimulatorNode) -> bool:
+    """Realtime with ``events_executor`` on (docs/reliability.md: the simulator's CPU)."""
+    return bool(node.cfg["events_executor"]) and not node.stepper.lockstep
 
 
 if __name__ == "__main__":
