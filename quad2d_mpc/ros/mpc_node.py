@@ -184,6 +184,13 @@ def mpc_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
         ParamSpec(
+            "events_executor",
+            True,
+            "spin on rclpy's EventsExecutor (rclpy.experimental; less CPU per tick than the "
+            "SingleThreadedExecutor)",
+            read_only=True,
+        ),
+        ParamSpec(
             "tick_budget_fraction",
             0.35,
             "realtime wall-clock budget per tick, fraction of dt (leaves room for the OS)",
@@ -452,7 +459,9 @@ class MpcNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(MpcNode, args)
+    return run_node(
+        MpcNode, args, events_executor=lambda node: node.get_parameter("events_executor").value
+    )
 
 
 if __name__ == "__main__":
