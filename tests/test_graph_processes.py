@@ -29,7 +29,10 @@ STEPS = 260  # 10.4 s of sim time at dt = 0.04
 DT = 0.04
 
 
-def test_realtime_graph_over_dds(tmp_path):
+@pytest.mark.parametrize("events_executor", [True, False], ids=["events", "single-threaded"])
+def test_realtime_graph_over_dds(tmp_path, events_executor):
+    """Both executors the nodes can spin on (the ``events_executor`` parameter)."""
+    executor_param = f"events_executor:={str(events_executor).lower()}"
     domain = fresh_domain_id()
     procs = ProcessGroup(ros_env(domain, tmp_path), tmp_path)
     with ros_context(domain) as ctx:
@@ -37,7 +40,7 @@ def test_realtime_graph_over_dds(tmp_path):
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(observer)
         try:
-            procs.start("mpc", "quad2d_mpc.ros.mpc_node")
+            procs.start("mpc", "quad2d_mpc.ros.mpc_node", "--ros-args", "-p", executor_param)
             procs.start("disturbance", "quad2d_sim.ros.disturbance_node")
             assert spin_until(
                 executor, lambda: observer.count_subscribers(STATE_TOPIC) >= 3, 60.0
@@ -51,6 +54,8 @@ def test_realtime_graph_over_dds(tmp_path):
                 f"steps:={STEPS}",
                 "-p",
                 "wait_for_subscribers:=3",
+                "-p",
+                executor_param,
             )
             finished = spin_until(
                 executor,
