@@ -129,15 +129,14 @@ def add_jacobian_transpose_product(ad, bd, lam, out):
 
 
 @njit(cache=True)
-def linearized_residual(d, ad, bd, b):
-    """``max |∇c d - b|`` from the stage Jacobians, for a step ``d`` in z's layout.
+def jacobian_product(d, ad, bd, out):
+    """``out = ∇c d`` (6 (N+1),) from the stage Jacobians, for ``d`` in z's layout.
 
-    Row block 0 of ``∇c d`` is ``d_x0``, row block k+1 ``d_x(k+1) - A_k d_xk - B_k d_uk``.
+    Row block 0 is ``d_x0``, row block k+1 ``d_x(k+1) - A_k d_xk - B_k d_uk``.
     """
     n_steps = ad.shape[0]
-    worst = 0.0
     for i in range(NX):
-        worst = max(worst, abs(d[i] - b[i]))
+        out[i] = d[i]
     for k in range(n_steps):
         o = NZ * k
         for i in range(NX):
@@ -146,10 +145,7 @@ def linearized_residual(d, ad, bd, b):
                 s -= ad[k, i, q] * d[o + q]
             for q in range(NU):
                 s -= bd[k, i, q] * d[o + NX + q]
-            r = abs(s - b[NX * (k + 1) + i])
-            if not r <= worst:  # NaN stays
-                worst = r
-    return worst
+            out[NX * (k + 1) + i] = s
 
 
 @njit(cache=True)
@@ -190,7 +186,7 @@ def warm_up() -> None:
     position = np.zeros((n, 1), dtype=np.int64)
     jacobian_csc_values(ad, bd, rows, rows, position, rows, rows, position, np.zeros(1))
     add_jacobian_transpose_product(ad, bd, np.zeros(NX * (n + 1)), np.zeros(z.size))
-    linearized_residual(z, ad, bd, np.zeros(NX * (n + 1)))
+    jacobian_product(z, ad, bd, np.empty(NX * (n + 1)))
     cols = np.array([NZ * n + PY], dtype=np.int64)
     c.flags.writeable = False  # as TrajectoryProblem.constraints returns it
     bound_and_row_violation(z, c, z - 1.0, z + 1.0, cols, cols + 1, 0.0)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from quad2d_mpc.dynamics_kernels import linearized_residual
+from quad2d_mpc.dynamics_kernels import jacobian_product
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
 from quad2d_mpc.qp_data import Multipliers
@@ -72,7 +72,7 @@ def test_sparse_qp_equals_dense_construction(weights):
 
 
 def test_stationarity_and_violation_equal_the_dense_formulas():
-    """The compiled ∇cᵀλ, ∇c d - b and violation against the dense c, ∇c of the model's."""
+    """The compiled ∇cᵀλ, ∇c d and violation against the dense c, ∇c of the model's."""
     params = QuadrotorParams()
     weights = CostWeights()
     alt = AltitudeConstraint(mode="soft", l1_penalty=10.0, l2_penalty=4.0, py_min=0.1)
@@ -97,10 +97,10 @@ def test_stationarity_and_violation_equal_the_dense_formulas():
         r[problem._ineq_py_cols] -= m.ineq
         r[problem.slack_index] -= m.ineq
         assert problem.stationarity(z, m) == pytest.approx(np.abs(r).max(), rel=1e-12)
-        d, b = rng.normal(size=problem.n_z), rng.normal(size=problem.n_eq)
-        expected_residual = np.abs(A @ d[: problem.n_y] - b).max()
-        residual = linearized_residual(d, *problem._stage_jacobians, b)
-        assert residual == pytest.approx(expected_residual, rel=1e-12)
+        d = rng.normal(size=problem.n_z)
+        product = np.empty(problem.n_eq)
+        jacobian_product(d, *problem._stage_jacobians, product)
+        np.testing.assert_allclose(product, A @ d[: problem.n_y], rtol=1e-12, atol=1e-12)
         u = z[problem.control_index]
         s = z[problem.slack_index]
         expected = (

@@ -39,7 +39,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
-from quad2d_mpc.dynamics_kernels import linearized_residual
+from quad2d_mpc.dynamics_kernels import add_jacobian_transpose_product, jacobian_product
 from quad2d_mpc.ocp import jacobian_pattern
 from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, there
     ABOVE,
@@ -303,25 +303,21 @@ class ActiveSetBackend:
         return res
 
     def _satisfies_equalities(self, qp: QPData, step: np.ndarray, prep: dict) -> bool:
-        residual = linearized_residual(step, prep["ad"], prep["bd"], qp.b)
-        return residual <= EQUALITY_TOLERANCE * (1.0 + float(np.abs(qp.b).max()))
+        residual = np.abs(self._apply_a(step, prep["ad"], prep["bd"]) - qp.b).max()
+        return float(residual) <= EQUALITY_TOLERANCE * (1.0 + float(np.abs(qp.b).max()))
 
-    def _apply_a(self, v: np.ndarray, ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _apply_a(v: np.ndarray, ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
         """``A v`` from the stage blocks: rows c0 = x0, c(k+1) = x(k+1) - A_k x(k) - B_k u(k)."""
-        vx, vu = v[self._state_index], v[self._control_index]
-        out = vx.copy()
-        out[1:] -= np.matmul(ad, vx[:-1, :, None])[:, :, 0]
-        out[1:] -= np.matmul(bd, vu[:, :, None])[:, :, 0]
-        return out.ravel()
+        out = np.empty(STATE_DIM * (ad.shape[0] + 1))
+        jacobian_product(v, ad, bd, out)
+        return out
 
-    def _apply_a_transpose(self, lam, ad, bd, n_z: int) -> np.ndarray:
+    @staticmethod
+    def _apply_a_transpose(lam, ad, bd, n_z: int) -> np.ndarray:
         """``Aᵀ λ`` from the stage blocks (zero on the slacks)."""
-        lam = lam.reshape(-1, STATE_DIM)
         out = np.zeros(n_z)
-        on_x = lam.copy()
-        on_x[:-1] -= np.matmul(lam[1:, None, :], ad)[:, 0, :]
-        out[self._state_index] = on_x
-        out[self._control_index] = -np.matmul(lam[1:, None, :], bd)[:, 0, :]
+        add_jacobian_transpose_product(ad, bd, np.ascontiguousarray(lam).reshape(-1), out)
         return out
 
     def _prepare(self, qp: QPData) -> dict:
