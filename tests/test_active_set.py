@@ -228,7 +228,7 @@ def test_the_objective_bound_catches_a_point_that_is_not_optimal(qps):
     along the equalities' null space, on variables no active constraint holds) breaks it."""
     import scipy.linalg
 
-    qp = qps[3]
+    qp = qps[0]  # one with free variables beyond what the equalities fix
     exact = ActiveSetBackend().solve(qp)
     piqp = PiqpBackend().solve(qp)
     assert_objective_not_above(qp, exact, piqp.step)
@@ -238,6 +238,7 @@ def test_the_objective_bound_catches_a_point_that_is_not_optimal(qps):
         held |= np.asarray(abs(qp.G[m.ineq > 0.0]).sum(axis=0)).ravel() > 0.0
     free = np.flatnonzero(~held)
     null = scipy.linalg.null_space(qp.A.toarray()[:, free])
+    assert null.shape[1] > 0  # else the move below would be no move (a NaN step)
     direction = np.zeros(qp.A.shape[1])
     direction[free] = null @ np.random.default_rng(0).normal(size=null.shape[1])
     worse = replace(exact, step=exact.step + 0.05 * direction / np.abs(direction).max())
