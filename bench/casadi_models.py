@@ -392,3 +392,61 @@ class IpoptController:
             result=IpoptTickResult(r["iterations"], r["success"], r["status"]),
             fallback=not r["finite"],
         )
+
+
+class AltitudeReserve:
+    """The highest floor any thrust sequence keeps the quadrotor above, from a state.
+
+    ``max t`` over thrusts ``u_0 .. u_{H-1}`` in their bounds, subject to the
+    Euler dynamics of design §1 from ``x0`` and ``py_k >= t`` for k = 1..H:
+    the altitude the fall can be stopped at, whatever the controller.  It is
+    nonconvex, so :meth:`floor` runs Ipopt from several thrust sequences and
+    keeps the best, each re-simulated with its thrusts clipped into their
+    bounds (the floor reported is one a real sequence reaches).  A floor
+    below ``-d`` from every start says no controller keeps py >= -d over
+    those H steps (up to Ipopt finding a local, not the global, maximum).
+    """
+
+    def __init__(self, params: QuadrotorParams, horizon: int, tol: float = 1e-6):
+        self.params, self.horizon = params, horizon
+        opti = ca.Opti()
+        self.X = opti.variable(STATE_DIM, horizon + 1)
+        self.U = opti.variable(CONTROL_DIM, horizon)
+        self.t = opti.variable()
+        self.x0 = opti.parameter(STATE_DIM)
+        opti.subject_to(self.X[:, 0] == self.x0)
+        for k in range(horizon):
+            step = self.X[:, k] + params.dt * dynamics(self.X[:, k], self.U[:, k], params)
+            opti.subject_to(self.X[:, k + 1] == step)
+            opti.subject_to(opti.bounded(params.thrust_min, self.U[:, k], params.thrust_max))
+            opti.subject_to(self.X[PY, k + 1] >= self.t)
+        opti.minimize(-self.t)
+        opti.solver("ipopt", {**IPOPT_BASE_OPTIONS, "ipopt.tol": tol, "ipopt.max_iter": 500})
+        self.opti = opti
+
+    def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States (H+1, 6) from ``x0`` under thrusts ``u`` (H, 2), clipped into the bounds."""
+        p = self.params
+        xs = np.empty((self.horizon + 1, STATE_DIM))
+        xs[0] = x0
+        for k in range(self.horizon):
+            xs[k + 1] = euler_step(xs[k], np.clip(u[k], p.thrust_min, p.thrust_max), p)
+        return xs
+
+    def floor(self, x0: np.ndarray, starts: list[np.ndarray]) -> tuple[float, np.ndarray]:
+        """(best floor in m, its thrusts (H, 2)) over Ipopt runs from each of ``starts``."""
+        best, best_u = -np.inf, None
+        for u0 in starts:
+            xs = self.rollout(x0, u0)
+            self.opti.set_value(self.x0, x0)
+            self.opti.set_initial(self.U, u0.T)
+            self.opti.set_initial(self.X, xs.T)
+            self.opti.set_initial(self.t, float(xs[1:, PY].min()))
+            try:
+                u = np.array(self.opti.solve().value(self.U)).T.reshape(self.horizon, CONTROL_DIM)
+            except RuntimeError:  # Ipopt did not converge from this start: its guess still counts
+                u = u0
+            reached = float(self.rollout(x0, u)[1:, PY].min())
+            if reached > best:
+                best, best_u = reached, u
+        return best, best_u
