@@ -328,3 +328,26 @@ def test_one_backend_takes_exact_qps_of_two_problems_with_the_same_horizon():
         res = backend.solve(qp)
         assert res.found
         assert_kkt(qp, res, tol=1e-6 if res.extras["fallback"] else 1e-8)
+
+
+def test_a_first_correction_that_moves_many_bounds_goes_to_the_fallback_at_once():
+    """The plan's first QPs from y = 0 move 60-94 thrust bounds in their first correction:
+    handed to PIQP at once, with PIQP's answer, instead of after six corrections."""
+    from quad2d_mpc.sqp import solve_sqp
+
+    config = PlanConfig(solver="active-set")
+    problem = build_plan_problem(config)
+    recorder = RecordingBackend(ActiveSetBackend())
+    settings = replace(config.sqp, max_iterations=3)
+    solve_sqp(problem, problem.initial_guess("zero"), settings, recorder)
+    qp, warm = recorder.calls[1]
+    quick, patient = ActiveSetBackend(), ActiveSetBackend(bound_changes_to_fallback=None)
+    fast = quick.solve(qp, None, warm)
+    slow = patient.solve(qp, None, warm)
+    assert quick.fallbacks == 1
+    assert quick.fallback_reason.endswith("bounds moved in the first correction")
+    assert int(quick.fallback_reason.split()[0]) >= quick.bound_changes_to_fallback
+    assert patient.fallback_reason != quick.fallback_reason
+    assert fast.found and slow.found
+    # both answers are PIQP's or the active set's: the same QP solution to PIQP's tolerance
+    np.testing.assert_allclose(fast.step, slow.step, atol=1e-5)

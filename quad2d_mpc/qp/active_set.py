@@ -80,6 +80,10 @@ class ActiveSetBackend:
             this many soft-altitude pairs, the QP goes to the fallback at once
             (a floor segment in flux takes PDAS one or two pairs per
             correction; ``None``: never).
+        bound_changes_to_fallback: the same for bounds: a first correction that
+            moves this many is far from the answer (the plan's first QPs from
+            y = 0 move 60-94 thrust bounds and do not settle in
+            ``max_iterations``; an MPC tick's first corrections move at most ~50).
     """
 
     solver = "active-set"
@@ -88,10 +92,15 @@ class ActiveSetBackend:
     # (py floor) segments near the ground, where PDAS cycles.  Past this many
     # corrections PIQP is the cheaper way to the answer (docs/benchmarks.md).
     def __init__(
-        self, max_iterations: int = 6, fallback=None, floor_changes_to_fallback: int | None = 3
+        self,
+        max_iterations: int = 6,
+        fallback=None,
+        floor_changes_to_fallback: int | None = 3,
+        bound_changes_to_fallback: int | None = 55,
     ):
         self.max_iterations = max_iterations
         self.floor_changes_to_fallback = floor_changes_to_fallback
+        self.bound_changes_to_fallback = bound_changes_to_fallback
         self.fallback = fallback or PiqpBackend()
         self.fallbacks = 0  # QPs handed to the fallback, for diagnostics and tests
         self.fallback_reason = ""
@@ -242,6 +251,7 @@ class ActiveSetBackend:
         self._single_change = False
         for iteration in range(1, self.max_iterations + 1):
             altitude_before = self._altitude_state.copy()
+            bounds_before = self._bound_state.copy()
             solved = self._solve_active_set(qp, prepared)
             if solved is None and np.any(self._altitude_state == AT):
                 # Pinning py at many steps at once can over-determine the dynamics
@@ -266,7 +276,7 @@ class ActiveSetBackend:
                 # one pinned at too many bounds): its answer cannot be trusted.
                 self.fallback_reason = "equality residual too large (QP infeasible?)"
                 break
-            if iteration == 1 and self._floor_in_flux(altitude_before):
+            if iteration == 1 and self._in_flux(altitude_before, bounds_before):
                 break
             if not changed:
                 self.fallback_reason = ""
@@ -285,14 +295,16 @@ class ActiveSetBackend:
         self._altitude_state = None
         return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
 
-    def _floor_in_flux(self, altitude_before: np.ndarray) -> bool:
-        """True (and the reason set) when a correction moved too many altitude pairs."""
-        limit = self.floor_changes_to_fallback
-        moved = int(np.count_nonzero(altitude_before != self._altitude_state))
-        if limit is None or moved < limit:
-            return False
-        self.fallback_reason = f"{moved} altitude pairs moved in the first correction"
-        return True
+    def _in_flux(self, altitude_before: np.ndarray, bounds_before: np.ndarray) -> bool:
+        """True (and the reason set) when a correction moved too many altitude pairs or bounds."""
+        altitude = (self.floor_changes_to_fallback, altitude_before, self._altitude_state)
+        bounds = (self.bound_changes_to_fallback, bounds_before, self._bound_state)
+        for (limit, before, after), what in ((altitude, "altitude pairs"), (bounds, "bounds")):
+            moved = int(np.count_nonzero(before != after))
+            if limit is not None and moved >= limit:
+                self.fallback_reason = f"{moved} {what} moved in the first correction"
+                return True
+        return False
 
     def _to_fallback(self, qp, warm_step, warm_multipliers, time_limit):
         self.fallbacks += 1
