@@ -40,6 +40,10 @@ MPC_MODES = ("sqp", "rti")
 # robots its p50 / p99 too (docs/exact_hessian.md, docs/reliability.md).
 AUTO_SOLVER = {"sqp": "active-set", "rti": "active-set"}
 
+# A safety bound, not a truncation: a few ticks after a push need up to ~300
+# iterations to design §2's stopping rule (docs/exact_hessian.md, session 10).
+MAX_SQP_ITERATIONS = 500
+
 # The exact Hessian's Newton steps: about 3 SQP iterations per tick against
 # Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
 DEFAULT_HESSIAN = "exact"
@@ -69,8 +73,10 @@ class MPCConfig:
             (design §4), w1 = 1e4 (exact at the multipliers the closed loop
             meets), w2 = 30; docs/ground.md measures py_min 0.05 as a margin.
         reference_mode: ``repeat`` or ``hold``.
-        sqp: SQP settings per tick; ``max_iterations`` is the iteration
-            budget and ``time_budget`` the wall-clock one (None in lockstep).
+        sqp: SQP settings per tick; ``time_budget`` is the wall-clock budget
+            (None in lockstep) and ``max_iterations`` (default 500) a safety
+            bound: a tick that needs it is solved to design §2's stopping rule,
+            as an NMPC solved by Ipopt is (docs/exact_hessian.md, session 10).
         mode: ``sqp`` (the report's method: iterate to the tolerance or the
             budget) or ``rti`` (the real-time iteration: one QP per tick around
             the shifted previous solution, full step).
@@ -98,7 +104,7 @@ class MPCConfig:
     reference_mode: str = "repeat"
     sqp: SQPSettings = field(
         default_factory=lambda: SQPSettings(
-            max_iterations=30, step_tolerance=1e-4, hessian=DEFAULT_HESSIAN
+            max_iterations=MAX_SQP_ITERATIONS, step_tolerance=1e-4, hessian=DEFAULT_HESSIAN
         )
     )
     solver: str = "auto"

@@ -114,7 +114,8 @@ def test_theta_curvature_hessian_reaches_the_same_loop_in_fewer_iterations():
     runs = {}
     for hessian in ("gauss-newton", "theta-curvature"):
         config = MPCConfig()
-        config = replace(config, sqp=replace(config.sqp, hessian=hessian))
+        # at the cap of 30 that this comparison was made at: Gauss-Newton hits it
+        config = replace(config, sqp=replace(config.sqp, hessian=hessian, max_iterations=30))
         runs[hessian] = run_closed_loop(MPCController(params, config), np.zeros(6), 100)
     gn, curved = runs["gauss-newton"], runs["theta-curvature"]
     assert curved.sqp_iterations.sum() < 0.85 * gn.sqp_iterations.sum()  # 995 vs 1271 here
