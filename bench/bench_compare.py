@@ -421,7 +421,9 @@ def bench_mpc(steps: int, seed: int, ipopt_tol: float, warm_duals: bool, repeats
     }
 
 
-def seed_sweep(seeds: list[int], steps: int, ipopt_tol: float) -> dict:
+def seed_sweep(
+    seeds: list[int], steps: int, ipopt_tol: float, max_iterations: int | None = None
+) -> dict:
     """Closed-loop figures of our MPC and the Ipopt NMPC on the same pushes, per seed.
 
     Both solve the same horizon problem at every tick; when both converge,
@@ -430,11 +432,16 @@ def seed_sweep(seeds: list[int], steps: int, ipopt_tol: float) -> dict:
     """
     params = QuadrotorParams()
     nmpc = IpoptNMPC(MPCConfig(), params, ipopt_tol, False)
+    ours_config = MPCConfig()
+    if max_iterations is not None:  # ours with another SQP cap (Ipopt keeps its own, 3000)
+        ours_config = replace(
+            ours_config, sqp=replace(ours_config.sqp, max_iterations=max_iterations)
+        )
     rows = []
     for seed in seeds:
         print(f"  seed {seed}", flush=True)
         pushes = disturbance_schedule(steps, seed)
-        controller = MPCController(params, MPCConfig())
+        controller = MPCController(params, ours_config)
         ours = run_closed_loop(controller, np.zeros(STATE_DIM), steps, pushes)
         nmpc.reset()
 
@@ -455,7 +462,12 @@ def seed_sweep(seeds: list[int], steps: int, ipopt_tol: float) -> dict:
                 "max_state_difference": float(np.max(np.abs(ours.x - ipopt["x"]))),
             }
         )
-    return {"steps": steps, "ipopt_tol": ipopt_tol, "rows": rows}
+    return {
+        "steps": steps,
+        "ipopt_tol": ipopt_tol,
+        "ours_max_sqp_iterations": ours_config.sqp.max_iterations,
+        "rows": rows,
+    }
 
 
 def seed_sweep_markdown(s: dict) -> str:
@@ -464,6 +476,7 @@ def seed_sweep_markdown(s: dict) -> str:
             r["seed"],
             fmt(r["ours"]["rmse_m"], 3),
             fmt(r["ipopt"]["rmse_m"], 3),
+            f"{r['ours']['rmse_m'] - r['ipopt']['rmse_m']:+.4f}",
             fmt(r["ours"]["min_py_m"], 3),
             fmt(r["ipopt"]["min_py_m"], 3),
             fmt(r["ours"]["final_theta_rad"], 2),
@@ -476,7 +489,8 @@ def seed_sweep_markdown(s: dict) -> str:
     ]
     return "\n".join(
         [
-            f"### (c) Closed loop per push seed, ours (MPC defaults) vs CasADi + Ipopt NMPC "
+            f"### (c) Closed loop per push seed, ours (MPC defaults, SQP cap "
+            f"{s.get('ours_max_sqp_iterations', 30)}) vs CasADi + Ipopt NMPC "
             f"(tol {s['ipopt_tol']:g}), {s['steps']} steps, U(-1, 1) pushes every 25 steps",
             "",
             table(
@@ -484,6 +498,7 @@ def seed_sweep_markdown(s: dict) -> str:
                     "seed",
                     "RMSE ours m",
                     "RMSE Ipopt m",
+                    "ours - Ipopt m",
                     "min py ours m",
                     "min py Ipopt m",
                     "final θ ours",
@@ -768,6 +783,10 @@ def main() -> None:
         help="Ipopt tol for the plan rows (the first is the reference of the ratio)",
     )
     parser.add_argument("--mpc-ipopt-tol", type=float, default=1e-4)
+    parser.add_argument(
+        "--sweep-max-sqp-iterations", type=int, default=None,
+        help="--seed-sweep: our MPC's SQP cap (default: the MPC's)",
+    )  # fmt: skip
     parser.add_argument("--mpc-repeats", type=int, default=3, help="closed-loop runs of each")
     parser.add_argument(
         "--no-dual-warm-start",
@@ -807,7 +826,9 @@ def main() -> None:
         parts.append("Plot: `tick_time_cdf.png` (CDF of tick times, log x).")
     if args.seed_sweep:
         print("(c) seed sweep ...", flush=True)
-        data["seed_sweep"] = seed_sweep(args.seed_sweep, args.steps, args.mpc_ipopt_tol)
+        data["seed_sweep"] = seed_sweep(
+            args.seed_sweep, args.steps, args.mpc_ipopt_tol, args.sweep_max_sqp_iterations
+        )
         parts += [seed_sweep_markdown(data["seed_sweep"]), ""]
     data["bars"] = bars(data)
     if data["bars"]:
