@@ -331,7 +331,7 @@ def test_one_backend_takes_exact_qps_of_two_problems_with_the_same_horizon():
 
 
 def test_a_first_correction_that_moves_many_bounds_goes_to_the_fallback_at_once():
-    """The plan's first QPs from y = 0 move 60-94 thrust bounds in their first correction:
+    """The plan's first QPs from y = 0 move 66-94 thrust bounds in their first correction:
     handed to PIQP at once, with PIQP's answer, instead of after six corrections."""
     from quad2d_mpc.sqp import solve_sqp
 

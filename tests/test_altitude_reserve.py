@@ -46,7 +46,7 @@ def test_an_upright_fall_is_stopped_by_full_thrust_and_no_better(reserve):
     assert np.all((u >= params.thrust_min - 1e-9) & (u <= params.thrust_max + 1e-9))
 
 
-def test_at_rest_the_reserve_is_the_altitude_after_the_first_step(reserve):
+def test_rising_the_reserve_is_the_altitude_after_the_first_step(reserve):
     params = QuadrotorParams()
     x0 = np.array([0.0, 0.0, 1.0, 0.3, 0.0, 0.0])
     floor, _ = reserve.floor(x0, starts(params))

@@ -82,7 +82,7 @@ class ActiveSetBackend:
             correction; ``None``: never).
         bound_changes_to_fallback: the same for bounds: a first correction that
             moves this many is far from the answer (the plan's first QPs from
-            y = 0 move 60-94 thrust bounds and do not settle in
+            y = 0 move 66-94 thrust bounds and do not settle in
             ``max_iterations``; an MPC tick's first corrections move at most ~50).
     """
 
