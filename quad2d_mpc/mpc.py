@@ -48,6 +48,10 @@ MAX_SQP_ITERATIONS = 500
 # Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
 DEFAULT_HESSIAN = "exact"
 
+# Where the reduced Hessian is indefinite: Ipopt's inertia correction (δ I), not a
+# Gauss-Newton step; the hardest ticks take 66 iterations instead of 276 (session 10).
+DEFAULT_INDEFINITE = "shift"
+
 # Second starts of the SQP on a tick a push moved far from the shifted plan:
 # off, hover (every state the measured one, hover thrust) or righting (a
 # rollout of a level-and-stop-the-fall feedback from the measured state).
@@ -104,7 +108,10 @@ class MPCConfig:
     reference_mode: str = "repeat"
     sqp: SQPSettings = field(
         default_factory=lambda: SQPSettings(
-            max_iterations=MAX_SQP_ITERATIONS, step_tolerance=1e-4, hessian=DEFAULT_HESSIAN
+            max_iterations=MAX_SQP_ITERATIONS,
+            step_tolerance=1e-4,
+            hessian=DEFAULT_HESSIAN,
+            indefinite=DEFAULT_INDEFINITE,
         )
     )
     solver: str = "auto"
