@@ -62,7 +62,8 @@ class SQPSettings:
             pivots (a pivot's eigenvalue l below it becomes max(floor, |l|)).
         indefinite: what an iteration does where the exact Hessian's reduced
             Hessian on the free thrusts is not positive definite:
-            ``gauss-newton`` (the default: the Gauss-Newton QP for that
+            ``gauss-newton`` (the default here; the MPC takes ``shift`` and the
+            planner chooses by QP solver: the Gauss-Newton QP for that
             iteration), ``lift`` (the QP with the low pivots lifted: their
             steps shrink by |l| / lift, and the SQP crawled there on the MPC's
             ground-contact ticks) or ``shift`` (Ipopt's inertia correction:
