@@ -249,9 +249,9 @@ class ActiveSetBackend:
         prepared = self._prepare(qp)
         self._visited = {self._bound_state.tobytes() + self._altitude_state.tobytes()}
         self._single_change = False
+        # the states before the first correction, for the in-flux rules
+        altitude_before, bounds_before = self._altitude_state.copy(), self._bound_state.copy()
         for iteration in range(1, self.max_iterations + 1):
-            altitude_before = self._altitude_state.copy()
-            bounds_before = self._bound_state.copy()
             solved = self._solve_active_set(qp, prepared)
             if solved is None and np.any(self._altitude_state == AT):
                 # Pinning py at many steps at once can over-determine the dynamics
