@@ -47,8 +47,7 @@ from bench.common import (
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.compiled import warm_up
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.planner import PlanConfig, build_plan_problem
-from quad2d_mpc.qp import make_backend
+from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_backend
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.sqp import solve_sqp
 from quad2d_sim.model import CONTROL_DIM, STATE_DIM, QuadrotorParams
@@ -88,7 +87,7 @@ def bench_plan(repeats: int, horizon: int, ipopt_tols: list[float]) -> dict:
         walls, split = [], []
         run_settings = replace(settings, hessian=hessian, indefinite=indefinite)
         for _ in range(repeats):
-            backend = make_backend(name)
+            backend = plan_backend(name)
             t0 = time.perf_counter()
             r = solve_sqp(problem, z0, run_settings, backend)
             walls.append(time.perf_counter() - t0)

@@ -18,9 +18,8 @@ import time
 
 import numpy as np
 
-from quad2d_mpc.planner import PlanConfig, plan_loop
+from quad2d_mpc.planner import PlanConfig, plan_backend, plan_loop
 from quad2d_mpc.qp import OsqpBackend, PiqpBackend, QpsolversBackend
-from quad2d_mpc.qp.active_set import ActiveSetBackend
 
 
 def machine() -> str:
@@ -73,7 +72,7 @@ def main() -> None:
         run("qpsolvers+osqp", lambda: QpsolversBackend("osqp"), args.repeats, args.horizon),
         run("osqp-persistent", OsqpBackend, args.repeats, args.horizon),
         run("piqp-persistent", PiqpBackend, args.repeats, args.horizon),
-        run("active-set", ActiveSetBackend, args.repeats, args.horizon),
+        run("active-set", lambda: plan_backend("active-set"), args.repeats, args.horizon),
     ]
     print(f"machine: {machine()}")
     print(

@@ -9,9 +9,23 @@ import numpy as np
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import make_backend
+from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.reference import ReferenceMode, loop_reference
 from quad2d_mpc.sqp import SQPResult, SQPSettings, solve_sqp
 from quad2d_sim.model import STATE_DIM, QuadrotorParams
+
+# Active-set corrections per QP for the plan (the MPC's default is 10): with more,
+# its QPs from y = 0 settle on another path to the same optimum, in more SQP
+# iterations (docs/exact_hessian.md, session 11).
+PLAN_ACTIVE_SET_CORRECTIONS = 6
+
+
+def plan_backend(solver: str):
+    """The QP backend the planner uses for ``solver``."""
+    backend = make_backend(solver)
+    if isinstance(backend, ActiveSetBackend):
+        backend.max_iterations = PLAN_ACTIVE_SET_CORRECTIONS
+    return backend
 
 
 @dataclass(frozen=True)
@@ -93,7 +107,7 @@ def plan_loop(config: PlanConfig | None = None, backend=None) -> PlanResult:
     """Optimize the loop; never raises for a numerical failure (see ``result.sqp.status``)."""
     config = config or PlanConfig()
     problem = build_plan_problem(config)
-    backend = backend or make_backend(config.solver)
+    backend = backend or plan_backend(config.solver)
     result = solve_sqp(problem, problem.initial_guess(config.initial_guess), config.sqp, backend)
     t = config.params.dt * np.arange(config.horizon + 1)
     return PlanResult(config, problem, result, t, problem.x_ref.copy())

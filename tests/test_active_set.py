@@ -41,17 +41,22 @@ def closed_loop_qps(steps=60, amplitude=2.0, seed=3):
     return qps
 
 
-def ground_qp(altitude: AltitudeConstraint = PLAIN_ALTITUDE):
+def ground_qp(
+    altitude: AltitudeConstraint = PLAIN_ALTITUDE, py0: float = 0.5, vy0: float = -2.0, problem=None
+):
     """A soft-altitude QP whose py must go below 0: falling fast just above the ground.
 
     With the plain penalty (w1 = 300) by default: from this cold start the
-    patient active set (no floor-in-flux rule) settles on it; with the MPC's
-    default w1 = 1e4 it does not within 25 corrections. The default backend
-    hands either to PIQP at once (a floor in flux); solved to KKT (test below)."""
+    patient active set settles on it in 14 corrections, with the MPC's default
+    w1 = 1e4 in 21 (a floor segment grows by a pin or two per correction), so
+    the default backend (10) hands either to PIQP; solved to KKT (tests below).
+    ``py0``/``vy0``: the start's height and vertical speed; ``problem``: one to
+    reuse (a backend keeps its active set only within one problem)."""
     cfg = MPCConfig()
-    problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, altitude)
+    if problem is None:
+        problem = TrajectoryProblem(QuadrotorParams(), cfg.horizon, cfg.weights, altitude)
     problem.set_reference(loop_reference(0, cfg.horizon + 1))
-    x0 = np.array([0.0, 0.5, 0.01, -2.0, 0.3, 1.0])
+    x0 = np.array([0.0, py0, 0.01, vy0, 0.3, 1.0])
     problem.set_initial_state(x0)
     return problem.qp(problem.initial_guess("hover"))
 
@@ -84,7 +89,6 @@ def test_every_mpc_qp_is_solved_to_kkt_and_matches_piqp(qps):
 
 
 def test_ground_qp_needs_the_penalized_state():
-    # from a cold start it takes ~10 corrections
     backend = ActiveSetBackend(max_iterations=25, floor_changes_to_fallback=None)
     qp = ground_qp()
     res = backend.solve(qp)
@@ -99,16 +103,42 @@ def test_ground_qp_needs_the_penalized_state():
     np.testing.assert_allclose((res.step[py] + res.step[s] + qp.h)[below], 0.0, atol=1e-10)
 
 
-def test_a_floor_segment_in_flux_goes_to_the_fallback_at_once():
+def test_a_floor_crossed_over_a_run_of_steps_is_pinned_at_its_deepest_step_first():
     qp = ground_qp()
-    backend = ActiveSetBackend(max_iterations=25)
+    backend = ActiveSetBackend(max_iterations=1, floor_changes_to_fallback=None)
+    backend.solve(qp)  # not settled in one correction: to PIQP; what did it pin?
+    # the unconstrained step (every pair above the floor, the cold start) crosses
+    # the floor over a run of steps; the first correction pins only the deepest
+    cold = ActiveSetBackend(max_iterations=1, floor_changes_to_fallback=None)
+    cold._setup(qp)
+    cold._bound_state = np.zeros(cold._bounded.size, dtype=np.int64)
+    cold._altitude_state = np.zeros(cold._slack.size, dtype=np.int64)
+    cold._visited, cold._single_change = set(), False
+    step, _, changed = cold._solve_active_set(qp, cold._prepare(qp))
+    problem = qp.layout
+    py = step[problem.state_index[problem.altitude_steps, 2]]
+    crossed = np.flatnonzero(py < qp.h * -1.0 - 1e-12)  # d_py below the floor (-h)
+    assert changed and crossed.size >= 3
+    assert np.array_equal(np.diff(crossed), np.ones(crossed.size - 1))  # one run
+    pinned = np.flatnonzero(cold._altitude_state == AT)
+    assert pinned.tolist() == [crossed[np.argmin(py[crossed])]]
+
+
+def test_a_floor_segment_in_flux_goes_to_the_fallback_at_once():
+    backend = ActiveSetBackend()
+    ground = ground_qp()
+    backend.solve(ground)
+    assert np.count_nonzero(backend._altitude_state == BELOW) >= 3
+    # The same pairs, 2 m higher and climbing: the first correction lifts the whole
+    # segment off the floor at once (a floor in flux), and PIQP takes the QP.
+    qp = ground_qp(py0=2.5, vy0=1.0, problem=ground.layout)
+    fallbacks = backend.fallbacks
     res = backend.solve(qp)
     assert res.found and res.extras["fallback"]
     assert "altitude pairs moved in the first correction" in backend.fallback_reason
-    assert backend.fallbacks == 1
-    # the fallback's answer, at PIQP's accuracy, and the next QP starts from its active set
+    assert backend.fallbacks == fallbacks + 1
+    # the fallback's answer, at PIQP's accuracy
     assert_kkt(qp, res, tol=1e-6)
-    assert np.any(backend._altitude_state == BELOW)
     patient = ActiveSetBackend(max_iterations=25, floor_changes_to_fallback=None).solve(qp)
     np.testing.assert_allclose(res.step, patient.step, atol=2e-3)
 
@@ -295,10 +325,10 @@ def test_a_wrong_floor_pin_is_released_before_anything_else():
 
 
 def test_cycling_exact_qp_settles_one_change_at_a_time():
-    """The first exact QP of tick 256 of seed 3 (the report's pushes): the all-at-once
-    corrections come back to a set seen before, the one-at-a-time ones settle, at the
-    QP's KKT point."""
-    qp, warm = first_exact_qp_of_tick(256)
+    """The first exact QP of tick 276 of seed 0: the all-at-once corrections come back
+    to a set seen before, the one-at-a-time ones settle, at the QP's KKT point.  (Tick
+    256 of seed 3 did, until the floor pins took only the deepest step of a run.)"""
+    qp, warm = first_exact_qp_of_tick(276, seed=0)
     patient = ActiveSetBackend(max_iterations=40, floor_changes_to_fallback=None)
     res = patient.solve(qp, warm_multipliers=warm)
     assert res.found and not res.extras["fallback"]

@@ -7,7 +7,7 @@ from scipy.optimize import lsq_linear
 
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import CostWeights
-from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_loop
+from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_backend, plan_loop
 from quad2d_mpc.qp import QpsolversBackend
 from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.sqp import Filter, SQPSettings, SQPStatus, solve_sqp
@@ -117,9 +117,11 @@ def test_one_gauss_newton_step_first_puts_the_exact_plan_on_the_loop(loop_plan):
     problem = build_plan_problem(PlanConfig())
     z0 = problem.initial_guess("zero")
     alone = solve_sqp(
-        problem, z0, SQPSettings(max_iterations=500, hessian="exact"), ActiveSetBackend()
+        problem, z0, SQPSettings(max_iterations=500, hessian="exact"), plan_backend("active-set")
     )
-    started = solve_sqp(problem, z0, PlanConfig(solver="active-set").sqp, ActiveSetBackend())
+    started = solve_sqp(
+        problem, z0, PlanConfig(solver="active-set").sqp, plan_backend("active-set")
+    )
     assert alone.converged and started.converged
     assert alone.x[-1, THETA] < 2 * math.pi < started.x[-1, THETA]
     assert started.cost < alone.cost

@@ -49,8 +49,10 @@ from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, th
     BELOW,
     FAILED,
     FREE,
+    PRIMAL_MARGIN,
     SETTLED,
     block_correction,
+    deepest_of_runs,
 )
 from quad2d_mpc.qp.piqp_backend import PiqpBackend
 from quad2d_mpc.qp.result import QPResult
@@ -88,12 +90,12 @@ class ActiveSetBackend:
 
     solver = "active-set"
 
-    # Most QPs settle in 1-2 corrections; the ones that need many are pure-state
-    # (py floor) segments near the ground, where PDAS cycles.  Past this many
-    # corrections PIQP is the cheaper way to the answer (docs/benchmarks.md).
+    # Most QPs settle in 1-2 corrections; up to 10 is still cheaper than PIQP (~1.7
+    # ms); the few that need more are floor segments whose pins come and go, where
+    # PIQP is the cheaper way to the answer (docs/exact_hessian.md, session 11).
     def __init__(
         self,
-        max_iterations: int = 6,
+        max_iterations: int = 10,
         fallback=None,
         floor_changes_to_fallback: int | None = 3,
         bound_changes_to_fallback: int | None = 55,
@@ -464,8 +466,10 @@ class ActiveSetBackend:
             box[slack] = nu_s
             # ABOVE: py must stay above the floor; BELOW: the slack must stay >= 0;
             # AT: 0 <= μ (else the row is inactive), ν_s <= 0 (else the slack leaves 0).
-            primal.append((1, np.where(above, floor - s_lb - d_py, -np.inf), AT, 1e-12))
-            primal.append((1, np.where(below, s_lb - d_s, -np.inf), AT, 1e-12))
+            floor_crossed = np.where(above, floor - s_lb - d_py, -np.inf)
+            deepest_of_runs(floor_crossed, PRIMAL_MARGIN)
+            primal.append((1, floor_crossed, AT, PRIMAL_MARGIN))
+            primal.append((1, np.where(below, s_lb - d_s, -np.inf), AT, PRIMAL_MARGIN))
             dual.append((1, np.where(at, -mu, -np.inf), ABOVE, tol))
             dual.append((1, np.where(at, nu_s, -np.inf), BELOW, tol))
         changed = self._correct(primal, dual)

@@ -58,6 +58,34 @@ def _consider(score, threshold, scalar_threshold, use_scalar, kind, target, best
 
 
 @njit(cache=True)
+def deepest_of_runs(score, margin):
+    """Keep, of each run of consecutive entries above ``margin``, only the largest.
+
+    The others are set to -inf, in place.  For the altitude pairs (in step
+    order): py crossing the floor over a run of steps usually touches it at
+    one of them at the optimum, so pinning every crossed step at once
+    over-constrains the step, and PDAS then pins and frees pairs for many
+    corrections (docs/exact_hessian.md, session 11).
+    """
+    n = score.shape[0]
+    i = 0
+    while i < n:
+        if not score[i] > margin:
+            i += 1
+            continue
+        best = i
+        j = i + 1
+        while j < n and score[j] > margin:
+            if score[j] > score[best]:
+                best = j
+            j += 1
+        for q in range(i, j):
+            if q != best:
+                score[q] = -np.inf
+        i = j
+
+
+@njit(cache=True)
 def block_correction(
     hb,
     g_qp,
@@ -189,6 +217,7 @@ def block_correction(
             new_bstate[i] = AT_LOWER
         if crossed_ub[i] > eps[i]:
             new_bstate[i] = AT_UPPER
+    deepest_of_runs(floor_crossed, PRIMAL_MARGIN)
     for i in range(na):
         if release_first:
             break
@@ -229,6 +258,7 @@ def block_correction(
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel of the exact-Hessian path."""
     newton_warm_up()
+    deepest_of_runs(np.zeros(2), PRIMAL_MARGIN)  # (the diagonal path calls it from Python)
     nb = 3
     hb = np.tile(np.eye(NZ), (nb, 1, 1))
     ad = np.tile(np.eye(NX), (nb - 1, 1, 1))
