@@ -104,12 +104,10 @@ def test_ground_qp_needs_the_penalized_state():
 
 
 def test_a_floor_crossed_over_a_run_of_steps_is_pinned_at_its_deepest_step_first():
+    # From a cold start (every pair above the floor) the step crosses the floor over
+    # a run of steps; the first correction pins only the deepest of them.
     qp = ground_qp()
-    backend = ActiveSetBackend(max_iterations=1, floor_changes_to_fallback=None)
-    backend.solve(qp)  # not settled in one correction: to PIQP; what did it pin?
-    # the unconstrained step (every pair above the floor, the cold start) crosses
-    # the floor over a run of steps; the first correction pins only the deepest
-    cold = ActiveSetBackend(max_iterations=1, floor_changes_to_fallback=None)
+    cold = ActiveSetBackend(floor_changes_to_fallback=None)
     cold._setup(qp)
     cold._bound_state = np.zeros(cold._bounded.size, dtype=np.int64)
     cold._altitude_state = np.zeros(cold._slack.size, dtype=np.int64)
@@ -117,7 +115,8 @@ def test_a_floor_crossed_over_a_run_of_steps_is_pinned_at_its_deepest_step_first
     step, _, changed = cold._solve_active_set(qp, cold._prepare(qp))
     problem = qp.layout
     py = step[problem.state_index[problem.altitude_steps, 2]]
-    crossed = np.flatnonzero(py < qp.h * -1.0 - 1e-12)  # d_py below the floor (-h)
+    floor = -qp.h - qp.lb[problem.slack_index]  # d_py + d_s >= -h with d_s at its bound
+    crossed = np.flatnonzero(floor - py > 1e-12)
     assert changed and crossed.size >= 3
     assert np.array_equal(np.diff(crossed), np.ones(crossed.size - 1))  # one run
     pinned = np.flatnonzero(cold._altitude_state == AT)
