@@ -8,7 +8,7 @@ import pytest
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, CostWeights
-from quad2d_mpc.planner import PlanConfig, build_plan_problem
+from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_backend
 from quad2d_mpc.qp import PiqpBackend, make_backend
 from quad2d_mpc.qp.active_set import ABOVE, AT, BELOW, ActiveSetBackend
 from quad2d_mpc.reference import loop_reference
@@ -361,12 +361,13 @@ def test_one_backend_takes_exact_qps_of_two_problems_with_the_same_horizon():
 
 def test_a_first_correction_that_moves_many_bounds_goes_to_the_fallback_at_once():
     """The plan's first QPs from y = 0 move 66-94 thrust bounds in their first correction:
-    handed to PIQP at once, with PIQP's answer, instead of after six corrections."""
+    handed to PIQP at once, with PIQP's answer, instead of after the corrections the
+    backend allows."""
     from quad2d_mpc.sqp import solve_sqp
 
     config = PlanConfig(solver="active-set")
     problem = build_plan_problem(config)
-    recorder = RecordingBackend(ActiveSetBackend())
+    recorder = RecordingBackend(plan_backend("active-set"))  # the plan's own QPs
     settings = replace(config.sqp, max_iterations=3)
     solve_sqp(problem, problem.initial_guess("zero"), settings, recorder)
     qp, warm = recorder.calls[1]
