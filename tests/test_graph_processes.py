@@ -79,15 +79,17 @@ def test_realtime_graph_over_dds(tmp_path, events_executor):
         log = procs[name].log()
         assert code == 0, f"{name} did not shut down cleanly on SIGINT ({code}):\n{log}"
 
-    # The simulator stepped at 1/dt (its real-time factor, start to finish, within
-    # 2 %), and the states arrived here at that rate: the median gap, as a burst of
-    # late-repaired samples (a reliable reader delivers in order, so a sample lost
-    # once holds back the ones after it) shortens the first-to-last span.
+    # The simulator stepped at 1/dt, and the states arrived here at that rate: the
+    # median gap within 2 %, as a burst of late-repaired samples (a reliable reader
+    # delivers in order, so a sample lost once holds back the ones after it) shortens
+    # the first-to-last span.  Its real-time factor, start to finish, within 5 %: rcl's
+    # timer skips the periods a stall of this VM makes it late for (20-90 ms pauses a
+    # few times in 10 s, bench/jitter.py; 0.974 seen once in a fresh clone).
     times, steps = zip(*observer.states)
     assert list(steps) == list(range(STEPS + 1))
     sim_last = observer.sim_diag[-1].values
     assert sim_last["finished"] == "True"
-    assert abs(float(sim_last["real_time_factor"]) - 1.0) <= 0.02, sim_last
+    assert abs(float(sim_last["real_time_factor"]) - 1.0) <= 0.05, sim_last
     rate = arrival_rate_hz(times)
     assert abs(rate - 1.0 / DT) <= 0.02 / DT, f"state rate {rate:.3f} Hz"
 
