@@ -207,6 +207,34 @@ class MPCController:
         )
         self.backend = make_backend(self.config.qp_solver)
         warm_up()  # compile (or load) the numba kernels before the first tick
+        self.prime_solvers()
+
+    def prime_solvers(self) -> None:
+        """Pay the first-call costs before the first tick, then :meth:`reset`.
+
+        Sets up the QP backend's workspaces for both QP patterns the SQP uses
+        (the exact Hessian's block one and Gauss-Newton's diagonal one: a
+        PIQP workspace's first solve costs several ms) and runs one tick from
+        a hover at the reference's start.  Call it again after replacing
+        ``backend``.
+        """
+        p = self.problem
+        reference = self.reference(0, p.horizon + 1)
+        x = reference[0].copy()
+        x[[VX, VY, OMEGA]] = 0.0
+        p.set_reference(reference)
+        p.set_initial_state(x)
+        z = p.initial_guess("hover")
+        self.reset()
+        prime = getattr(self.backend, "prime", None)
+        if prime is not None:
+            for qp in (p.qp(z), p.exact_qp(z, p.zero_multipliers())):
+                if qp is not None:
+                    prime(qp)
+        fallbacks = getattr(self.backend, "fallbacks", None)
+        self.step(x, 0)
+        if fallbacks is not None:
+            self.backend.fallbacks = fallbacks  # the priming tick is not one of the run's
         self.reset()
 
     def reset(self) -> None:

@@ -54,6 +54,9 @@ NZ = NX + NU
 
 # W_k = w diag(Q_k): the margin that keeps the new stage blocks' state part away from singular.
 CONVEXIFY_SHIFT = 1e-1
+# The margin tried where CONVEXIFY_SHIFT alone makes a pivot low: a reduced Hessian that
+# is positive definite but not by w diag(Q) still gets its Newton step, not a δ I shift.
+LOW_CONVEXIFY_SHIFT = 1e-3
 
 # Curvature added to a thrust expected at its bound, times the pivot's size: large
 # enough that the recursion is (nearly) the one with that thrust fixed.

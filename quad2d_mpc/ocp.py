@@ -36,6 +36,7 @@ from quad2d_mpc.dynamics_kernels import (
 )
 from quad2d_mpc.newton import (
     CONVEXIFY_SHIFT,
+    LOW_CONVEXIFY_SHIFT,
     block_values,
     riccati_convexify,
     stage_hessian_blocks,
@@ -463,13 +464,16 @@ class TrajectoryProblem:
         shift: float = CONVEXIFY_SHIFT,
         project: bool = False,
         shift_from: float | None = None,
+        low_shift: float | None = LOW_CONVEXIFY_SHIFT,
     ) -> QPData | None:
         """The SQP subproblem at z with the exact Lagrangian Hessian, made convex.
 
         The reduced Hessian's Riccati pivots below ``floor`` are lifted and the
         QP is rewritten with positive definite stage blocks and the same
         solution (:func:`~quad2d_mpc.newton.riccati_convexify`, ``shift`` its
-        margin w).  With ``shift_from`` (the last δ used, 0 for none yet), a
+        margin w).  Where that margin alone makes a pivot low, the sweep runs
+        again with the margin ``low_shift`` (None: no second sweep), and the
+        lifts and the shift below use it.  With ``shift_from`` (the last δ used, 0 for none yet), a
         reduced Hessian that needs a lift is instead shifted: the Hessian plus
         δ I on every state and thrust (not the slacks), δ from Ipopt's
         inertia-correction sequence (Wächter & Biegler 2006, §3.1: 1e-4, then
@@ -492,20 +496,23 @@ class TrajectoryProblem:
         nu_zero = 1e-9 * (1.0 + float(np.abs(nu).max(initial=0.0)))
         active = (u_lb > -1e-9) | (u_ub < 1e-9) | (np.abs(nu) > nu_zero)
 
-        def convexify(delta: float) -> int:
+        def convexify(delta: float, margin: float) -> int:
             hs, ht = self.exact_stage_hessians(z, multipliers.eq, delta)
             weights = self._shift_weights  # (N+1, 6): W_k's scale, the state weights
             return riccati_convexify(
-                hs, ht, ad, bd, b, shift * weights, floor, active, project,
+                hs, ht, ad, bd, b, margin * weights, floor, active, project,
                 lift, h_out, ht_out, p_out, g_out,
             )  # fmt: skip
 
-        delta = 0.0
-        lifted = convexify(delta)
+        delta, margin = 0.0, shift
+        lifted = convexify(delta, margin)
+        if lifted > 0 and low_shift is not None and low_shift < shift:
+            margin = low_shift
+            lifted = convexify(delta, margin)
         if lifted > 0 and shift_from is not None:
             delta = max(SHIFT_MIN, shift_from / 3.0) if shift_from > 0.0 else SHIFT_FIRST
             grow = 8.0 if shift_from > 0.0 else 100.0
-            while delta <= SHIFT_MAX and (lifted := convexify(delta)) > 0:
+            while delta <= SHIFT_MAX and (lifted := convexify(delta, margin)) > 0:
                 delta *= grow
         if lifted < 0:
             return None
@@ -539,6 +546,7 @@ class TrajectoryProblem:
             lifted_stages=int(lifted),
             pinned=active,
             hessian_shift=delta if lifted == 0 else 0.0,
+            convexify_margin=margin,
         )
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:

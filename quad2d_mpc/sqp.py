@@ -16,6 +16,7 @@ from enum import Enum
 
 import numpy as np
 
+from quad2d_mpc.newton import LOW_CONVEXIFY_SHIFT
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.qp import QPBackend, QpsolversBackend
 from quad2d_mpc.qp_data import Multipliers
@@ -75,6 +76,11 @@ class SQPSettings:
             on).  From the offline plan's flat guess the exact Hessian's first
             step leads to the stopping minimum; one Gauss-Newton step first
             and it reaches the loop optimum (docs/exact_hessian.md).
+        low_margin: exact: where the convexification's margin w diag(Q)
+            alone makes the reduced Hessian's test fail, test again with the
+            margin LOW_CONVEXIFY_SHIFT before lifting or shifting (a reduced
+            Hessian positive definite by less than the margin keeps its Newton
+            step; docs/exact_hessian.md, session 12).
     """
 
     max_iterations: int = 100
@@ -87,6 +93,7 @@ class SQPSettings:
     regularization: float = 1e-3
     indefinite: str = "gauss-newton"
     gauss_newton_start: int = 0
+    low_margin: bool = True
 
     def __post_init__(self) -> None:
         if self.indefinite not in INDEFINITE:
@@ -113,6 +120,10 @@ class SQPSettings:
             raise InvalidParameterError(
                 "gauss_newton_start",
                 f"must be an integer >= 0, got {self.gauss_newton_start!r}",
+            )
+        if not isinstance(self.low_margin, bool):
+            raise InvalidParameterError(
+                "low_margin", f"must be True or False, got {self.low_margin!r}"
             )
         for name in ("tolerance", "step_tolerance", "alpha_min", "regularization"):
             v = getattr(self, name)
@@ -256,7 +267,10 @@ def solve_sqp(
         hessian = settings.hessian if len(history) >= settings.gauss_newton_start else GN
         if hessian == "exact":
             shift_from = hessian_shift if settings.indefinite == "shift" else None
-            qp = problem.exact_qp(z, lam, settings.regularization, shift_from=shift_from)
+            qp = problem.exact_qp(
+                z, lam, settings.regularization, shift_from=shift_from,
+                low_shift=LOW_CONVEXIFY_SHIFT if settings.low_margin else None,
+            )  # fmt: skip
             if qp is not None and qp.hessian_shift > 0.0:
                 hessian_shift = qp.hessian_shift
             if qp is not None and qp.lifted_stages and settings.indefinite != "lift":

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg as sla
 
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.newton import CONVEXIFY_SHIFT, riccati_convexify
+from quad2d_mpc.newton import CONVEXIFY_SHIFT, LOW_CONVEXIFY_SHIFT, riccati_convexify
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
@@ -73,7 +73,7 @@ def p0_of(p, qp):
     nu = qp.curvature_multipliers.box[p.control_index]
     active = (u_lb > -1e-9) | (u_ub < 1e-9) | (np.abs(nu) > 1e-9 * (1 + np.abs(nu).max()))
     riccati_convexify(
-        hs, ht, *qp.stage_jacobians, qp.b.reshape(N + 1, 6), CONVEXIFY_SHIFT * weights,
+        hs, ht, *qp.stage_jacobians, qp.b.reshape(N + 1, 6), qp.convexify_margin * weights,
         1e-3, active, False, out[0], out[1], out[2], p_out, g_out,
     )  # fmt: skip
     return p_out[0]
@@ -189,6 +189,36 @@ def test_an_indefinite_reduced_hessian_is_shifted_by_ipopts_sequence():
         break
     else:
         pytest.fail("no seed gave a reduced Hessian that needs a lift")
+
+
+def test_a_reduced_hessian_pd_by_less_than_the_margin_keeps_its_newton_step():
+    """At a KKT point whose reduced Hessian (free thrusts) is positive definite, but
+    not by W = 0.1 diag(Q), the sweep with the low margin lifts nothing and needs no
+    δ: the SQP keeps its Newton steps there.  Seed 3 tick 35's solution is one."""
+    p, z0, m0 = mpc_tick_problem(ticks=35)
+    settings = replace(MPCConfig().sqp, max_iterations=200)
+    result = solve_sqp(p, z0, settings, ActiveSetBackend(), m0)
+    assert result.converged
+    z, lam = result.z, result.multipliers
+    with_margin_only = p.exact_qp(z, lam, low_shift=None)
+    assert with_margin_only.lifted_stages > 0
+    assert with_margin_only.convexify_margin == CONVEXIFY_SHIFT
+    assert p.exact_qp(z, lam, shift_from=0.0, low_shift=None).hessian_shift > 0.0
+    qp = p.exact_qp(z, lam, shift_from=0.0)
+    assert qp.lifted_stages == 0 and qp.hessian_shift == 0.0
+    assert qp.convexify_margin == LOW_CONVEXIFY_SHIFT
+    # the QP stands for the exact Hessian (plus the active thrusts' pins) and is convex
+    H_exact = dense_hessian(p, *p.exact_stage_hessians(z, lam.eq))
+    H_reg = regularized_hessian(p, qp)
+    free = np.ones(p.n_z, dtype=bool)
+    free[p.control_index[qp.pinned]] = False
+    diff = np.abs(H_reg - H_exact)[np.ix_(free, free)]
+    assert diff.max() < 1e-7 * (1.0 + np.abs(H_exact).max())
+    for blocks in qp.stage_hessians[0]:
+        assert np.linalg.eigvalsh(blocks).min() > 0.0
+    # the planner does without the second sweep (fewer iterations to its optimum)
+    assert PlanConfig(solver="active-set").sqp.low_margin is False
+    assert MPCConfig().sqp.low_margin is True
 
 
 def mpc_tick_problem(ticks=15, seed=3):

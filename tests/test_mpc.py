@@ -125,3 +125,27 @@ def test_theta_curvature_hessian_reaches_the_same_loop_in_fewer_iterations():
     np.testing.assert_allclose(curved.x, gn.x, atol=5e-3)
     assert both.sum() > 80
     assert abs(tracking_rmse(curved.x, curved.x_ref) - tracking_rmse(gn.x, gn.x_ref)) < 1e-3
+
+
+def test_the_qp_fallbacks_workspaces_are_set_up_before_the_first_tick():
+    """PIQP's first solve of a pattern costs several ms: prime_solvers sets up both
+    patterns (exact and Gauss-Newton), so the run's fallbacks (seed 3 has one at
+    tick 1) set up nothing, and the priming itself leaves no warm start or count."""
+    from quad2d_mpc.qp import PiqpBackend
+    from quad2d_sim.simulation import disturbance_schedule
+
+    class CountingPiqp(PiqpBackend):
+        setups = 0
+
+        def _setup(self, qp, lb, ub):
+            CountingPiqp.setups += 1
+            super()._setup(qp, lb, ub)
+
+    controller = MPCController(QuadrotorParams())
+    controller.backend = ActiveSetBackend(fallback=CountingPiqp())
+    controller.prime_solvers()
+    assert CountingPiqp.setups == 2
+    assert controller.backend.fallbacks == 0 and controller._last_z is None
+    run = run_closed_loop(controller, np.zeros(6), 30, disturbance_schedule(30, 3))
+    assert controller.backend.fallbacks > 0 and run.converged.all()
+    assert CountingPiqp.setups == 2

@@ -117,6 +117,13 @@ class ActiveSetBackend:
         self._altitude_state = None
         self.fallback.reset()
 
+    def prime(self, qp: QPData) -> None:
+        """Set up the fallback's workspace for ``qp``'s pattern (PIQP's first solve
+        of a pattern costs several ms); counts no fallback."""
+        prime = getattr(self.fallback, "prime", None)
+        if prime is not None:
+            prime(qp)
+
     # ------------------------------------------------------------------ set-up
     def _setup(self, qp: QPData) -> None:
         layout = qp.layout

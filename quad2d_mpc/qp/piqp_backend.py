@@ -37,6 +37,10 @@ class PiqpBackend:
     def reset(self) -> None:
         """Nothing to forget: each solve starts from PIQP's own initial point."""
 
+    def prime(self, qp: QPData) -> None:
+        """Set up (and run once) the workspace of ``qp``'s pattern; the answer is dropped."""
+        self.solve(qp)
+
     def _setup(self, qp: QPData, lb: np.ndarray, ub: np.ndarray) -> None:
         import piqp
 

@@ -31,7 +31,9 @@ class QPBackend(Protocol):
     negative at a lower bound and positive at an upper one); ``warm_step`` and
     ``warm_multipliers`` are hints a solver may ignore; ``time_limit`` (s)
     caps the solve where the solver supports it.  ``reset`` forgets any warm
-    start carried between solves.
+    start carried between solves.  A backend may also have ``prime(qp)``: set
+    up what its first solve of ``qp``'s pattern would (workspaces,
+    factorizations' structure), so that no tick pays for it.
     """
 
     solver: str

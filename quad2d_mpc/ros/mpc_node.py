@@ -279,6 +279,7 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
     controller = MPCController(params, config, reference)
     if values["qp_max_iterations"]:
         controller.backend = qp_backend(config.qp_solver, values["qp_max_iterations"])
+        controller.prime_solvers()
     return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
 
 
