@@ -60,6 +60,10 @@ RECOVERY_STARTS = ("off", "hover", "righting")
 # (1/s², 1/s) and vertical speed to zero (1/s).
 RIGHTING_GAINS = (40.0, 10.0, 4.0)
 
+# A prepared tick answers a measured state this close to the predicted one (max abs
+# difference over the six entries): θ comes through a quaternion, ~1e-16 off.
+PREPARED_STATE_TOLERANCE = 1e-9
+
 # A reference provider maps (first step, count) to desired states (count, 6).
 ReferenceFn = Callable[[int, int], np.ndarray]
 
@@ -173,6 +177,11 @@ class MPCOutput:
         clamped: True when the command had to be clamped into bounds.
         recovery_start: True when the SQP also ran from the recovery guess.
         recovery_won: True when that second start's result was kept.
+        prepared: True when the answer was solved ahead (:meth:`MPCController.prepare`)
+            at the state the model predicted and the measured state matched it:
+            ``result`` is that solve's, ``solve_time`` only this call's.
+        prepare_time: wall time of the solve ahead this tick started from, s
+            (0 when there was none); ``prepare_iterations`` its SQP iterations.
     """
 
     command: np.ndarray
@@ -185,6 +194,23 @@ class MPCOutput:
     clamped: bool
     recovery_start: bool = False
     recovery_won: bool = False
+    prepared: bool = False
+    prepare_time: float = 0.0
+    prepare_iterations: int = 0
+
+
+@dataclass
+class PreparedTick:
+    """A tick solved ahead: step, the predicted state (6,), the SQP result, s spent."""
+
+    step: int
+    state: np.ndarray
+    result: SQPResult
+    solve_time: float
+
+    def matches(self, x: np.ndarray) -> bool:
+        """The measured state ``x`` is the predicted one (PREPARED_STATE_TOLERANCE)."""
+        return bool(np.max(np.abs(x - self.state)) <= PREPARED_STATE_TOLERANCE)
 
 
 class MPCController:
@@ -242,6 +268,9 @@ class MPCController:
         self._last_z: np.ndarray | None = None
         self._last_multipliers = None
         self._last_step: int | None = None
+        self._last_state: np.ndarray | None = None
+        self._last_command: np.ndarray | None = None
+        self._prepared: PreparedTick | None = None
         self.backend.reset()
 
     def _steps_since_last(self, step: int) -> int | None:
@@ -303,14 +332,28 @@ class MPCController:
         reference = self.reference(step, p.horizon + 1)
         p.set_reference(reference)
         p.set_initial_state(x)
-        z0 = self._warm_start(x, step)
-        multipliers = self._warm_multipliers(step)
         settings = settings or self.config.sqp
         if self.config.mode == "rti":
             settings = replace(settings, max_iterations=1)
-        result = solve_sqp(p, z0, settings, self.backend, multipliers)
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and prepared.step != step:
+            prepared = None
+        answered_ahead = prepared is not None and prepared.matches(x) and prepared.result.converged
         recovery_start = recovery_won = False
-        if self._wants_recovery_start(x):
+        if answered_ahead:
+            result = prepared.result
+        else:
+            if prepared is not None:
+                # the solve ahead ended at the predicted state: the best start there is
+                z0 = prepared.result.z.copy()
+                z0[p.state_index[0]] = x
+                multipliers = prepared.result.multipliers
+                self._predicted_state = prepared.state
+            else:
+                z0 = self._warm_start(x, step)
+                multipliers = self._warm_multipliers(step)
+            result = solve_sqp(p, z0, settings, self.backend, multipliers)
+        if not answered_ahead and self._wants_recovery_start(x):
             remaining = None
             if settings.time_budget is not None:
                 remaining = settings.time_budget - (time.perf_counter() - start)
@@ -338,6 +381,7 @@ class MPCController:
             command, plan = us[0].copy(), result.x
             self._last_z, self._last_step = result.z.copy(), step
             self._last_multipliers = result.multipliers
+            self._last_state = x.copy()
             fallback = False
         else:
             reason = f"SQP {result.status.value} ({result.qp_status})"
@@ -346,6 +390,7 @@ class MPCController:
             self._last_multipliers = None
             self.backend.reset()
         clamped_command = clamp_command(command, self.params)
+        self._last_command = None if fallback else clamped_command
         return MPCOutput(
             command=clamped_command,
             plan=plan,
@@ -357,7 +402,42 @@ class MPCController:
             clamped=bool(np.any(clamped_command != command)),
             recovery_start=recovery_start,
             recovery_won=recovery_won,
+            prepared=answered_ahead,
+            prepare_time=prepared.solve_time if prepared is not None else 0.0,
+            prepare_iterations=prepared.result.iterations if prepared is not None else 0,
         )
+
+    def prepare(self, settings: SQPSettings | None = None) -> bool:
+        """Solve the next step's tick ahead, at the state the model predicts.
+
+        The state is the Euler step of the last tick's state under its command
+        (what the simulator computes when nothing pushes it); the SQP runs as
+        :meth:`step` would run it there (the same warm start and ``settings``),
+        and the result is kept for the next :meth:`step`: a measured state that
+        matches the prediction is answered with it at once, any other state
+        starts its SQP from it.  Only in ``sqp`` mode and after a tick that was
+        not a fallback; returns whether a result was kept.  The advanced-step
+        idea of Zavala & Biegler (2009), without the sensitivity update.
+        """
+        self._prepared = None
+        if self.config.mode != "sqp" or self._last_command is None or self._last_state is None:
+            return False
+        start = time.perf_counter()
+        step = self._last_step + 1
+        x = euler_step(self._last_state, self._last_command, self.params)
+        if not np.all(np.isfinite(x)):
+            return False
+        p = self.problem
+        p.set_reference(self.reference(step, p.horizon + 1))
+        p.set_initial_state(x)
+        z0 = self._warm_start(x, step)
+        result = solve_sqp(
+            p, z0, settings or self.config.sqp, self.backend, self._warm_multipliers(step)
+        )
+        if result.iterations == 0 or not np.all(np.isfinite(result.z)):
+            return False
+        self._prepared = PreparedTick(step, x, result, time.perf_counter() - start)
+        return True
 
     def _wants_recovery_start(self, x: np.ndarray) -> bool:
         """A recovery start is on and the measured velocities left the shifted plan's."""

@@ -11,6 +11,7 @@ well in realtime.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -26,6 +27,11 @@ MAX_UNWRAP_GAP = 25
 # would reach the simulator after the newer state's.  Step 0, or a state further
 # back, is a restarted simulator: the warm start is reset and it is answered.
 MAX_LATE_STEPS = 25
+# A solve ahead (prepare_next) ends by this fraction of the step after its tick's
+# state came in: the rest is margin for the next state arriving early.
+PREPARE_END_FRACTION = 0.75
+# A solve ahead with less time than this (s) left is not started.
+PREPARE_MIN_BUDGET = 1e-3
 
 
 @dataclass
@@ -41,6 +47,7 @@ class TickCounters:
     repeated_answers: int = 0  # realtime: the last command sent again for a re-sent state
     recovery_starts: int = 0  # ticks that also ran the SQP from the recovery guess
     recovery_wins: int = 0  # of those, ticks whose command came from that second start
+    prepared_answers: int = 0  # realtime: ticks answered with the solve ahead (prepare_next)
 
 
 @dataclass
@@ -70,6 +77,7 @@ class MPCTicker:
     _last_step: int | None = None
     _last_theta: float | None = None
     _last_omega: float = 0.0
+    _tick_started: float | None = None  # time.perf_counter() at the last on_state
 
     def step_of(self, stamp_ns: int) -> int:
         """Reference step of a state stamped ``stamp_ns`` (sim time)."""
@@ -107,6 +115,7 @@ class MPCTicker:
     def on_state(self, stamp_ns: int, x: np.ndarray) -> TickResult | None:
         """Answer the state ``x`` (theta unwrapped) stamped ``stamp_ns``; None for a
         duplicate or a late state (counted; see :data:`MAX_LATE_STEPS`)."""
+        started = time.perf_counter()
         step = self.step_of(stamp_ns)
         if self._last_step is not None and step == self._last_step:
             self.counters.duplicates += 1
@@ -118,21 +127,40 @@ class MPCTicker:
         if jump:
             self.counters.time_jumps += 1
             self.controller.reset()
-        settings = self.controller.config.sqp
-        if not self.lockstep and self.tick_budget is not None:
-            settings = replace(settings, time_budget=self.tick_budget)
-        output = self.controller.step(x, step, settings)
+        self._tick_started = started
+        output = self.controller.step(x, step, self._settings())
         self._last_step, self._last_theta, self._last_omega = step, float(x[THETA]), float(x[OMEGA])
         self.counters.ticks += 1
         self.counters.fallbacks += int(output.fallback)
         self.counters.recovery_starts += int(output.recovery_start)
         self.counters.recovery_wins += int(output.recovery_won)
+        self.counters.prepared_answers += int(output.prepared)
         converged = output.result is not None and output.result.converged
         rti = self.controller.config.mode == "rti"  # one iteration by design
         self.counters.not_converged += int(not converged and not rti)
         missed = (not self.lockstep) and output.solve_time > self.controller.params.dt
         self.counters.deadline_misses += int(missed)
         return TickResult(step, stamp_ns, output, missed, jump)
+
+    def _settings(self):
+        settings = self.controller.config.sqp
+        if not self.lockstep and self.tick_budget is not None:
+            settings = replace(settings, time_budget=self.tick_budget)
+        return settings
+
+    def prepare_next(self) -> bool:
+        """Realtime: solve the next step's tick ahead (:meth:`MPCController.prepare`);
+        call it once the answer is out.  Its budget is what is left until
+        PREPARE_END_FRACTION of the step after the last state came in.  Not in
+        lockstep: there the graph reproduces the offline closed loop, tick by tick."""
+        if self.lockstep or self._tick_started is None:
+            return False
+        elapsed = time.perf_counter() - self._tick_started
+        budget = PREPARE_END_FRACTION * self.controller.params.dt - elapsed
+        if budget < PREPARE_MIN_BUDGET:
+            return False
+        settings = replace(self.controller.config.sqp, time_budget=budget)
+        return self.controller.prepare(settings)
 
     def reset(self) -> None:
         self._last_step = None

@@ -390,6 +390,7 @@ class MpcTicks:
     sqp_iterations: np.ndarray
     cost: np.ndarray  # the SQP's converged (or last) cost of the horizon problem
     budget_ms: np.ndarray
+    prepare_time_ms: np.ndarray  # the solve ahead a tick started from (0: none)
     last: DiagnosticRecord | None  # the last MPC status with counters
 
 
@@ -407,5 +408,6 @@ def mpc_ticks(run: Run, dt: float) -> MpcTicks:
         sqp_iterations=np.array([r.number("sqp_iterations") for r in records]),
         cost=np.array([r.number("cost") for r in records]),
         budget_ms=np.array([r.number("budget_ms") for r in records]),
+        prepare_time_ms=np.array([r.number("prepare_time_ms") for r in records]),
         last=with_counters[-1] if with_counters else None,
     )

@@ -91,6 +91,8 @@ class RunSummary:
     mpc_ticks: int
     solve_time_ms: dict[str, float | None]  # median, p99, max, mean
     sqp_iterations: dict[str, float | None]
+    prepared_answers: int | None  # realtime ticks answered with the solve ahead
+    prepare_time_ms: dict[str, float | None]  # the solves ahead, median, p99, max, mean
     budget_ms: float | None
     deadline_misses: int | None
     fallbacks: int | None
@@ -444,6 +446,8 @@ def build_report(
         mpc_ticks=int(solve.size),
         solve_time_ms=_stats(solve),
         sqp_iterations=_stats(ticks.sqp_iterations),
+        prepared_answers=_counter(mpc_last, "prepared_answers"),
+        prepare_time_ms=_stats(ticks.prepare_time_ms[ticks.prepare_time_ms > 0.0]),
         budget_ms=budget_last,
         deadline_misses=_counter(mpc_last, "deadline_misses"),
         fallbacks=_counter(mpc_last, "fallbacks"),
@@ -549,6 +553,11 @@ def summary_markdown(s: RunSummary) -> str:
             "solve time median / p99 / max",
             f"{_fmt(sol['median'], '.3f')} / "
             f"{_fmt(sol['p99'], '.3f')} / {_fmt(sol['max'], '.3f')} ms",
+        ),
+        (
+            "ticks answered ahead (solved at the predicted state); solve ahead median / p99",
+            f"{_fmt(s.prepared_answers, 'd')}; {_fmt(s.prepare_time_ms['median'], '.3f')} / "
+            f"{_fmt(s.prepare_time_ms['p99'], '.3f')} ms",
         ),
         ("budget", _fmt(s.budget_ms, ".3f", "ms")),
         ("simulator mode", s.simulator_mode or "n/a"),

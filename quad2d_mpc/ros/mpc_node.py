@@ -184,6 +184,13 @@ def mpc_param_specs() -> list[ParamSpec]:
         ),
         ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
         ParamSpec(
+            "prepare_next",
+            True,
+            "realtime, mode sqp: once a command is out, solve the next step's tick at the state "
+            "the model predicts; a state that matches it is answered at once, any other starts "
+            "from that solution (lockstep: off)",
+        ),
+        ParamSpec(
             "events_executor",
             True,
             "spin on rclpy's EventsExecutor (rclpy.experimental; less CPU per tick than the "
@@ -211,7 +218,7 @@ def mpc_param_specs() -> list[ParamSpec]:
 
 # Parameters applied to the running controller instead of rebuilding it: the
 # warm start, the plan a fallback shifts and the angle unwrapping carry on.
-LIVE_PARAMETERS = frozenset({"qp_max_iterations"})
+LIVE_PARAMETERS = frozenset({"qp_max_iterations", "prepare_next"})
 
 
 def qp_backend(solver: str, max_iterations: int = 0):
@@ -402,6 +409,8 @@ class MpcNode(Node):
                 states_to_path(out.reference, t0, dt, into=self._reference_msg)
             )
         self._report(tick)
+        if self._params.values["prepare_next"]:
+            ticker.prepare_next()
 
     def _counter_values(self) -> dict:
         c = self.ticker.counters
@@ -416,6 +425,7 @@ class MpcNode(Node):
             "repeated_answers": c.repeated_answers,
             "recovery_starts": c.recovery_starts,
             "recovery_wins": c.recovery_wins,
+            "prepared_answers": c.prepared_answers,
             "ticks": c.ticks,
         }
 
@@ -437,6 +447,9 @@ class MpcNode(Node):
             "solve_time_ms": out.solve_time * 1e3,
             "sqp_iterations": r.iterations,
             "recovery_start": out.recovery_start,
+            "prepared": out.prepared,
+            "prepare_time_ms": out.prepare_time * 1e3,
+            "prepare_iterations": out.prepare_iterations,
             "sqp_status": r.status.value,
             "qp_status": r.qp_status,
             "cost": r.cost,
