@@ -221,7 +221,9 @@ class MPCController:
         params: QuadrotorParams,
         config: MPCConfig | None = None,
         reference: ReferenceFn | None = None,
+        backend=None,
     ):
+        """``backend``: the QP backend (default: ``make_backend`` of the config's solver)."""
         self.params = params
         self.config = config or MPCConfig()
         self.problem = TrajectoryProblem(
@@ -231,7 +233,7 @@ class MPCController:
         self.reference: ReferenceFn = reference or (
             lambda start, count: loop_reference(start, count, mode)
         )
-        self.backend = make_backend(self.config.qp_solver)
+        self.backend = backend or make_backend(self.config.qp_solver)
         warm_up()  # compile (or load) the numba kernels before the first tick
         self.prime_solvers()
 
@@ -245,11 +247,9 @@ class MPCController:
         ``backend``.
         """
         p = self.problem
-        reference = self.reference(0, p.horizon + 1)
-        x = reference[0].copy()
+        x = self.reference(0, 1)[0].copy()
         x[[VX, VY, OMEGA]] = 0.0
-        p.set_reference(reference)
-        p.set_initial_state(x)
+        self._pose(x, 0)
         z = p.initial_guess("hover")
         self.reset()
         prime = getattr(self.backend, "prime", None)
@@ -315,8 +315,28 @@ class MPCController:
         hover = np.full(CONTROL_DIM, self.params.hover_thrust)
         return hover, np.zeros((p.horizon + 1, STATE_DIM))
 
+    def _pose(self, x: np.ndarray, step: int) -> np.ndarray:
+        """Set the problem's reference window for ``step`` and its initial state ``x`` (6,);
+        returns the window (H+1, 6)."""
+        reference = self.reference(step, self.problem.horizon + 1)
+        self.problem.set_reference(reference)
+        self.problem.set_initial_state(x)
+        return reference
+
+    def _usable(self, result: SQPResult) -> bool:
+        """The SQP's iterate can be answered with: finite, and not a failure before any
+        accepted step (a budget that ran out first still leaves the warm start, the best
+        iterate there is: its first control is the shifted plan's)."""
+        out_of_time = result.status is SQPStatus.BUDGET_EXHAUSTED and self._last_z is not None
+        started = result.iterations > 0 or result.converged or out_of_time
+        return started and bool(np.all(np.isfinite(result.z)))
+
     def step(self, x: np.ndarray, step: int, settings: SQPSettings | None = None) -> MPCOutput:
         """Solve the horizon problem at measured state ``x`` (6,) for reference step ``step``.
+
+        After :meth:`prepare`, a state within PREPARED_STATE_TOLERANCE of the one it
+        predicted for this step is answered with the solve ahead's converged result
+        (no SQP here); any other state's SQP starts from that result.
 
         Raises:
             InvalidInputError: ``x`` is not 6 finite numbers or ``step`` < 0;
@@ -329,9 +349,7 @@ class MPCController:
         if step < 0:
             raise InvalidInputError(f"step must be >= 0, got {step}")
         p = self.problem
-        reference = self.reference(step, p.horizon + 1)
-        p.set_reference(reference)
-        p.set_initial_state(x)
+        reference = self._pose(x, step)
         settings = settings or self.config.sqp
         if self.config.mode == "rti":
             settings = replace(settings, max_iterations=1)
@@ -370,14 +388,9 @@ class MPCController:
                 self.backend.reset()
                 if better_result(alternative, result) is alternative:
                     result, recovery_won = alternative, True
-        # The SQP's iterate is usable unless it failed before accepting any
-        # step: a budget that ran out first still leaves the warm start, the
-        # best iterate there is (its first control is the shifted plan's).
-        out_of_time = result.status is SQPStatus.BUDGET_EXHAUSTED and self._last_z is not None
-        usable = result.iterations > 0 or result.converged or out_of_time
         _, us = p.split(result.z)
         reason = ""
-        if usable and np.all(np.isfinite(result.z)):
+        if self._usable(result):
             command, plan = us[0].copy(), result.x
             self._last_z, self._last_step = result.z.copy(), step
             self._last_multipliers = result.multipliers
@@ -390,7 +403,7 @@ class MPCController:
             self._last_multipliers = None
             self.backend.reset()
         clamped_command = clamp_command(command, self.params)
-        self._last_command = None if fallback else clamped_command
+        self._last_command = None if fallback else clamped_command.copy()
         return MPCOutput(
             command=clamped_command,
             plan=plan,
@@ -411,13 +424,15 @@ class MPCController:
         """Solve the next step's tick ahead, at the state the model predicts.
 
         The state is the Euler step of the last tick's state under its command
-        (what the simulator computes when nothing pushes it); the SQP runs as
-        :meth:`step` would run it there (the same warm start and ``settings``),
-        and the result is kept for the next :meth:`step`: a measured state that
+        (what the simulator computes when nothing pushes it); the SQP runs from
+        the warm start :meth:`step` would take there, with ``settings`` (default
+        the config's, no time budget; no recovery start), and the result is kept
+        for the next :meth:`step` at the next step: a measured state that
         matches the prediction is answered with it at once, any other state
-        starts its SQP from it.  Only in ``sqp`` mode and after a tick that was
-        not a fallback; returns whether a result was kept.  The advanced-step
-        idea of Zavala & Biegler (2009), without the sensitivity update.
+        starts its SQP from it; a tick at another step (states skipped) drops
+        it.  Only in ``sqp`` mode and after a tick that was not a fallback;
+        returns whether a result was kept.  The advanced-step idea of Zavala &
+        Biegler (2009), without the sensitivity update.
         """
         self._prepared = None
         if self.config.mode != "sqp" or self._last_command is None or self._last_state is None:
@@ -427,20 +442,20 @@ class MPCController:
         x = euler_step(self._last_state, self._last_command, self.params)
         if not np.all(np.isfinite(x)):
             return False
-        p = self.problem
-        p.set_reference(self.reference(step, p.horizon + 1))
-        p.set_initial_state(x)
+        self._pose(x, step)
         z0 = self._warm_start(x, step)
         result = solve_sqp(
-            p, z0, settings or self.config.sqp, self.backend, self._warm_multipliers(step)
-        )
-        if result.iterations == 0 or not np.all(np.isfinite(result.z)):
+            self.problem, z0, settings or self.config.sqp, self.backend,
+            self._warm_multipliers(step),
+        )  # fmt: skip
+        if not self._usable(result):
             return False
         self._prepared = PreparedTick(step, x, result, time.perf_counter() - start)
         return True
 
     def _wants_recovery_start(self, x: np.ndarray) -> bool:
-        """A recovery start is on and the measured velocities left the shifted plan's."""
+        """A recovery start is on and the measured velocities left the predicted ones
+        (the shifted plan's first state, or the solve ahead's predicted state)."""
         if self.config.recovery_start == "off" or self._predicted_state is None:
             return False
         velocities = [VX, VY, OMEGA]

@@ -509,6 +509,9 @@ class TrajectoryProblem:
         if lifted > 0 and low_shift is not None and low_shift < shift:
             margin = low_shift
             lifted = convexify(delta, margin)
+            if lifted < 0:  # a pivot the low margin cannot invert: back to the margin
+                margin = shift
+                lifted = convexify(delta, margin)
         if lifted > 0 and shift_from is not None:
             delta = max(SHIFT_MIN, shift_from / 3.0) if shift_from > 0.0 else SHIFT_FIRST
             grow = 8.0 if shift_from > 0.0 else 100.0

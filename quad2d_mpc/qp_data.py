@@ -51,7 +51,7 @@ class QPData:
     eq_multiplier_shift: np.ndarray | None = None
     lifted_stages: int = 0  # stages whose reduced-Hessian pivot was lifted
     hessian_shift: float = 0.0  # δ of the δ I added to the exact Hessian (inertia correction)
-    convexify_margin: float = 0.0  # w of the margin W_k = w diag(Q_k) the sweep used
+    convexify_margin: float = 0.0  # w of the margin W_k = w diag(Q_k) the sweep used (0: none)
     pinned: np.ndarray | None = None  # (N, 2) thrusts given curvature as expected at a bound
 
     def original_multipliers(self, step: np.ndarray, m: Multipliers) -> Multipliers:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from quad2d_mpc.mpc import MPCController, MPCOutput
+from quad2d_mpc.sqp import SQPSettings
 from quad2d_sim.model import OMEGA, THETA
 from quad2d_sim.simulation import step_of_stamp
 
@@ -142,7 +143,8 @@ class MPCTicker:
         self.counters.deadline_misses += int(missed)
         return TickResult(step, stamp_ns, output, missed, jump)
 
-    def _settings(self):
+    def _settings(self) -> SQPSettings:
+        """The controller's SQP settings, with the wall-clock budget in realtime."""
         settings = self.controller.config.sqp
         if not self.lockstep and self.tick_budget is not None:
             settings = replace(settings, time_budget=self.tick_budget)
@@ -151,7 +153,9 @@ class MPCTicker:
     def prepare_next(self) -> bool:
         """Realtime: solve the next step's tick ahead (:meth:`MPCController.prepare`);
         call it once the answer is out.  Its budget is what is left until
-        PREPARE_END_FRACTION of the step after the last state came in.  Not in
+        PREPARE_END_FRACTION of the step after :meth:`on_state` took the last
+        state (a solve ahead is a deadline like a tick's, so it ends in time
+        for the next state unless the machine stalls).  Not in
         lockstep: there the graph reproduces the offline closed loop, tick by tick."""
         if self.lockstep or self._tick_started is None:
             return False

@@ -1,11 +1,11 @@
 """The solve ahead (MPCController.prepare, MPCTicker.prepare_next)."""
 
-from dataclasses import replace
-
 import numpy as np
 
+from quad2d_mpc import tick as tick_module
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import PREPARED_STATE_TOLERANCE, MPCConfig, MPCController
+from quad2d_mpc.qp import OsqpBackend
 from quad2d_mpc.tick import MPCTicker
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
@@ -93,10 +93,9 @@ def test_a_state_off_the_prediction_starts_from_the_solve_ahead():
     assert not controller.prepare()  # nothing to predict from after a reset
 
 
-def test_no_solve_ahead_in_rti_mode_or_after_a_fallback_or_in_lockstep():
-    rti = MPCController(QuadrotorParams(), MPCConfig(mode="rti"))
-    rti.step(np.zeros(6), 0)
-    assert not rti.prepare()
+def test_the_ticker_solves_ahead_in_realtime_only(monkeypatch):
+    # the budget is wall-clock: a generous end keeps this test off the machine's speed
+    monkeypatch.setattr(tick_module, "PREPARE_END_FRACTION", 100.0)
     lockstep = MPCTicker(MPCController(QuadrotorParams()), lockstep=True)
     lockstep.on_state(0, np.zeros(6))
     assert not lockstep.prepare_next()
@@ -110,9 +109,14 @@ def test_no_solve_ahead_in_rti_mode_or_after_a_fallback_or_in_lockstep():
     assert tick.output.prepared and realtime.counters.prepared_answers == 1
 
 
-def test_a_failed_tick_leaves_nothing_to_prepare_from():
+def test_no_solve_ahead_in_rti_mode_or_after_a_fallback():
+    rti = MPCController(QuadrotorParams(), MPCConfig(mode="rti"))
+    rti.step(np.zeros(6), 0)
+    assert not rti.prepare()
     controller = MPCController(QuadrotorParams())
-    controller.step(np.zeros(6), 0, replace(controller.config.sqp, max_iterations=1))
+    controller.step(np.zeros(6), 0)
     assert controller.prepare()
-    controller._last_command = None  # what a fallback tick leaves
+    controller.backend = OsqpBackend({"max_iter": 1, "polishing": False})  # cannot solve
+    out = controller.step(np.array([0.0, 0.5, 0.0, 0.5, 0.0, 0.5]), 1)  # off the prediction
+    assert out.fallback
     assert not controller.prepare() and controller._prepared is None

@@ -91,8 +91,6 @@ class RunSummary:
     mpc_ticks: int
     solve_time_ms: dict[str, float | None]  # median, p99, max, mean
     sqp_iterations: dict[str, float | None]
-    prepared_answers: int | None  # realtime ticks answered with the solve ahead
-    prepare_time_ms: dict[str, float | None]  # the solves ahead, median, p99, max, mean
     budget_ms: float | None
     deadline_misses: int | None
     fallbacks: int | None
@@ -121,6 +119,10 @@ class RunSummary:
     response_ms_median: float | None = None
     response_ms_p99: float | None = None
     superseded_commands: int | None = None  # the simulator's: replaced before a step held them
+    # the solve ahead (prepare_next): ticks answered with it, and the solves ahead that
+    # the ticks started from (median, p99, max, mean, ms); None / {} in older summaries
+    prepared_answers: int | None = None
+    prepare_time_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The summary as ``summary.json`` holds it."""
@@ -555,9 +557,10 @@ def summary_markdown(s: RunSummary) -> str:
             f"{_fmt(sol['p99'], '.3f')} / {_fmt(sol['max'], '.3f')} ms",
         ),
         (
-            "ticks answered ahead (solved at the predicted state); solve ahead median / p99",
-            f"{_fmt(s.prepared_answers, 'd')}; {_fmt(s.prepare_time_ms['median'], '.3f')} / "
-            f"{_fmt(s.prepare_time_ms['p99'], '.3f')} ms",
+            "ticks answered ahead (solved at the predicted state); the solves ahead the "
+            "ticks started from, median / p99",
+            f"{_fmt(s.prepared_answers, 'd')}; {_fmt(s.prepare_time_ms.get('median'), '.3f')} / "
+            f"{_fmt(s.prepare_time_ms.get('p99'), '.3f')} ms",
         ),
         ("budget", _fmt(s.budget_ms, ".3f", "ms")),
         ("simulator mode", s.simulator_mode or "n/a"),

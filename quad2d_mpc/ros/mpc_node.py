@@ -283,10 +283,10 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         budget = budget_from_fraction(params.dt, values["tick_budget_fraction"])
     except ValueError as exc:
         raise InvalidParameterError("tick_budget_fraction", str(exc)) from None
-    controller = MPCController(params, config, reference)
+    backend = None
     if values["qp_max_iterations"]:
-        controller.backend = qp_backend(config.qp_solver, values["qp_max_iterations"])
-        controller.prime_solvers()
+        backend = qp_backend(config.qp_solver, values["qp_max_iterations"])
+    controller = MPCController(params, config, reference, backend)
     return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
 
 
@@ -326,11 +326,14 @@ class MpcNode(Node):
         changed = {k for k, v in values.items() if v != self._applied_values.get(k)}
         self._applied_values = dict(values)
         if changed <= LIVE_PARAMETERS:  # (nothing changed: nothing to rebuild)
-            self.ticker.controller.backend = ticker.controller.backend
-            self.get_logger().info(
-                f"qp_max_iterations {values['qp_max_iterations']}: QP solver replaced, "
-                "warm start kept"
-            )
+            if "qp_max_iterations" in changed:
+                self.ticker.controller.backend = ticker.controller.backend
+                self.get_logger().info(
+                    f"qp_max_iterations {values['qp_max_iterations']}: QP solver replaced, "
+                    "warm start kept"
+                )
+            if "prepare_next" in changed:
+                self.get_logger().info(f"prepare_next {values['prepare_next']}")
             return
         old = self.ticker
         ticker.counters = old.counters
