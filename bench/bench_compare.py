@@ -288,6 +288,7 @@ def run_ours(mode: str, solver: str, hessian: str, steps: int, pushes: dict, rep
 
     def make_tick():
         controller = MPCController(params, config)
+        controller.reset()  # tick 0 solved in the run, as the Ipopt NMPC's (not the priming's)
         timed = TimedBackend(controller.backend)
         controller.backend = timed
 

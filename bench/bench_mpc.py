@@ -45,6 +45,7 @@ def run(
     sqp = replace(config.sqp, max_iterations=max_iterations)
     config = replace(config, sqp=replace(sqp, indefinite=indefinite or sqp.indefinite))
     controller = MPCController(params, config)
+    controller.reset()  # tick 0 solved in the run, as the Ipopt NMPC's (not the priming's)
     if period > 0.0:
         pace(controller, period)
     pushes = disturbance_schedule(steps, seed) if seed is not None else None

@@ -52,6 +52,7 @@ def mpc_run(horizon: int, mode: str, solver: str, ticks: int, seed: int, runs: i
     for _ in range(runs):
         MONITOR.sample()
         controller = MPCController(params, MPCConfig(horizon=horizon, mode=mode, solver=solver))
+        controller.reset()  # tick 0 solved in the run, not answered with the priming's
         timed = TimedBackend(controller.backend)
         controller.backend = timed
         sim = SimulatorCore(params, np.zeros(STATE_DIM))

@@ -61,10 +61,13 @@ def profile(seed: int, period: float) -> tuple[dict, np.ndarray]:
     """One closed-loop run with every function of TIMED wrapped; (label -> (s, calls), ticks s)."""
     totals, calls = Counter(), Counter()
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in TIMED]
+    # built (and primed) before the wrapping: only the run's ticks are counted; reset,
+    # so tick 0 is solved in the run, not answered with the priming's step-0 solve
+    controller = MPCController(QuadrotorParams(), MPCConfig(mode="sqp"))
+    controller.reset()
     try:
         for (owner, name, label), (_, _, f) in zip(TIMED, originals):
             setattr(owner, name, timed(totals, calls, label, f))
-        controller = MPCController(QuadrotorParams(), MPCConfig(mode="sqp"))
         if period > 0.0:
             pace(controller, period)
         run = run_closed_loop(controller, np.zeros(6), 300, disturbance_schedule(300, seed))

@@ -207,6 +207,7 @@ class PreparedTick:
     state: np.ndarray
     result: SQPResult
     solve_time: float
+    warm_start: bool = True  # False: it only answers a matching state (the step-0 solve)
 
     def matches(self, x: np.ndarray) -> bool:
         """The measured state ``x`` is the predicted one (PREPARED_STATE_TOLERANCE)."""
@@ -237,14 +238,26 @@ class MPCController:
         warm_up()  # compile (or load) the numba kernels before the first tick
         self.prime_solvers()
 
+    @property
+    def backend(self):
+        """The QP backend; replacing it drops a solve ahead made with the old one."""
+        return self._backend
+
+    @backend.setter
+    def backend(self, backend) -> None:
+        self._backend = backend
+        self._prepared = None
+
     def prime_solvers(self) -> None:
-        """Pay the first-call costs before the first tick, then :meth:`reset`.
+        """Pay the first-call costs before the first tick.
 
         Sets up the QP backend's workspaces for both QP patterns the SQP uses
         (the exact Hessian's block one and Gauss-Newton's diagonal one: a
-        PIQP workspace's first solve costs several ms) and runs one tick from
-        a hover at the reference's start.  Call it again after replacing
-        ``backend``.
+        PIQP workspace's first solve costs several ms) and solves step 0 at
+        rest at the reference's start, kept as a solve ahead (:meth:`prepare`):
+        a first state there is answered with it; any other starts cold, as
+        without it (a plan from elsewhere is no start for it).  Call it again after replacing
+        ``backend``; :meth:`reset` forgets the step-0 solve.
         """
         p = self.problem
         x = self.reference(0, 1)[0].copy()
@@ -258,20 +271,26 @@ class MPCController:
                 if qp is not None:
                     prime(qp)
         fallbacks = getattr(self.backend, "fallbacks", None)
-        self.step(x, 0)
+        out = self.step(x, 0)
         if fallbacks is not None:
             self.backend.fallbacks = fallbacks  # the priming tick is not one of the run's
-        self.reset()
+        # the backend keeps the active set this solve ended with, as after a tick 0
+        self._forget_warm_start()
+        if not out.fallback:
+            self._prepared = PreparedTick(0, x, out.result, out.solve_time, warm_start=False)
 
     def reset(self) -> None:
-        """Forget the warm start (cold start on the next tick)."""
+        """Forget the warm start and any solve ahead (cold start on the next tick)."""
+        self._forget_warm_start()
+        self.backend.reset()
+
+    def _forget_warm_start(self) -> None:
         self._last_z: np.ndarray | None = None
         self._last_multipliers = None
         self._last_step: int | None = None
         self._last_state: np.ndarray | None = None
         self._last_command: np.ndarray | None = None
         self._prepared: PreparedTick | None = None
-        self.backend.reset()
 
     def _steps_since_last(self, step: int) -> int | None:
         """Steps from the last solved tick to ``step`` when its plan still covers it.
@@ -357,6 +376,8 @@ class MPCController:
         if prepared is not None and prepared.step != step:
             prepared = None
         answered_ahead = prepared is not None and prepared.matches(x) and prepared.result.converged
+        if prepared is not None and not answered_ahead and not prepared.warm_start:
+            prepared = None
         recovery_start = recovery_won = False
         if answered_ahead:
             result = prepared.result

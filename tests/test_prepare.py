@@ -51,11 +51,12 @@ def test_a_state_the_model_predicted_is_answered_with_the_solve_ahead():
     pushes = disturbance_schedule(STEPS, 3)
     controller = MPCController(params)
     controller.backend = CountingBackend(controller.backend)
+    controller.prime_solvers()  # the step-0 solve again, with this backend
     xs, outputs, qps_in_step = prepared_loop(controller, STEPS, pushes)
     pushed = {k + 1 for k in pushes}
     for k, (out, qps) in enumerate(zip(outputs, qps_in_step)):
-        if k == 0:
-            assert not out.prepared and out.prepare_time == 0.0
+        if k == 0:  # at rest at the reference's start: the constructor's step-0 solve
+            assert out.prepared and qps == 0 and out.prepare_iterations > 0
         elif k in pushed:  # a push moved the state off the prediction: an SQP of its own
             assert not out.prepared and qps > 0
             assert out.prepare_iterations > 0 and out.result.converged
@@ -106,7 +107,8 @@ def test_the_ticker_solves_ahead_in_realtime_only(monkeypatch):
     sim = SimulatorCore(realtime.controller.params, np.zeros(6))
     sim.step(realtime.controller._last_command)
     tick = realtime.on_state(dt_ns, sim.state)
-    assert tick.output.prepared and realtime.counters.prepared_answers == 1
+    # step 0 (at rest at the start) and step 1 were answered ahead
+    assert tick.output.prepared and realtime.counters.prepared_answers == 2
 
 
 def test_no_solve_ahead_in_rti_mode_or_after_a_fallback():
@@ -120,3 +122,22 @@ def test_no_solve_ahead_in_rti_mode_or_after_a_fallback():
     out = controller.step(np.array([0.0, 0.5, 0.0, 0.5, 0.0, 0.5]), 1)  # off the prediction
     assert out.fallback
     assert not controller.prepare() and controller._prepared is None
+
+
+def test_the_step_0_solve_answers_a_first_state_at_rest_at_the_start_only():
+    params = QuadrotorParams()
+    at_rest = MPCController(params).step(np.zeros(6), 0)
+    assert at_rest.prepared and at_rest.result.converged
+    cold = MPCController(params)
+    cold.reset()
+    from_scratch = cold.step(np.zeros(6), 0)
+    assert not from_scratch.prepared
+    assert np.abs(at_rest.command - from_scratch.command).max() < 1e-9
+    elsewhere = np.array([0.5, 0.0, 1.0, 0.0, 0.2, 0.0])
+    other = MPCController(params).step(elsewhere, 0)
+    cold.reset()
+    assert not other.prepared and other.prepare_time == 0.0  # starts cold, as without it
+    assert np.abs(other.command - cold.step(elsewhere, 0).command).max() < 1e-9
+    replaced = MPCController(params)
+    replaced.backend = replaced.backend  # another backend's solve is not this one's answer
+    assert not replaced.step(np.zeros(6), 0).prepared
