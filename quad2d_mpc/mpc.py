@@ -256,8 +256,8 @@ class MPCController:
         PIQP workspace's first solve costs several ms) and solves step 0 at
         rest at the reference's start, kept as a solve ahead (:meth:`prepare`):
         a first state there is answered with it; any other starts cold, as
-        without it (a plan from elsewhere is no start for it).  Call it again after replacing
-        ``backend``; :meth:`reset` forgets the step-0 solve.
+        without it (a plan from elsewhere is no start for it).  Call it again
+        after replacing ``backend``; :meth:`reset` forgets the step-0 solve.
         """
         p = self.problem
         x = self.reference(0, 1)[0].copy()

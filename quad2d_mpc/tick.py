@@ -48,7 +48,7 @@ class TickCounters:
     repeated_answers: int = 0  # realtime: the last command sent again for a re-sent state
     recovery_starts: int = 0  # ticks that also ran the SQP from the recovery guess
     recovery_wins: int = 0  # of those, ticks whose command came from that second start
-    prepared_answers: int = 0  # realtime: ticks answered with the solve ahead (prepare_next)
+    prepared_answers: int = 0  # ticks answered with a solve ahead (prepare_next; the step-0 one)
 
 
 @dataclass
