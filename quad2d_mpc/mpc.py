@@ -382,16 +382,19 @@ class MPCController:
         if answered_ahead:
             result = prepared.result
         else:
+            resume = None
             if prepared is not None:
-                # the solve ahead ended at the predicted state: the best start there is
+                # the solve ahead ended at the predicted state: the best start there is;
+                # at that very state (it ran out of time) its run goes on
                 z0 = prepared.result.z.copy()
                 z0[p.state_index[0]] = x
                 multipliers = prepared.result.multipliers
                 self._predicted_state = prepared.state
+                resume = prepared.result.resume if prepared.matches(x) else None
             else:
                 z0 = self._warm_start(x, step)
                 multipliers = self._warm_multipliers(step)
-            result = solve_sqp(p, z0, settings, self.backend, multipliers)
+            result = solve_sqp(p, z0, settings, self.backend, multipliers, resume)
         if not answered_ahead and self._wants_recovery_start(x):
             remaining = None
             if settings.time_budget is not None:

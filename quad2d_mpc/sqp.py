@@ -170,6 +170,10 @@ class Filter:
     def __len__(self) -> int:
         return len(self._costs)
 
+    def pairs(self) -> list[tuple[float, float]]:
+        """The stored (cost, violation) pairs."""
+        return list(zip(self._costs, self._violations))
+
 
 @dataclass
 class IterationRecord:
@@ -190,6 +194,16 @@ class IterationRecord:
 
 
 @dataclass
+class SQPResume:
+    """What a run leaves to continue it on the same problem: the filter's (cost,
+    violation) pairs, the last δ of the inertia correction, the last step (n_z,)."""
+
+    filter_pairs: list[tuple[float, float]]
+    hessian_shift: float
+    warm_step: np.ndarray | None
+
+
+@dataclass
 class SQPResult:
     """What :func:`solve_sqp` returns; ``z`` is always a complete, finite iterate."""
 
@@ -205,6 +219,7 @@ class SQPResult:
     wall_time: float
     qp_status: str
     history: list[IterationRecord] = field(default_factory=list)
+    resume: SQPResume | None = None  # to continue this run (solve_sqp's ``resume``)
 
     @property
     def converged(self) -> bool:
@@ -224,6 +239,7 @@ def solve_sqp(
     settings: SQPSettings | None = None,
     backend: QPBackend | None = None,
     multipliers: Multipliers | None = None,
+    resume: SQPResume | None = None,
 ) -> SQPResult:
     """Run the SQP from ``z0`` on ``problem`` (its reference and x_init already set).
 
@@ -233,6 +249,8 @@ def solve_sqp(
         settings: iteration settings.
         backend: QP solver; qpsolvers + OSQP when omitted.
         multipliers: initial multiplier estimate (warm start), zeros if omitted.
+        resume: continue an earlier run on the same problem (its ``result.resume``,
+            with its ``z`` and multipliers): its filter, δ and last step carry on.
 
     A failed QP or line search ends the run with that status and the last
     accepted iterate; no exception escapes for a numerical failure.
@@ -253,6 +271,10 @@ def solve_sqp(
     qp_status = "not run"
     warm_step = None
     hessian_shift = 0.0  # the last δ of the inertia correction (0: none yet)
+    if resume is not None:
+        for pair in resume.filter_pairs:
+            filt.add(*pair)
+        hessian_shift, warm_step = resume.hessian_shift, resume.warm_step
     last_iteration = 0.0  # s, the budget's estimate of the next iteration
 
     for _ in range(settings.max_iterations):
@@ -372,4 +394,5 @@ def solve_sqp(
         wall_time=time.perf_counter() - start,
         qp_status=qp_status,
         history=history,
+        resume=SQPResume(filt.pairs(), hessian_shift, warm_step),
     )

@@ -1,5 +1,7 @@
 """The solve ahead (MPCController.prepare, MPCTicker.prepare_next)."""
 
+from dataclasses import replace
+
 import numpy as np
 
 from quad2d_mpc import tick as tick_module
@@ -141,3 +143,29 @@ def test_the_step_0_solve_answers_a_first_state_at_rest_at_the_start_only():
     replaced = MPCController(params)
     replaced.backend = replaced.backend  # another backend's solve is not this one's answer
     assert not replaced.step(np.zeros(6), 0).prepared
+
+
+def test_a_solve_ahead_cut_short_goes_on_when_its_state_comes():
+    """Seed 3 tick 35 takes 13 SQP iterations: a solve ahead stopped after 6 is resumed
+    (filter, δ, last step) by the tick whose state it predicted, and the two together
+    are that run; restarted from its iterate the SQP took about 30 more."""
+    params = QuadrotorParams()
+    pushes = disturbance_schedule(36, 3)
+
+    def run_to_35(prepare_35):
+        controller = MPCController(params)
+        sim = SimulatorCore(params, np.zeros(6))
+        for k in range(36):
+            out = controller.step(sim.state, k)
+            sim.step(out.command)
+            if k in pushes:
+                sim.apply_disturbance(pushes[k])
+            prepare_35(controller) if k == 34 else controller.prepare()
+        return out
+
+    whole = run_to_35(lambda c: c.prepare())
+    assert whole.prepared and whole.result.converged
+    cut = run_to_35(lambda c: c.prepare(replace(c.config.sqp, max_iterations=6)))
+    assert not cut.prepared and cut.prepare_iterations == 6 and cut.result.converged
+    assert cut.prepare_iterations + cut.result.iterations == whole.result.iterations
+    assert np.abs(cut.command - whole.command).max() < 1e-9
