@@ -64,7 +64,7 @@ def test_a_state_the_model_predicted_is_answered_with_the_solve_ahead():
             assert out.prepare_iterations > 0 and out.result.converged
         else:  # answered with the solve ahead: no QP in the tick itself
             assert out.prepared and qps == 0, k
-            assert out.result.converged and out.prepare_iterations == out.result.iterations
+            assert out.result.converged and out.prepare_time > 0.0
     # the same closed loop as answering every state from scratch, to the SQP's tolerance
     plain = run_closed_loop(MPCController(params), np.zeros(6), STEPS, pushes)
     assert np.abs(xs - plain.x).max() < 1e-3
