@@ -6,12 +6,13 @@ import argparse
 import csv
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop, plan_settings
-from quad2d_mpc.sqp import HESSIANS, INDEFINITE, SQPSettings
+from quad2d_mpc.sqp import HESSIANS, INDEFINITE
 from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
 
@@ -164,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             altitude=not args.no_altitude,
             solver=args.solver,
             reference_mode=args.reference_mode,
-            sqp=SQPSettings(
+            sqp=replace(
+                plan_settings(args.solver),  # what has no option stays the planner's choice
                 max_iterations=args.max_iterations,
                 hessian=args.hessian,
                 gauss_newton_start=args.gauss_newton_start,

@@ -10,6 +10,7 @@ thrust readers to match is retried by a timer.
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -33,7 +34,7 @@ from quad2d_mpc.qp import (
     solver_choices,
 )
 from quad2d_mpc.qp.active_set import ActiveSetBackend
-from quad2d_mpc.sqp import HESSIANS, SQPSettings
+from quad2d_mpc.sqp import HESSIANS, INDEFINITE
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_msgs_util import (
     LEVEL_ERROR,
@@ -148,6 +149,14 @@ def mpc_param_specs() -> list[ParamSpec]:
             choices=HESSIANS,
         ),
         ParamSpec(
+            "indefinite",
+            d.sqp.indefinite,
+            "an exact-Hessian iteration whose reduced Hessian is not positive definite: shift "
+            "(Ipopt's inertia correction, the default), gauss-newton (that iteration's "
+            "Gauss-Newton QP) or lift",
+            choices=INDEFINITE,
+        ),
+        ParamSpec(
             "line_search_rho", d.sqp.rho, "step reduction factor of the line search", 1e-3, 0.999
         ),
         ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
@@ -254,13 +263,15 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         values["altitude_l2_penalty"],
     )
     tol = values["sqp_tolerance"]
-    sqp = SQPSettings(
+    sqp = replace(
+        MPCConfig().sqp,  # what the node has no parameter for stays the MPC's default
         max_iterations=values["max_sqp_iterations"],
         tolerance=tol,
         step_tolerance=tol,
         rho=values["line_search_rho"],
         alpha_min=values["line_search_alpha_min"],
         hessian=values["hessian"],
+        indefinite=values["indefinite"],
     )
     config = MPCConfig(
         values["horizon"],
