@@ -21,6 +21,7 @@ one vectorized call over the horizon.
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import scipy.sparse as sp
@@ -551,6 +552,29 @@ class TrajectoryProblem:
             hessian_shift=delta if lifted == 0 else 0.0,
             convexify_margin=margin,
         )
+
+    def correction_qp(self, qp: QPData, trial: np.ndarray) -> QPData:
+        """The second-order correction's QP for ``qp``'s step ending at ``trial``.
+
+        The same QP with the equalities' right side ``b - c(trial)`` (its step
+        then also cancels the dynamics' residual at the trial point, to second
+        order; Nocedal & Wright, §18.3); an exact-Hessian QP's gradient gets the
+        matching change of its rewrite, ``[A_k B_k]ᵀ P'_(k+1) Δb_(k+1)`` (linear
+        in b, see :func:`~quad2d_mpc.newton.riccati_convexify`).
+        """
+        delta_b = -self.constraints(trial)
+        g = qp.g
+        if qp.eq_multiplier_shift is not None:
+            ad, bd = qp.stage_jacobians
+            N = self.horizon
+            pb = np.matmul(
+                qp.eq_multiplier_shift[1:], delta_b.reshape(N + 1, STATE_DIM)[1:, :, None]
+            )  # (N, 6, 1): P'_(k+1) Δb_(k+1)
+            g = g.copy()
+            g_y = g[: STAGE_DIM * N].reshape(N, STAGE_DIM)
+            g_y[:, :STATE_DIM] += np.matmul(ad.transpose(0, 2, 1), pb)[:, :, 0]
+            g_y[:, STATE_DIM:] += np.matmul(bd.transpose(0, 2, 1), pb)[:, :, 0]
+        return dataclasses.replace(qp, b=qp.b + delta_b, g=g)
 
     def stationarity(self, z: np.ndarray, multipliers: Multipliers) -> float:
         """``||∇J + ∇cᵀ λ + Gᵀ μ + ν||_∞`` at z: the KKT stationarity residual."""

@@ -14,17 +14,21 @@ from quad2d_mpc.reference import ReferenceMode, loop_reference
 from quad2d_mpc.sqp import SQPResult, SQPSettings, solve_sqp
 from quad2d_sim.model import STATE_DIM, QuadrotorParams
 
-# Active-set corrections per QP for the plan (the MPC's default is 10): with more,
-# its QPs from y = 0 settle on another path to the same optimum, in more SQP
-# iterations (docs/exact_hessian.md, session 11).
-PLAN_ACTIVE_SET_CORRECTIONS = 6
+# Active-set corrections per QP for the plan (the MPC's default is 10): the plan's
+# first QPs from y = 0 move 60-100 bounds and settle in up to 13 corrections
+# (docs/exact_hessian.md, session 13).
+PLAN_ACTIVE_SET_CORRECTIONS = 20
 
 
 def plan_backend(solver: str):
-    """The QP backend the planner uses for ``solver``."""
+    """The QP backend the planner uses for ``solver``: the active set without the
+    MPC's early hand-over of a QP in flux to PIQP (every plan QP settles, so each
+    SQP step is the QP's exact solution)."""
     backend = make_backend(solver)
     if isinstance(backend, ActiveSetBackend):
         backend.max_iterations = PLAN_ACTIVE_SET_CORRECTIONS
+        backend.floor_changes_to_fallback = None
+        backend.bound_changes_to_fallback = None
     return backend
 
 

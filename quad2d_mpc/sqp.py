@@ -81,6 +81,12 @@ class SQPSettings:
             margin LOW_CONVEXIFY_SHIFT before lifting or shifting (a reduced
             Hessian positive definite by less than the margin keeps its Newton
             step; docs/exact_hessian.md, session 12).
+        second_order_correction: where the full step's point is rejected and
+            its violation is no lower than the current point's, first try the
+            full step corrected for the dynamics' curvature (one more QP, the
+            same matrices; Wächter & Biegler 2006, §2.4) before backtracking:
+            without it the filter cuts such steps to α = 1/2, 1/4 for many
+            iterations (the Maratos effect; docs/exact_hessian.md, session 13).
     """
 
     max_iterations: int = 100
@@ -94,6 +100,7 @@ class SQPSettings:
     indefinite: str = "gauss-newton"
     gauss_newton_start: int = 0
     low_margin: bool = True
+    second_order_correction: bool = True
 
     def __post_init__(self) -> None:
         if self.indefinite not in INDEFINITE:
@@ -121,10 +128,11 @@ class SQPSettings:
                 "gauss_newton_start",
                 f"must be an integer >= 0, got {self.gauss_newton_start!r}",
             )
-        if not isinstance(self.low_margin, bool):
-            raise InvalidParameterError(
-                "low_margin", f"must be True or False, got {self.low_margin!r}"
-            )
+        for name in ("low_margin", "second_order_correction"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidParameterError(
+                    name, f"must be True or False, got {getattr(self, name)!r}"
+                )
         for name in ("tolerance", "step_tolerance", "alpha_min", "regularization"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
@@ -191,6 +199,7 @@ class IterationRecord:
     hessian: str = ""  # the Hessian this iteration's QP had (exact falls back to gauss-newton)
     lifted_stages: int = 0  # exact: stages whose reduced-Hessian pivot was lifted
     hessian_shift: float = 0.0  # exact, indefinite "shift": the δ of the δ I added
+    second_order_correction: bool = False  # the step taken was the corrected full step
 
 
 @dataclass
@@ -342,7 +351,7 @@ def solve_sqp(
 
         t2 = time.perf_counter()
         alpha = 1.0
-        accepted = False
+        accepted = corrected_step = False
         while alpha >= settings.alpha_min:
             trial = z + alpha * step
             trial_cost = problem.cost(trial)
@@ -350,6 +359,22 @@ def solve_sqp(
             if filt.acceptable(trial_cost, trial_violation):
                 accepted = True
                 break
+            if alpha == 1.0 and settings.second_order_correction and trial_violation >= violation:
+                soc_limit = None
+                if settings.time_budget is not None:
+                    soc_limit = settings.time_budget - (time.perf_counter() - start)
+                corrected = _second_order_correction(
+                    problem, backend, qp, trial, step, filt, soc_limit
+                )
+                if corrected is not None:
+                    trial, trial_cost, trial_violation, soc_res = corrected
+                    step = warm_step = trial - z
+                    soc_res.solve_time += res.solve_time
+                    soc_res.iterations += res.iterations
+                    res = soc_res
+                    corrected_step = True
+                    accepted = True
+                    break
             alpha *= settings.rho
         t3 = time.perf_counter()
         if not accepted:
@@ -374,6 +399,7 @@ def solve_sqp(
                 hessian=hessian,
                 lifted_stages=qp.lifted_stages,
                 hessian_shift=qp.hessian_shift,
+                second_order_correction=corrected_step,
             )
         )
         if violation < settings.tolerance and stationarity < settings.tolerance:
@@ -396,3 +422,26 @@ def solve_sqp(
         history=history,
         resume=SQPResume(filt.pairs(), hessian_shift, warm_step),
     )
+
+
+def _second_order_correction(problem, backend, qp, trial, step, filt, time_limit):
+    """The corrected full step's point where the full step's point was rejected.
+
+    Solves :meth:`TrajectoryProblem.correction_qp` (the same QP, the dynamics'
+    residual at the rejected point taken off its right side; warm-started at
+    the step, so the active set usually needs one correction) and returns
+    (point, cost, violation, QP result) when the filter accepts the corrected
+    point, else None (the line search then backtracks on the step).
+    """
+    if time_limit is not None and time_limit <= 0.0:
+        return None
+    soc_qp = problem.correction_qp(qp, trial)
+    res = backend.solve(soc_qp, step, None, time_limit)
+    if not res.found:
+        return None
+    res.multipliers = soc_qp.original_multipliers(res.step, res.multipliers)
+    corrected = qp.point + res.step
+    cost, violation = problem.cost(corrected), problem.violation(corrected)
+    if not filt.acceptable(cost, violation):
+        return None
+    return corrected, cost, violation, res

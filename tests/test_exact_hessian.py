@@ -16,7 +16,7 @@ from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.sqp import HESSIANS, SQPSettings, SQPStatus, solve_sqp
-from quad2d_sim.model import QuadrotorParams
+from quad2d_sim.model import QuadrotorParams, euler_step
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 from tests.qp_checks import dual_value, objective, stationarity_and_feasibility
 
@@ -139,6 +139,63 @@ def test_convexified_qp_has_the_exact_qps_solution_where_the_reduced_hessian_is_
     assert np.abs(d_conv - d_exact).max() < 1e-8 * (1 + np.abs(d_exact).max())
     mapped = qp.original_multipliers(d_conv, Multipliers(l_conv, np.zeros(0), np.zeros(n)))
     assert np.abs(mapped.eq - l_exact).max() < 1e-7 * (1 + np.abs(l_exact).max())
+
+
+def test_the_correction_qp_is_the_exact_qp_with_the_trial_points_residual_taken_off():
+    p, z, rng = horizon_problem(seed=2)
+    lam = Multipliers(3.0 * rng.normal(size=p.n_eq), np.zeros(0), np.zeros(p.n_z))
+    z[p.control_index] = np.clip(z[p.control_index], 1.0, 9.0)
+    qp = p.exact_qp(z, lam)
+    assert qp is not None and qp.lifted_stages == 0
+    trial = z + 0.2 * rng.normal(size=p.n_z)
+    soc = p.correction_qp(qp, trial)
+    b_soc = qp.b - p.constraints(trial)
+    assert np.abs(soc.b - b_soc).max() < 1e-12 * (1 + np.abs(b_soc).max())
+    A = qp.A.toarray()
+    n, ne = p.n_z, A.shape[0]
+
+    def step(H, g):
+        K = np.block([[H, A.T], [A, np.zeros((ne, ne))]])
+        return np.linalg.solve(K, np.r_[-g, b_soc])[:n]
+
+    # the rewrite's gradient depends on b: the corrected QP's must follow it
+    H_exact = dense_hessian(p, *p.exact_stage_hessians(z, lam.eq))
+    d_exact = step(H_exact, p.gradient(z))
+    assert np.abs(step(soc.P.toarray(), soc.g) - d_exact).max() < 1e-8 * (
+        1 + np.abs(d_exact).max()
+    )
+    assert np.abs(step(qp.P.toarray(), qp.g) - d_exact).max() > 1e-3  # (the old g would not do)
+    # a Gauss-Newton QP has no rewrite: only b changes
+    gn = p.qp(z)
+    soc_gn = p.correction_qp(gn, trial)
+    assert np.array_equal(soc_gn.g, gn.g) and np.abs(soc_gn.b - b_soc).max() < 1e-12 * (
+        1 + np.abs(b_soc).max()
+    )
+
+
+def test_the_corrected_step_leaves_a_residual_of_higher_order_than_the_steps():
+    p, z, rng = horizon_problem(seed=3)
+    x, u = p.split(z)
+    x[0] = p.x_init
+    for k in range(p.horizon):  # a feasible point: c(z) = 0, the QP's b = 0
+        x[k + 1] = euler_step(x[k], u[k], p.params)
+    z = p.pack(x, u)
+    qp = p.qp(z)
+    assert np.abs(qp.b).max() < 1e-12
+    A = qp.A.toarray()
+    n, ne = p.n_z, A.shape[0]
+    K = np.block([[np.diag(p.hessian_diag), A.T], [A, np.zeros((ne, ne))]])
+    d = np.linalg.solve(K, np.r_[-qp.g, qp.b])[:n]  # tangent to the dynamics
+    ratios = []
+    for scale in (0.2, 0.1, 0.05):
+        trial = z + scale * d
+        soc = p.correction_qp(replace(qp, g=-K[:n, :n] @ (scale * d)), trial)
+        d_c = np.linalg.solve(K, np.r_[-soc.g, soc.b])[:n]
+        left_full = np.abs(p.constraints(trial)).sum()  # O(scale²)
+        left_corrected = np.abs(p.constraints(z + d_c)).sum()  # O(scale³)
+        ratios.append(left_corrected / left_full)
+    assert ratios[0] < 0.5
+    assert ratios[1] < 0.6 * ratios[0] and ratios[2] < 0.6 * ratios[1], ratios
 
 
 def test_regularized_reduced_hessian_is_pd_where_the_exact_one_is_not():

@@ -245,5 +245,6 @@ def test_the_node_defaults_build_the_controllers_default_sqp():
 
     values = {s.name: s.default for s in mpc_param_specs()}
     assert build_ticker(values).controller.config.sqp == MPCConfig().sqp
-    lift = build_ticker(values | {"indefinite": "lift"}).controller.config.sqp
-    assert lift.indefinite == "lift"
+    other = {"indefinite": "lift", "second_order_correction": False}
+    changed = build_ticker(values | other).controller.config.sqp
+    assert (changed.indefinite, changed.second_order_correction) == ("lift", False)

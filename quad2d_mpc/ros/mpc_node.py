@@ -157,6 +157,12 @@ def mpc_param_specs() -> list[ParamSpec]:
             choices=INDEFINITE,
         ),
         ParamSpec(
+            "second_order_correction",
+            d.sqp.second_order_correction,
+            "where the filter rejects a full step, try it corrected for the dynamics' curvature "
+            "(one more QP) before backtracking",
+        ),
+        ParamSpec(
             "line_search_rho", d.sqp.rho, "step reduction factor of the line search", 1e-3, 0.999
         ),
         ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
@@ -272,6 +278,7 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
         alpha_min=values["line_search_alpha_min"],
         hessian=values["hessian"],
         indefinite=values["indefinite"],
+        second_order_correction=values["second_order_correction"],
     )
     config = MPCConfig(
         values["horizon"],
