@@ -32,7 +32,7 @@ from quad2d_sim.simulation import disturbance_schedule
 TIMED = (
     (mpc_module, "solve_sqp", "solve_sqp (the whole SQP of a tick)"),
     (active_set.ActiveSetBackend, "solve", "  QP: active set, all corrections"),
-    (active_set, "block_correction", "    compiled block correction (per call)"),
+    (active_set, "block_pdas_solve", "    compiled active-set loop (per QP)"),
     (active_set.ActiveSetBackend, "_to_fallback", "    PIQP fallback"),
     (ocp.TrajectoryProblem, "exact_qp", "  exact QP assembly"),
     (ocp, "riccati_convexify", "    compiled Riccati convexification"),

@@ -363,6 +363,7 @@ def warm_up() -> None:
         np.zeros((n + 1, NZ)),
         np.zeros((n + 1, NX)),
         np.zeros((n + 1, NZ)),
+        new_stage_cache(n + 1),
     )
 
 
@@ -456,7 +457,79 @@ def _s_solve(lf, lo, r):
 
 
 @njit(cache=True)
-def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resid):
+def new_stage_cache(nb):
+    """The per-stage factors :func:`block_kkt_solve` keeps between calls on one QP:
+    ``(d, md, mdm, free, extra, valid)``; all stages invalid."""
+    return (
+        np.zeros((nb, NZ, NZ)),
+        np.zeros((nb, NX, NZ)),
+        np.zeros((nb, NX, NX)),
+        np.zeros((nb, NZ), dtype=np.bool_),
+        np.zeros((nb, NZ)),
+        np.zeros(nb, dtype=np.bool_),
+    )
+
+
+@njit(cache=True)
+def _stage_inverse(hb0, extra, free, ad, bd, j, d, md, mdm):
+    """D_j (the inverse of stage j's free block, zero elsewhere), M_j D_j and the lower
+    triangle of M_j D_j M_jᵀ (M_j = [A_j B_j]; the last stage has no M); False if not PD."""
+    hl = np.empty((NZ, NZ))
+    col = np.empty(NZ)
+    idx = np.empty(NZ, dtype=np.int64)
+    nf = 0
+    for i in range(NZ):
+        if free[j, i]:
+            idx[nf] = i
+            nf += 1
+    for a in range(nf):
+        for c in range(nf):
+            hl[a, c] = hb0[j, idx[a], idx[c]]
+        hl[a, a] += extra[j, idx[a]]
+    if not _chol(hl, nf):
+        return False
+    for a in range(NZ):
+        for c in range(NZ):
+            d[j, a, c] = 0.0
+    for c in range(nf):
+        # column c of (L Lᵀ)⁻¹: L y = e_c is zero above row c
+        for a in range(nf):
+            col[a] = 0.0
+        col[c] = 1.0 / hl[c, c]
+        for a in range(c + 1, nf):
+            s = 0.0
+            for q in range(c, a):
+                s -= hl[a, q] * col[q]
+            col[a] = s / hl[a, a]
+        for a in range(nf - 1, -1, -1):
+            s = col[a]
+            for q in range(a + 1, nf):
+                s -= hl[q, a] * col[q]
+            col[a] = s / hl[a, a]
+        for a in range(nf):
+            d[j, idx[a], idx[c]] = col[a]
+    if j < ad.shape[0]:
+        for a in range(NX):
+            for c in range(NZ):
+                s = 0.0
+                for q in range(NX):
+                    s += ad[j, a, q] * d[j, q, c]
+                for q in range(NU):
+                    s += bd[j, a, q] * d[j, NX + q, c]
+                md[j, a, c] = s
+        for a in range(NX):
+            for c in range(a + 1):
+                s = 0.0
+                for q in range(NX):
+                    s += md[j, a, q] * ad[j, c, q]
+                for q in range(NU):
+                    s += md[j, a, NX + q] * bd[j, c, q]
+                mdm[j, a, c] = s
+    return True
+
+
+@njit(cache=True)
+def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resid, cache):
     """The equality-constrained QP with full (x_k, u_k) blocks, by the range-space method.
 
     ``hb0`` (N+1, 8, 8) the QP's blocks (the last one's controls are dummies,
@@ -468,50 +541,30 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
     refinement.  Writes ``step`` (N+1, 8), ``lam`` (N+1, 6) and ``resid``
     ``hb0 step + g_qp + Aᵀλ`` (the QP's own stationarity, before the bounds'
     and inequalities' multipliers); False when a block or S is not positive
-    definite.
+    definite.  ``cache`` (:func:`new_stage_cache`, for this QP's ``hb0``):
+    a stage whose free set and extra curvature are those of its last call
+    keeps its D_j (an active-set correction changes a few stages).
     """
     nb = hb0.shape[0]
-    hb = hb0.copy()
+    d, md, mdm, c_free, c_extra, c_valid = cache
     for j in range(nb):
+        same = c_valid[j]
         for i in range(NZ):
-            hb[j, i, i] += extra[j, i]
-    d = np.zeros((nb, NZ, NZ))
-    hl = np.empty((NZ, NZ))
-    col = np.empty(NZ)
-    idx = np.empty(NZ, dtype=np.int64)
-    for j in range(nb):
-        nf = 0
-        for i in range(NZ):
-            if free[j, i]:
-                idx[nf] = i
-                nf += 1
-        for a in range(nf):
-            for c in range(nf):
-                hl[a, c] = hb[j, idx[a], idx[c]]
-        if not _chol(hl, nf):
+            if c_free[j, i] != free[j, i] or c_extra[j, i] != extra[j, i]:
+                same = False
+        if same:
+            continue
+        c_valid[j] = False
+        if not _stage_inverse(hb0, extra, free, ad, bd, j, d, md, mdm):
             return False
-        for c in range(nf):
-            # column c of (L Lᵀ)⁻¹: L y = e_c is zero above row c
-            for a in range(nf):
-                col[a] = 0.0
-            col[c] = 1.0 / hl[c, c]
-            for a in range(c + 1, nf):
-                s = 0.0
-                for q in range(c, a):
-                    s -= hl[a, q] * col[q]
-                col[a] = s / hl[a, a]
-            for a in range(nf - 1, -1, -1):
-                s = col[a]
-                for q in range(a + 1, nf):
-                    s -= hl[q, a] * col[q]
-                col[a] = s / hl[a, a]
-            for a in range(nf):
-                d[j, idx[a], idx[c]] = col[a]
+        for i in range(NZ):
+            c_free[j, i] = free[j, i]
+            c_extra[j, i] = extra[j, i]
+        c_valid[j] = True
     # S's blocks, factored as they come: L_jj L_jjᵀ = S_jj - L_j,j-1 L_j,j-1ᵀ, with
     # S_jj = D_j[:6, :6] + M_(j-1) D_(j-1) M_(j-1)ᵀ and S_j+1,j = -M_j D_j[:, :6]
     lf = np.zeros((nb, NX, NX))
     lo = np.zeros((nb, NX, NX))  # lo[j] = L_{j+1, j}
-    md = np.empty((NX, NZ))  # M_(j-1) D_(j-1), from the stage before
     for j in range(nb):
         for a in range(NX):
             for c in range(NX):
@@ -519,32 +572,16 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
         if j > 0:  # the lower triangle only: _chol reads no other
             for a in range(NX):
                 for c in range(a + 1):
-                    s = 0.0
+                    s = mdm[j - 1, a, c]
                     for q in range(NX):
-                        s += md[a, q] * ad[j - 1, c, q]
-                    for q in range(NU):
-                        s += md[a, NX + q] * bd[j - 1, c, q]
+                        s -= lo[j - 1, a, q] * lo[j - 1, c, q]
                     lf[j, a, c] += s
-            for a in range(NX):
-                for c in range(a + 1):
-                    s = 0.0
-                    for q in range(NX):
-                        s += lo[j - 1, a, q] * lo[j - 1, c, q]
-                    lf[j, a, c] -= s
         if not _chol(lf[j], NX):
             return False
         if j < nb - 1:
-            for a in range(NX):
-                for c in range(NZ):
-                    s = 0.0
-                    for q in range(NX):
-                        s += ad[j, a, q] * d[j, q, c]
-                    for q in range(NU):
-                        s += bd[j, a, q] * d[j, NX + q, c]
-                    md[a, c] = s
             for a in range(NX):  # row a of lo[j] solves L_jj x = row, forward
                 for c in range(NX):
-                    s = -md[a, c]
+                    s = -md[j, a, c]
                     for q in range(c):
                         s -= lo[j, a, q] * lf[j, c, q]
                     lo[j, a, c] = s / lf[j, c, c]
@@ -554,7 +591,9 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
             s = g[j, a]
             for c in range(NZ):
                 if not free[j, c]:
-                    s += hb[j, a, c] * fixed[j, c]
+                    s += hb0[j, a, c] * fixed[j, c]
+            if not free[j, a]:
+                s += extra[j, a] * fixed[j, a]
             g_eff[j, a] = s
     v = np.empty((nb, NZ))
     r = np.empty((nb, NX))
@@ -600,9 +639,9 @@ def block_kkt_solve(hb0, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resi
             for j in range(nb):
                 for a in range(NZ):
                     if free[j, a]:
-                        s = g[j, a] + at[j, a]
+                        s = g[j, a] + at[j, a] + extra[j, a] * step[j, a]
                         for c in range(NZ):
-                            s += hb[j, a, c] * step[j, c]
+                            s += hb0[j, a, c] * step[j, c]
                         rd[j, a] = s
                     else:
                         rd[j, a] = 0.0

@@ -40,6 +40,7 @@ import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from quad2d_mpc.dynamics_kernels import add_jacobian_transpose_product, jacobian_product
+from quad2d_mpc.newton import new_stage_cache
 from quad2d_mpc.ocp import jacobian_pattern
 from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, there
     ABOVE,
@@ -47,11 +48,15 @@ from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, th
     AT_LOWER,
     AT_UPPER,
     BELOW,
-    FAILED,
+    BOUND_FLUX,
+    EQUALITY_FAILED,
+    FACTOR_FAILED,
+    FLOOR_FLUX,
     FREE,
+    NOT_SETTLED,
     PRIMAL_MARGIN,
-    SETTLED,
-    block_correction,
+    SOLVED,
+    block_pdas_solve,
     deepest_of_runs,
 )
 from quad2d_mpc.qp.piqp_backend import PiqpBackend
@@ -69,6 +74,11 @@ EMPTY = np.zeros(0)
 
 # Accepted residual of A d = b, times (1 + max |b|); a well-posed active set gives ~1e-12.
 EQUALITY_TOLERANCE = 1e-8
+
+
+def _limit(changes: int | None) -> int:
+    """An in-flux limit for the compiled loop (-1: none)."""
+    return -1 if changes is None else int(changes)
 
 
 class ActiveSetBackend:
@@ -256,6 +266,8 @@ class ActiveSetBackend:
             self._altitude_state = np.zeros(self._slack.size, dtype=np.int64)
 
         prepared = self._prepare(qp)
+        if prepared["blocks"] is not None:
+            return self._solve_blocks(qp, prepared, start, warm_step, warm_multipliers, time_limit)
         self._visited = {self._bound_state.tobytes() + self._altitude_state.tobytes()}
         self._single_change = False
         # the states before the first correction, for the in-flux rules
@@ -269,15 +281,6 @@ class ActiveSetBackend:
                 continue
             if solved is None:  # S not positive definite: let the IPM decide
                 self.fallback_reason = "banded factorization failed"
-                if qp.stage_hessians is not None:
-                    # a convexified exact-Hessian QP this ill-conditioned costs PIQP its
-                    # iteration cap; the SQP's Gauss-Newton retry is the cheaper way on
-                    self._bound_state = None
-                    self._altitude_state = None
-                    return QPResult(
-                        False, None, None, self.fallback_reason,
-                        time.perf_counter() - start, iteration,
-                    )  # fmt: skip
                 break
             step, multipliers, changed = solved
             if not changed and not self._satisfies_equalities(qp, step, prepared):
@@ -302,6 +305,58 @@ class ActiveSetBackend:
             self.fallback_reason = f"active set not settled in {self.max_iterations} corrections"
         self._bound_state = None
         self._altitude_state = None
+        return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
+
+    def _solve_blocks(self, qp, prep, start, warm_step, warm_multipliers, time_limit):
+        """:meth:`solve` for full stage blocks: the whole active-set loop in one
+        compiled call (:func:`~quad2d_mpc.qp.block_pdas.block_pdas_solve`)."""
+        w = prep["work"]
+        nbd, na = self._bounded.size, self._slack.size
+        rows = self.max_iterations + 1
+        info = np.zeros(3, dtype=np.int64)
+        code = block_pdas_solve(
+            prep["blocks"], prep["g_blocks"].reshape(-1, STAGE_DIM), prep["ad"], prep["bd"],
+            prep["b_blocks"], prep["lb_blocks"], prep["ub_blocks"], self._bounded,
+            self._bound_state, self._alt_py, prep.get("floor", EMPTY), prep.get("s_lb", EMPTY),
+            prep.get("p_s", EMPTY), prep.get("g_s", EMPTY), self._altitude_state, prep["tol"],
+            w["step"], w["lam"], w["resid"], w["nu_b"], w["mu"], w["d_s"], w["nu_s"],
+            w["new_b"], w["new_a"], w["single"], w["cache"], self.max_iterations,
+            _limit(self.floor_changes_to_fallback), _limit(self.bound_changes_to_fallback),
+            EQUALITY_TOLERANCE, np.empty((rows, nbd), dtype=np.int64),
+            np.empty((rows, na), dtype=np.int64), info,
+        )  # fmt: skip
+        corrections, moved = int(info[0]), int(info[1])
+        self._single_change = bool(info[2])
+        if code == SOLVED:
+            self.fallback_reason = ""
+            n_y = qp.layout.n_y
+            step = np.empty(qp.g.size)
+            step[:n_y] = w["step"].reshape(-1)[:n_y]
+            box = np.zeros(qp.g.size)
+            box[self._bounded] = w["nu_b"]
+            if na:
+                step[self._slack] = w["d_s"]
+                box[self._slack] = w["nu_s"]
+            multipliers = Multipliers(w["lam"].reshape(-1).copy(), w["mu"].copy(), box)
+            return QPResult(
+                True, step, multipliers, "solved", time.perf_counter() - start, corrections,
+                {"fallback": False},
+            )  # fmt: skip
+        self._bound_state = None
+        self._altitude_state = None
+        if code == FACTOR_FAILED:
+            # a convexified exact-Hessian QP this ill-conditioned costs PIQP its
+            # iteration cap; the SQP's Gauss-Newton retry is the cheaper way on
+            self.fallback_reason = "banded factorization failed"
+            return QPResult(
+                False, None, None, self.fallback_reason, time.perf_counter() - start, corrections
+            )
+        self.fallback_reason = {
+            EQUALITY_FAILED: "equality residual too large (QP infeasible?)",
+            FLOOR_FLUX: f"{moved} altitude pairs moved in the first correction",
+            BOUND_FLUX: f"{moved} bounds moved in the first correction",
+            NOT_SETTLED: f"active set not settled in {self.max_iterations} corrections",
+        }[code]
         return self._to_fallback(qp, warm_step, warm_multipliers, time_limit)
 
     def _in_flux(self, altitude_before: np.ndarray, bounds_before: np.ndarray) -> bool:
@@ -371,6 +426,7 @@ class ActiveSetBackend:
                 padded[:n_y] = bound[:n_y]
                 prep[name] = padded.reshape(n_stages + 1, STAGE_DIM)
             prep["work"] = self._block_work(n_stages + 1)
+            prep["work"]["cache"][-1][:] = False  # new blocks: no stage factor carries over
         else:
             a, b = self._diag_ab
             # S_jj's upper entries are linear in the stage's inverse curvatures:
@@ -403,6 +459,7 @@ class ActiveSetBackend:
                 "new_b": np.zeros(nbd, dtype=np.int64),
                 "new_a": np.zeros(na, dtype=np.int64),
                 "single": np.zeros(3, dtype=np.int64),
+                "cache": new_stage_cache(nb),
             }
             self._work = work
         return work
@@ -412,8 +469,6 @@ class ActiveSetBackend:
 
         Returns (step, multipliers, changed) or None when the factorization fails.
         """
-        if prep["blocks"] is not None:
-            return self._block_correction(qp, prep)
         h = qp.hessian_diag
         g = qp.g.copy()
         curvature = h.copy()
@@ -481,49 +536,6 @@ class ActiveSetBackend:
             dual.append((1, np.where(at, nu_s, -np.inf), BELOW, tol))
         changed = self._correct(primal, dual)
         return step, Multipliers(lam, mu, box), changed
-
-    def _block_correction(self, qp: QPData, prep: dict):
-        """:meth:`_solve_active_set` for full stage blocks, in one compiled call."""
-        w = prep["work"]
-        slack = self._slack
-        n_y = qp.layout.n_y
-        code = block_correction(
-            prep["blocks"], prep["g_blocks"].reshape(-1, STAGE_DIM), prep["ad"], prep["bd"],
-            prep["b_blocks"], prep["lb_blocks"], prep["ub_blocks"], self._bounded,
-            self._bound_state, self._alt_py, prep.get("floor", EMPTY), prep.get("s_lb", EMPTY),
-            prep.get("p_s", EMPTY), prep.get("g_s", EMPTY), self._altitude_state, prep["tol"],
-            w["step"], w["lam"], w["resid"], w["nu_b"], w["mu"], w["d_s"], w["nu_s"],
-            w["new_b"], w["new_a"], w["single"],
-        )  # fmt: skip
-        if code == FAILED:
-            return None
-        step = np.empty(qp.g.size)
-        step[:n_y] = w["step"].reshape(-1)[:n_y]
-        box = np.zeros(qp.g.size)
-        box[self._bounded] = w["nu_b"]
-        if slack.size:
-            step[slack] = w["d_s"]
-            box[slack] = w["nu_s"]
-        multipliers = Multipliers(w["lam"].reshape(-1).copy(), w["mu"].copy(), box)
-        changed = self._take_correction(code != SETTLED, w)
-        return step, multipliers, changed
-
-    def _take_correction(self, any_change: bool, w: dict) -> bool:
-        """The compiled path's :meth:`_correct`: all at once, or one at a time once they cycle."""
-        if not self._single_change:
-            if not any_change:
-                return False
-            key = w["new_b"].tobytes() + w["new_a"].tobytes()
-            if key not in self._visited:
-                self._visited.add(key)
-                self._bound_state, self._altitude_state = w["new_b"].copy(), w["new_a"].copy()
-                return True
-            self._single_change = True
-        kind, index, target = (int(v) for v in w["single"])
-        if kind < 0:
-            return False
-        (self._bound_state, self._altitude_state)[kind][index] = target
-        return True
 
     def _diagonal_solve(self, qp, prep, h, curvature, g, step, free):
         """The equality-constrained solve with a diagonal Hessian ``curvature``.

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from quad2d_mpc.newton import NX, NZ, block_kkt_solve, njit
+from quad2d_mpc.newton import NX, NZ, _apply_a, block_kkt_solve, new_stage_cache, njit
 from quad2d_mpc.newton import warm_up as newton_warm_up
 
 # States of a bound and of a soft-altitude pair (active_set.py takes them from here)
@@ -113,6 +113,7 @@ def block_correction(
     new_bstate,
     new_astate,
     single,
+    cache,
 ):
     """Solve for the current states, then propose their corrections.
 
@@ -130,8 +131,10 @@ def block_correction(
     multiplier, slack step and slack-bound multiplier; ``new_bstate`` and
     ``new_astate`` every correction at once, and ``single`` = (kind, index,
     state) of the single worst one (kind 0 a bound, 1 an altitude pair, -1
-    none).  Returns FAILED (a block or S not positive definite), SETTLED (the
-    all-at-once correction changes nothing) or CHANGED.
+    none).  ``cache``: :func:`~quad2d_mpc.newton.new_stage_cache` for this
+    QP, carried from one correction to the next.  Returns FAILED (a block or S
+    not positive definite), SETTLED (the all-at-once correction changes
+    nothing) or CHANGED.
     """
     nb = hb.shape[0]
     extra = np.zeros((nb, NZ))
@@ -158,7 +161,7 @@ def block_correction(
         elif astate[i] == AT:
             ff[j] = False
             fx[j] = floor[i] - s_lb[i]
-    if not block_kkt_solve(hb, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resid):
+    if not block_kkt_solve(hb, extra, free, fixed, g, g_qp, ad, bd, b, step, lam, resid, cache):
         return FAILED
     sf, rf = step.reshape(-1), resid.reshape(-1)
 
@@ -255,6 +258,129 @@ def block_correction(
     return SETTLED
 
 
+# Outcomes of block_pdas_solve
+SOLVED, FACTOR_FAILED, EQUALITY_FAILED, FLOOR_FLUX, BOUND_FLUX, NOT_SETTLED = range(6)
+
+
+@njit(cache=True)
+def _seen(hist_b, hist_a, n_seen, new_b, new_a):
+    """Whether (new_b, new_a) is one of the first ``n_seen`` rows of the history."""
+    for r in range(n_seen):
+        same = True
+        for i in range(new_b.shape[0]):
+            if hist_b[r, i] != new_b[i]:
+                same = False
+                break
+        if same:
+            for i in range(new_a.shape[0]):
+                if hist_a[r, i] != new_a[i]:
+                    same = False
+                    break
+        if same:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _equalities_hold(step, ad, bd, b, tol):
+    """``max |A d - b| <= tol (1 + max |b|)`` for the padded block step."""
+    r = np.empty(b.shape)
+    _apply_a(step, ad, bd, r)
+    worst = 0.0
+    scale = 0.0
+    for j in range(b.shape[0]):
+        for i in range(NX):
+            worst = max(worst, abs(r[j, i] - b[j, i]))
+            scale = max(scale, abs(b[j, i]))
+    return worst <= tol * (1.0 + scale)
+
+
+@njit(cache=True)
+def block_pdas_solve(
+    hb, g_qp, ad, bd, b, lb, ub, bounded, bstate, alt_py, floor, s_lb, p_s, g_s, astate, tol,
+    step, lam, resid, nu_b, mu, d_s, nu_s, new_bstate, new_astate, single, cache,
+    max_corrections, floor_limit, bound_limit, equality_tol, hist_b, hist_a, info,
+):  # fmt: skip
+    """The whole active-set solve of one block QP: :func:`block_correction` until the
+    states settle, in one call.
+
+    The corrections are taken all at once until they come back to states seen
+    in this solve (``hist_b``/``hist_a``, at least ``max_corrections + 1``
+    rows), then one at a time.  A factorization that fails with floor pins
+    turns them into BELOW (pinning py at many steps can make S singular) and
+    goes on.  ``bstate``/``astate`` are updated in place.  ``floor_limit`` /
+    ``bound_limit``: a first correction that moves at least this many altitude
+    pairs / bounds ends the solve (-1: no limit).  Writes ``info`` = (corrections,
+    pairs or bounds moved by the first, 1 if it went one at a time) and returns
+    one of SOLVED (the outputs hold the settled solution), FACTOR_FAILED,
+    EQUALITY_FAILED (settled but ``A d = b`` missed), FLOOR_FLUX, BOUND_FLUX or
+    NOT_SETTLED.
+    """
+    nbd, na = bstate.shape[0], astate.shape[0]
+    first_b, first_a = bstate.copy(), astate.copy()
+    for i in range(nbd):
+        hist_b[0, i] = bstate[i]
+    for i in range(na):
+        hist_a[0, i] = astate[i]
+    n_seen = 1
+    one_at_a_time = False
+    info[0], info[1], info[2] = 0, 0, 0
+    for iteration in range(1, max_corrections + 1):
+        info[0] = iteration
+        code = block_correction(
+            hb, g_qp, ad, bd, b, lb, ub, bounded, bstate, alt_py, floor, s_lb, p_s, g_s,
+            astate, tol, step, lam, resid, nu_b, mu, d_s, nu_s, new_bstate, new_astate,
+            single, cache,
+        )  # fmt: skip
+        if code == FAILED:
+            pinned = False
+            for i in range(na):
+                if astate[i] == AT:
+                    astate[i] = BELOW
+                    pinned = True
+            if pinned:
+                continue
+            return FACTOR_FAILED
+        changed = False
+        if not one_at_a_time and code != SETTLED:
+            if not _seen(hist_b, hist_a, n_seen, new_bstate, new_astate):
+                for i in range(nbd):
+                    bstate[i] = hist_b[n_seen, i] = new_bstate[i]
+                for i in range(na):
+                    astate[i] = hist_a[n_seen, i] = new_astate[i]
+                n_seen += 1
+                changed = True
+            else:
+                one_at_a_time = True
+                info[2] = 1
+        if one_at_a_time and not changed and single[0] >= 0:
+            if single[0] == 0:
+                bstate[single[1]] = single[2]
+            else:
+                astate[single[1]] = single[2]
+            changed = True
+        if not changed and not _equalities_hold(step, ad, bd, b, equality_tol):
+            return EQUALITY_FAILED
+        if iteration == 1:
+            moved_a = 0
+            for i in range(na):
+                if astate[i] != first_a[i]:
+                    moved_a += 1
+            moved_b = 0
+            for i in range(nbd):
+                if bstate[i] != first_b[i]:
+                    moved_b += 1
+            if floor_limit >= 0 and moved_a >= floor_limit:
+                info[1] = moved_a
+                return FLOOR_FLUX
+            if bound_limit >= 0 and moved_b >= bound_limit:
+                info[1] = moved_b
+                return BOUND_FLUX
+        if not changed:
+            return SOLVED
+    return NOT_SETTLED
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel of the exact-Hessian path."""
     newton_warm_up()
@@ -264,9 +390,11 @@ def warm_up() -> None:
     ad = np.tile(np.eye(NX), (nb - 1, 1, 1))
     bd = np.zeros((nb - 1, NX, NZ - NX))
     vec, idx = np.zeros(1), np.zeros(1, dtype=np.int64)
-    block_correction(
+    block_pdas_solve(
         hb, np.ones((nb, NZ)), ad, bd, np.zeros((nb, NX)), -np.ones((nb, NZ)), np.ones((nb, NZ)),
         idx, idx.copy(), idx + 2, vec, vec, vec, vec, idx.copy(), 1e-10,
         np.zeros((nb, NZ)), np.zeros((nb, NX)), np.zeros((nb, NZ)), vec.copy(), vec.copy(),
         vec.copy(), vec.copy(), idx.copy(), idx.copy(), np.zeros(3, dtype=np.int64),
+        new_stage_cache(nb), 3, -1, -1, 1e-8, np.zeros((4, 1), dtype=np.int64),
+        np.zeros((4, 1), dtype=np.int64), np.zeros(3, dtype=np.int64),
     )  # fmt: skip
