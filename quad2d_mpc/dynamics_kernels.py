@@ -29,6 +29,18 @@ def model_constants(params: QuadrotorParams) -> np.ndarray:
 
 
 @njit(cache=True)
+def same_values(a, b):
+    """Whether the 1-D arrays ``a`` and ``b`` hold the same values (``np.array_equal``
+    without its per-call overhead, for the caches keyed by a point)."""
+    if a.shape[0] != b.shape[0]:
+        return False
+    for i in range(a.shape[0]):
+        if a[i] != b[i]:
+            return False
+    return True
+
+
+@njit(cache=True)
 def euler_residuals(z, x_init, n_steps, consts, out):
     """``c(z)`` into ``out`` (N+1, 6): ``x0 - x_init``, then ``x(k+1) - x(k) - dt f(x(k), u(k))``.
 
@@ -189,4 +201,5 @@ def warm_up() -> None:
     jacobian_product(z, ad, bd, np.empty(NX * (n + 1)))
     cols = np.array([NZ * n + PY], dtype=np.int64)
     c.flags.writeable = False  # as TrajectoryProblem.constraints returns it
+    same_values(z, z.copy())
     bound_and_row_violation(z, c, z - 1.0, z + 1.0, cols, cols + 1, 0.0)

@@ -34,6 +34,7 @@ from quad2d_mpc.dynamics_kernels import (
     euler_step_into,
     jacobian_csc_values,
     model_constants,
+    same_values,
 )
 from quad2d_mpc.newton import (
     CONVEXIFY_SHIFT,
@@ -288,8 +289,8 @@ class TrajectoryProblem:
         cached = self._constraints_at
         if (
             cached is not None
-            and np.array_equal(cached[1], self.x_init)
-            and np.array_equal(cached[0], z)
+            and same_values(cached[1], self.x_init)
+            and same_values(cached[0], z)
         ):
             return cached[2]
         c = np.empty((self.horizon + 1, STATE_DIM))
@@ -331,7 +332,7 @@ class TrajectoryProblem:
         new matrix: a QPData kept from an earlier call stays consistent with
         its own stage Jacobians.
         """
-        if self._jacobian_at is not None and np.array_equal(self._jacobian_at, z):
+        if self._jacobian_at is not None and same_values(self._jacobian_at, z):
             return self.A_eq
         self._jacobian_at = np.array(z, copy=True)
         N = self.horizon
