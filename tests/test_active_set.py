@@ -10,7 +10,7 @@ from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_backend
 from quad2d_mpc.qp import PiqpBackend, make_backend
-from quad2d_mpc.qp.active_set import ABOVE, AT, BELOW, ActiveSetBackend
+from quad2d_mpc.qp.active_set import ABOVE, AT, AT_LOWER, BELOW, FREE, ActiveSetBackend
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
@@ -381,3 +381,43 @@ def test_a_first_correction_that_moves_many_bounds_goes_to_the_fallback_at_once(
     assert fast.found and slow.found
     # both answers are PIQP's or the active set's: the same QP solution to PIQP's tolerance
     np.testing.assert_allclose(fast.step, slow.step, atol=1e-5)
+
+
+def test_stage_factors_kept_between_corrections_give_the_cold_solve():
+    """block_kkt_solve keeps a stage's inverse while its free set and curvature stay;
+    a correction on that cache must equal the same correction from a fresh one."""
+    from quad2d_mpc.newton import new_stage_cache
+    from quad2d_mpc.qp.block_pdas import block_correction
+
+    qp, warm = first_exact_qp_of_tick(44)
+    backend = ActiveSetBackend()
+    backend._setup(qp)
+    backend._states_from_multipliers(warm)
+    prep = backend._prepare(qp)
+    nb = prep["n_stages"] + 1
+
+    def correction(bstate, astate, cache):
+        w = {k: np.array(v, copy=True) for k, v in prep["work"].items() if k != "cache"}
+        block_correction(
+            prep["blocks"], prep["g_blocks"].reshape(-1, 8), prep["ad"], prep["bd"],
+            prep["b_blocks"], prep["lb_blocks"], prep["ub_blocks"], backend._bounded,
+            bstate, backend._alt_py, prep["floor"], prep["s_lb"], prep["p_s"], prep["g_s"],
+            astate, prep["tol"], w["step"], w["lam"], w["resid"], w["nu_b"], w["mu"],
+            w["d_s"], w["nu_s"], w["new_b"], w["new_a"], w["single"], cache,
+        )  # fmt: skip
+        return w
+
+    warm_cache = new_stage_cache(nb)
+    bstate, astate = backend._bound_state.copy(), backend._altitude_state.copy()
+    correction(bstate, astate, warm_cache)
+    assert warm_cache[-1].all()  # every stage's factors kept
+    flipped = bstate.copy()
+    flipped[0] = AT_LOWER if flipped[0] == FREE else FREE  # one stage's free set changes
+    below = astate.copy()
+    assert below[0] == ABOVE
+    below[0] = BELOW  # and one free py gets the slack's curvature (its free set stays)
+    kept = correction(flipped, below, warm_cache)
+    cold = correction(flipped, below, new_stage_cache(nb))
+    for name in ("step", "lam", "resid", "nu_b", "mu", "new_b", "new_a"):
+        np.testing.assert_array_equal(kept[name], cold[name], err_msg=name)
+    assert np.abs(kept["step"] - correction(bstate, astate, new_stage_cache(nb))["step"]).max() > 0
