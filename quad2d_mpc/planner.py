@@ -80,16 +80,16 @@ def plan_settings(solver: str) -> SQPSettings:
     (from y = 0 the exact Hessian alone ends at the minimum that stops), and an
     indefinite iteration shifted (Ipopt's inertia correction, 36 iterations to the
     loop optimum with the active set) or, with the other solvers, the Gauss-Newton
-    QP for that iteration (78 iterations, faster with OSQP).  No second, lower
-    convexification margin: with it the active set takes 34 iterations, not 31, to
-    the same optimum (docs/exact_hessian.md, session 12)."""
+    QP for that iteration (78 iterations, faster with OSQP).  The second, lower
+    convexification margin and the second-order correction as in the MPC: 26 SQP
+    iterations to the loop optimum with the active set (docs/exact_hessian.md,
+    session 13)."""
     indefinite = "shift" if solver in SHIFT_SOLVERS else "gauss-newton"
     return SQPSettings(
         max_iterations=500,
         hessian="exact",
         gauss_newton_start=1,
         indefinite=indefinite,
-        low_margin=False,
     )
 
 
