@@ -368,7 +368,7 @@ def solve_sqp(
                 )
                 if corrected is not None:
                     trial, trial_cost, trial_violation, soc_res = corrected
-                    step = warm_step = trial - z
+                    step = warm_step = soc_res.step
                     soc_res.solve_time += res.solve_time
                     soc_res.iterations += res.iterations
                     res = soc_res
