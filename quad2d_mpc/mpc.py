@@ -371,7 +371,8 @@ class MPCController:
         reference = self._pose(x, step)
         settings = settings or self.config.sqp
         if self.config.mode == "rti":
-            settings = replace(settings, max_iterations=1)
+            # one QP per tick: no correction QP (its fresh filter takes the full step anyway)
+            settings = replace(settings, max_iterations=1, second_order_correction=False)
         prepared, self._prepared = self._prepared, None
         if prepared is not None and prepared.step != step:
             prepared = None

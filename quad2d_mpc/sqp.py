@@ -279,6 +279,7 @@ def solve_sqp(
     status = SQPStatus.MAX_ITERATIONS
     qp_status = "not run"
     warm_step = None
+    soc_failed = False  # the last correction QP failed (its backend may keep no active set)
     hessian_shift = 0.0  # the last δ of the inertia correction (0: none yet)
     if resume is not None:
         for pair in resume.filter_pairs:
@@ -312,15 +313,18 @@ def solve_sqp(
             qp = problem.qp(z, lam if hessian == "theta-curvature" else None)
         t1 = time.perf_counter()
         # Successive Gauss-Newton steps shrink geometrically with nearly the
-        # same direction: the last step is a good primal start for the QP.
-        res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
+        # same direction: the last step is a good primal start for the QP (the
+        # multipliers too, after a correction QP that failed and left no active set).
+        warm_duals = lam if warm_step is None or soc_failed else None
+        soc_failed = False
+        res = backend.solve(qp, warm_step, warm_duals, time_limit)
         if not res.found and hessian == "exact":
             # the defined fallback: a Gauss-Newton QP for this iteration
             hessian = "gauss-newton"
             qp = problem.qp(z)
             if settings.time_budget is not None:
                 time_limit = max(settings.time_budget - (time.perf_counter() - start), 1e-6)
-            res = backend.solve(qp, warm_step, lam if warm_step is None else None, time_limit)
+            res = backend.solve(qp, warm_step, warm_duals, time_limit)
         qp_status = res.status
         if res.found:
             res.multipliers = qp.original_multipliers(res.step, res.multipliers)
@@ -349,9 +353,11 @@ def solve_sqp(
             status = SQPStatus.CONVERGED
             break
 
+        main_qp_time = res.solve_time
         t2 = time.perf_counter()
         alpha = 1.0
         accepted = corrected_step = False
+        soc_qp_time = 0.0  # s, the correction QP's solve (counted as QP time)
         while alpha >= settings.alpha_min:
             trial = z + alpha * step
             trial_cost = problem.cost(trial)
@@ -363,13 +369,15 @@ def solve_sqp(
                 soc_limit = None
                 if settings.time_budget is not None:
                     soc_limit = settings.time_budget - (time.perf_counter() - start)
-                corrected = _second_order_correction(
+                corrected, soc_res = _second_order_correction(
                     problem, backend, qp, trial, step, filt, soc_limit
                 )
+                if soc_res is not None:
+                    soc_qp_time = soc_res.solve_time
+                    soc_failed = not soc_res.found
                 if corrected is not None:
-                    trial, trial_cost, trial_violation, soc_res = corrected
+                    trial, trial_cost, trial_violation = corrected
                     step = warm_step = soc_res.step
-                    soc_res.solve_time += res.solve_time
                     soc_res.iterations += res.iterations
                     res = soc_res
                     corrected_step = True
@@ -392,10 +400,10 @@ def solve_sqp(
                 violation=violation,
                 stationarity=stationarity,
                 step_norm=step_norm,
-                qp_time=res.solve_time,
+                qp_time=main_qp_time + soc_qp_time,
                 qp_iterations=res.iterations,
                 assembly_time=t1 - t0,
-                line_search_time=t3 - t2,
+                line_search_time=t3 - t2 - soc_qp_time,
                 hessian=hessian,
                 lifted_stages=qp.lifted_stages,
                 hessian_shift=qp.hessian_shift,
@@ -429,19 +437,20 @@ def _second_order_correction(problem, backend, qp, trial, step, filt, time_limit
 
     Solves :meth:`TrajectoryProblem.correction_qp` (the same QP, the dynamics'
     residual at the rejected point taken off its right side; warm-started at
-    the step, so the active set usually needs one correction) and returns
-    (point, cost, violation, QP result) when the filter accepts the corrected
-    point, else None (the line search then backtracks on the step).
+    the step, so the active set usually needs one correction).  Returns
+    ((point, cost, violation) or None when the QP fails or the filter rejects
+    the point: the line search then backtracks on the step, its QP result or
+    None when no time was left).
     """
     if time_limit is not None and time_limit <= 0.0:
-        return None
+        return None, None
     soc_qp = problem.correction_qp(qp, trial)
     res = backend.solve(soc_qp, step, None, time_limit)
     if not res.found:
-        return None
+        return None, res
     res.multipliers = soc_qp.original_multipliers(res.step, res.multipliers)
     corrected = qp.point + res.step
     cost, violation = problem.cost(corrected), problem.violation(corrected)
     if not filt.acceptable(cost, violation):
-        return None
-    return corrected, cost, violation, res
+        return None, res
+    return (corrected, cost, violation), res

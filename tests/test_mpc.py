@@ -149,3 +149,16 @@ def test_the_qp_fallbacks_workspaces_are_set_up_before_the_first_tick():
     run = run_closed_loop(controller, np.zeros(6), 30, disturbance_schedule(30, 3))
     assert controller.backend.fallbacks > 0 and run.converged.all()
     assert CountingPiqp.setups == 2
+
+
+def test_the_node_defaults_build_the_controllers_default_sqp():
+    # the node once built SQPSettings field by field and ran Gauss-Newton steps where
+    # the offline MPC shifts the Hessian: one source of defaults, checked
+    pytest.importorskip("rclpy")  # (no DDS: the ticker is built, no node)
+    from quad2d_mpc.ros.mpc_node import build_ticker, mpc_param_specs
+
+    values = {s.name: s.default for s in mpc_param_specs()}
+    assert build_ticker(values).controller.config.sqp == MPCConfig().sqp
+    other = {"indefinite": "lift", "second_order_correction": False}
+    changed = build_ticker(values | other).controller.config.sqp
+    assert (changed.indefinite, changed.second_order_correction) == ("lift", False)

@@ -236,15 +236,3 @@ def test_every_parameter_refuses_bad_values_at_start_and_at_run_time(node_cls, s
         finally:
             node.destroy_node()
 
-
-def test_the_node_defaults_build_the_controllers_default_sqp():
-    # the node once built SQPSettings field by field and ran Gauss-Newton steps where
-    # the offline MPC shifts the Hessian: one source of defaults, checked
-    from quad2d_mpc.mpc import MPCConfig
-    from quad2d_mpc.ros.mpc_node import build_ticker, mpc_param_specs
-
-    values = {s.name: s.default for s in mpc_param_specs()}
-    assert build_ticker(values).controller.config.sqp == MPCConfig().sqp
-    other = {"indefinite": "lift", "second_order_correction": False}
-    changed = build_ticker(values | other).controller.config.sqp
-    assert (changed.indefinite, changed.second_order_correction) == ("lift", False)
