@@ -50,7 +50,9 @@ def test_short_demo_records_and_reports(tmp_path):
     assert summary["complete"], c["problems"]
     assert summary["states"] == 61 and c["missing_state_steps"] == []
     # (realtime: a state the busy MPC skipped is no command; the machine is shared)
-    assert c["commands_recorded"] == c["commands_published"] == 61 - len(c["skipped_ticks"])
+    # (a re-sent state 0 gets its command again: repeated_answers, counted as published)
+    published = 61 - len(c["skipped_ticks"]) + c["repeated_answers"]
+    assert c["commands_recorded"] == c["commands_published"] == published
     assert len(c["skipped_ticks"]) <= 6, c["skipped_ticks"]  # speed is not the subject here
     assert summary["thrust_bound_violations"] == 0
     assert "report" in done.stdout and "RMSE" in done.stdout

@@ -176,6 +176,7 @@ def write_bag(
     sim_extra: dict | None = None,
     sim_mode: str = "lockstep",
     skipped: set[int] = frozenset(),
+    repeated: set[int] = frozenset(),
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
@@ -185,10 +186,12 @@ def write_bag(
     to an open bag, for several robots in one bag.  ``drop`` leaves out what a
     recorder would have missed: role ("state", "thrust", "push", "mpc") -> steps.
     ``sim_extra``: more values of the simulator's statuses, each a value or a
-    function of the step.
+    function of the step.  ``repeated``: steps whose command the MPC sends again
+    after its status (a re-sent state answered again), counted in ``repeated_answers``.
     """
     drop = drop or {}
     ticks = 0  # the MPC's count of commands published: it skips the ``skipped`` steps
+    repeats = 0
     ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
     own = writer is None
     if own:
@@ -236,11 +239,15 @@ def write_bag(
                     "not_converged": 1,
                     "cost": repr(100.0 + i),
                     "ticks": ticks,
+                    "repeated_answers": repeats,
                 }
                 level = 1 if run.solve_ms[i] > run.budget_ms else 0
                 put(
                     "/diagnostics", DIAG, diagnostics(mpc_full, level, values, stamp), wall + 50_000
                 )
+            if int(step) in repeated:
+                repeats += 1
+                put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 55_000)
         if int(step) % 25 == 0:
             sim_values = {"mode": sim_mode, "step": int(step), "clamped_commands": 1}
             # a push stamped j dt is applied after the step j -> j+1
@@ -658,6 +665,18 @@ def test_a_resent_state_that_differs_is_a_conflict(tmp_path, sim_run):
     mixed = read_run(tmp_path / "bag2")
     assert mixed.conflicting_states == 1
 
+
+
+def test_commands_sent_again_for_a_resent_state_count_as_published(tmp_path, sim_run):
+    """A realtime MPC answers a re-sent state 0 with its command again (its
+    repeated_answers counter): the bag then holds one command more than the ticks."""
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    write_bag(tmp_path / "bag", run, sim_mode="realtime", repeated={0})
+    summary = build_report(tmp_path / "bag", tmp_path / "report", animation=False)
+    c = summary.completeness
+    assert c["repeated_answers"] == 1
+    assert c["commands_recorded"] == c["commands_published"] == run.u.shape[0] + 1
+    assert c["problems"] == []
 
 @pytest.mark.parametrize(("outage", "problem"), [(24, False), (25, True)])
 def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_run, outage, problem):

@@ -50,11 +50,14 @@ class Completeness:
     conflicting_states: int  # stamps recorded twice with different states
     resent_states: int  # extra identical copies of a state (re-sends)
     commands_recorded: int
-    commands_published: int | None  # the MPC's ticks counter; None without its diagnostics
+    # the thrust messages the MPC sent: its ticks plus the commands it sent again for
+    # re-sent states (repeated_answers); None without its diagnostics
+    commands_published: int | None
     tick_statuses_recorded: int
     skipped_ticks: list[int]  # steps the MPC did not answer
     pushes_recorded: int  # distinct pushes stamped before the last state
     pushes_applied: int | None  # the simulator's applied + refused; None without its diagnostics
+    repeated_answers: int = 0  # of commands_published: repeats for re-sent states
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -99,7 +102,9 @@ def check_run(run: Run, dt: float) -> Completeness:
     missing = [k for k in expected if k not in recorded]
 
     mpc = [r for r in run.mpc_diagnostics() if "solve_time_ms" in r.values]
-    published = _count(mpc[-1], "ticks") if mpc else None
+    ticks = _count(mpc[-1], "ticks") if mpc else None
+    repeats = (_count(mpc[-1], "repeated_answers") or 0) if mpc else 0
+    published = None if ticks is None else ticks + repeats
     answered = {int(s) for s in (r.number("step") for r in mpc) if np.isfinite(s)}
     # from the first answer on: before it, a missing status may be the recorder's gap
     first = min(answered, default=last_step + 1)
@@ -118,6 +123,7 @@ def check_run(run: Run, dt: float) -> Completeness:
         resent_states=run.duplicate_states,
         commands_recorded=int(run.commands.shape[0]),
         commands_published=published,
+        repeated_answers=repeats,
         tick_statuses_recorded=len(mpc),
         skipped_ticks=skipped,
         pushes_recorded=landable,
@@ -151,9 +157,9 @@ def check_run(run: Run, dt: float) -> Completeness:
                 f"{thrust_topic}: {c.commands_recorded} commands recorded, the MPC published "
                 f"{published} ({published - c.commands_recorded} missing)"
             )
-        if len(mpc) < published:
+        if len(mpc) < ticks:
             c.problems.append(
-                f"{DIAGNOSTICS_TOPIC}: {len(mpc)} of the MPC's {published} tick statuses recorded"
+                f"{DIAGNOSTICS_TOPIC}: {len(mpc)} of the MPC's {ticks} tick statuses recorded"
             )
     if lockstep and skipped:
         c.problems.append(
