@@ -20,6 +20,7 @@ pytest.importorskip("rclpy")
 pytest.importorskip("rosbags")
 
 from builtin_interfaces.msg import Time  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -29,10 +30,12 @@ from rosbags.rosbag2 import Reader  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
+from quad2d_msgs_util import diagnostic_values  # noqa: E402
 from quad2d_sim.ros.common import (  # noqa: E402
     CLOCK_TOPIC,
     CONTROL_QOS,
     DEFAULT_QOS,
+    DIAGNOSTICS_TOPIC,
     STATE_TOPIC,
     THRUST_TOPIC,
 )
@@ -264,12 +267,27 @@ def test_record_process_stops_cleanly_on_signal(tmp_path, sig):
         cwd=REPO,
     )
     sent = 0
+    signalled = False
     try:
         with ros_context(domain) as ctx:
             talker = Node("talker", context=ctx)
             pub = talker.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
+            statuses = []
+            talker.create_subscription(
+                DiagnosticArray,
+                DIAGNOSTICS_TOPIC,
+                lambda m: statuses.extend(
+                    st for st in m.status if st.name.endswith("quad2d_recorder")
+                ),
+                DEFAULT_QOS,
+            )
             executor = SingleThreadedExecutor(context=ctx)
             executor.add_node(talker)
+
+            def recorded() -> int:  # the recorder's own count: its reader's side
+                values = diagnostic_values(statuses[-1]) if statuses else {}
+                return int(values.get(f"messages /{STATE_TOPIC}", 0))
+
             try:
                 assert spin_until(
                     executor,
@@ -277,14 +295,17 @@ def test_record_process_stops_cleanly_on_signal(tmp_path, sig):
                     30.0,
                 ), "the recorder never subscribed"
                 assert proc.running, proc.log()
-                # mid-stream: signal after 40 messages at 100 Hz, keep publishing
+                # mid-stream: signal once 40 messages at 100 Hz are out and the recorder
+                # says it has some (the writer's match is not the reader's), keep publishing
                 deadline = time.monotonic() + 20.0
                 while proc.running and time.monotonic() < deadline:
                     pub.publish(odometry(sent))
                     sent += 1
-                    if sent == 40:
+                    if not signalled and sent >= 40 and recorded() > 0:
                         proc.send(sig)
+                        signalled = True
                     executor.spin_once(timeout_sec=0.01)
+                assert signalled, (sent, statuses[-1:])
             finally:
                 executor.shutdown()
                 talker.destroy_node()
@@ -348,11 +369,7 @@ def test_own_topics_are_subscribed_at_start_others_when_they_appear(tmp_path):
     starts later finds them matched); another quad2d/ topic is found on the graph.  The
     status on /diagnostics counts the matched publishers as the recorder's reader sees
     them, and a topic never published stays out of the bag."""
-    from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import String
-
-    from quad2d_msgs_util import diagnostic_values
-    from quad2d_sim.ros.common import DIAGNOSTICS_TOPIC
 
     bag = tmp_path / "bag"
     extra = f"{NS}/quad2d/extra"
