@@ -25,7 +25,7 @@ import numpy as np
 from bench.bench_plan import machine
 from quad2d_mpc.closed_loop import loop_metrics, run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.sqp import INDEFINITE
+from quad2d_mpc.sqp import Indefinite
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
@@ -94,7 +94,9 @@ def main() -> None:
         "--plain", action="store_true", help="the plain formulation (MPCConfig.plain())"
     )
     parser.add_argument(
-        "--indefinite", choices=INDEFINITE, help="SQPSettings.indefinite (default: the MPC's)"
+        "--indefinite",
+        choices=[i.value for i in Indefinite],
+        help="SQPSettings.indefinite (default: the MPC's)",
     )
     parser.add_argument(
         "--period-ms", type=float, default=0.0,

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_plan import machine
+from quad2d_mpc.qp import QPBackend
 from quad2d_sim.ros.processes import KILLED, ros_env
 
 REPO = Path(__file__).resolve().parent.parent
@@ -279,7 +280,7 @@ class SpinningNode:
         self._rclpy.try_shutdown(context=self.context)
 
 
-class TimedBackend:
+class TimedBackend(QPBackend):
     """Wraps a QP backend and accumulates the wall time and count of its solves."""
 
     def __init__(self, inner):

@@ -25,7 +25,7 @@ import numpy as np
 from bench.common import fmt, header_lines, output_dir, table, write_outputs
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import MPCConfig, MPCController
-from quad2d_mpc.qp import QPResult
+from quad2d_mpc.qp import QPBackend, QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
@@ -44,7 +44,7 @@ def exact_curvature(qp: QPData) -> tuple[np.ndarray, np.ndarray]:
     return theta_theta, theta_thrust
 
 
-class CondensedExactBackend:
+class CondensedExactBackend(QPBackend):
     """Condensed QPs with the exact Lagrangian Hessian, eigenvalues clipped, PIQP dense.
 
     Takes the QPs of an SQP run with ``hessian="theta-curvature"`` (so that

@@ -59,7 +59,7 @@ import numpy as np
 
 from bench.bench_plan import machine
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
-from quad2d_mpc.mpc import RECOVERY_STARTS, MPCConfig, MPCController
+from quad2d_mpc.mpc import MPCConfig, MPCController, RecoveryStart
 from quad2d_sim.ground import GroundConfig
 from quad2d_sim.model import PX, PY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
@@ -423,7 +423,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--l1-penalty", type=float, help="sqp/rti: altitude L1 penalty w1")
     parser.add_argument("--l2-penalty", type=float, help="sqp/rti: altitude quadratic w2")
     parser.add_argument("--horizon", type=int, help="sqp/rti: MPC horizon, steps")
-    parser.add_argument("--recovery-start", choices=RECOVERY_STARTS, help="sqp/rti")
+    parser.add_argument(
+        "--recovery-start", choices=[r.value for r in RecoveryStart], help="sqp/rti"
+    )
     parser.add_argument("--recovery-threshold", type=float, help="sqp/rti: m/s or rad/s")
     parser.add_argument("--out", type=Path, default=Path("runs/bench/robustness"))
     parser.add_argument(

@@ -11,14 +11,15 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 
 import numpy as np
 
 from quad2d_mpc.compiled import warm_up
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, AltitudeMode, CostWeights
-from quad2d_mpc.qp import make_backend
-from quad2d_mpc.reference import loop_reference, parse_reference_mode
+from quad2d_mpc.qp import make_backend, solver_choices
+from quad2d_mpc.reference import ReferenceMode, loop_reference, parse_reference_mode
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.model import (
@@ -31,31 +32,28 @@ from quad2d_sim.model import (
     QuadrotorParams,
     euler_step,
 )
+from quad2d_sim.settings import check_settings, setting
 
-MPC_MODES = ("sqp", "rti")
 
-# solver "auto": the active set in both modes. Its warm-started corrections carry
-# the QPs over within and between ticks: the full SQP's p99 tick is a quarter of
-# PIQP's; an RTI tick's median half of PIQP's, and on a machine loaded with other
-# robots its p50 / p99 too (docs/exact_hessian.md, docs/reliability.md).
-AUTO_SOLVER = {"sqp": "active-set", "rti": "active-set"}
+class MPCMode(StrEnum):
+    """What one tick solves (:attr:`MPCConfig.mode`)."""
 
-# A safety bound, not a truncation: a few ticks after a push need up to ~300
-# iterations to design §2's stopping rule (docs/exact_hessian.md, session 10).
-MAX_SQP_ITERATIONS = 500
+    SQP = "sqp"  # the report's method: iterate to the tolerance or the budget
+    RTI = "rti"  # the real-time iteration: one QP around the shifted previous solution
 
-# The exact Hessian's Newton steps: about 3 SQP iterations per tick against
-# Gauss-Newton's 9-13, and every tick converged (docs/exact_hessian.md).
-DEFAULT_HESSIAN = "exact"
 
-# Where the reduced Hessian is indefinite: Ipopt's inertia correction (δ I), not a
-# Gauss-Newton step; the hardest ticks take 66 iterations instead of 276 (session 10).
-DEFAULT_INDEFINITE = "shift"
+class RecoveryStart(StrEnum):
+    """The second start of a tick a push moved far from the shifted plan."""
 
-# Second starts of the SQP on a tick a push moved far from the shifted plan:
-# off, hover (every state the measured one, hover thrust) or righting (a
-# rollout of a level-and-stop-the-fall feedback from the measured state).
-RECOVERY_STARTS = ("off", "hover", "righting")
+    OFF = "off"
+    HOVER = "hover"  # every state the measured one, hover thrust
+    RIGHTING = "righting"  # a rollout of a level-and-stop-the-fall feedback (righting_rollout)
+
+
+# solver "auto": the active set in both modes (its warm-started corrections carry
+# the QPs over within and between ticks; docs/benchmarks.md compares the backends).
+AUTO_SOLVER = {MPCMode.SQP: "active-set", MPCMode.RTI: "active-set"}
+
 # The righting rollout's feedback: attitude to the nearest upright angle
 # (1/s², 1/s) and vertical speed to zero (1/s).
 RIGHTING_GAINS = (40.0, 10.0, 4.0)
@@ -68,93 +66,78 @@ PREPARED_STATE_TOLERANCE = 1e-9
 ReferenceFn = Callable[[int, int], np.ndarray]
 
 
+def _mpc_sqp_settings() -> SQPSettings:
+    # The iteration cap is a safety bound, not a truncation: every tick is solved
+    # to design §2's stopping rule, as an NMPC solved by Ipopt is.
+    return SQPSettings(max_iterations=500, step_tolerance=1e-4)
+
+
 @dataclass(frozen=True)
 class MPCConfig:
-    """MPC settings.
+    """MPC settings; every field (nested ones included) is an ``mpc`` node parameter.
 
     Attributes:
         horizon: H, steps predicted (H controls, H+1 states).
         weights: Q, R and the terminal weight (default Q; the report had none).
         altitude: ``py >= py_min``, soft by default (exact L1 + quadratic
             penalty): after a downward push near the ground the hard version
-            has no solution at the first predicted steps.  Default py_min 0
-            (design §4), w1 = 1e4 (exact at the multipliers the closed loop
-            meets), w2 = 30; docs/ground.md measures py_min 0.05 as a margin.
-        reference_mode: ``repeat`` or ``hold``.
+            has no solution at the first predicted steps (design §4).
+        reference_mode: :class:`~quad2d_mpc.reference.ReferenceMode` after the first loop.
         sqp: SQP settings per tick; ``time_budget`` is the wall-clock budget
-            (None in lockstep) and ``max_iterations`` (default 500) a safety
-            bound: a tick that needs it is solved to design §2's stopping rule,
-            as an NMPC solved by Ipopt is (docs/exact_hessian.md, session 10).
-        mode: ``sqp`` (the report's method: iterate to the tolerance or the
-            budget) or ``rti`` (the real-time iteration: one QP per tick around
-            the shifted previous solution, full step).
-        solver: ``auto`` (the default: the fastest we measured for the mode,
-            see AUTO_SOLVER), ``active-set`` (a primal-dual active-set solver on the banded
-            KKT system of this problem, warm-started with the previous active
-            set; PIQP takes the QPs it cannot), ``piqp-persistent`` (one PIQP
-            interior-point workspace: steady
-            iteration counts, accurate steps), ``osqp-persistent`` (one
-            warm-started OSQP workspace) or a qpsolvers solver name.
-        recovery_start: on a tick whose measured state is far from the
-            shifted plan's (a push), run the SQP a second time from this
-            guess and keep the better result (:func:`better_result`):
-            ``off``, ``hover`` or ``righting`` (RECOVERY_STARTS).
-        recovery_threshold: "far": the largest difference in vx, vy (m/s)
-            or omega (rad/s) between the measured state and the shifted
-            plan's first state, > 0.
+            (None in lockstep; the node sets it from its tick budget).
+        solver: ``auto`` (:data:`AUTO_SOLVER` of the mode), ``active-set``,
+            ``piqp-persistent``, ``osqp-persistent`` or a qpsolvers solver name
+            (:func:`quad2d_mpc.qp.solver_choices`).
+        mode: :class:`MPCMode`.
+        recovery_start: :class:`RecoveryStart`: on a tick whose measured state
+            is far from the shifted plan's (a push), run the SQP a second time
+            from this guess and keep the better result (:func:`better_result`).
+        recovery_threshold: "far": the largest difference in vx, vy (m/s) or
+            omega (rad/s) between the measured state and the shifted plan's
+            first state, > 0.
     """
 
-    horizon: int = 50
+    horizon: int = setting(
+        50, description="prediction horizon H, steps (structural)", low=2, high=500,
+        read_only=True,
+    )  # fmt: skip
     weights: CostWeights = field(default_factory=CostWeights)
     altitude: AltitudeConstraint = field(
         default_factory=lambda: AltitudeConstraint(mode=AltitudeMode.SOFT)
     )
-    reference_mode: str = "repeat"
-    sqp: SQPSettings = field(
-        default_factory=lambda: SQPSettings(
-            max_iterations=MAX_SQP_ITERATIONS,
-            step_tolerance=1e-4,
-            hessian=DEFAULT_HESSIAN,
-            indefinite=DEFAULT_INDEFINITE,
-        )
-    )
-    solver: str = "auto"
-
-    mode: str = "sqp"
-    recovery_start: str = "off"
-    recovery_threshold: float = 0.5
+    reference_mode: ReferenceMode = setting(
+        ReferenceMode.REPEAT, description="the loop reference after the first loop: repeat or "
+        "hold", choices=ReferenceMode,
+    )  # fmt: skip
+    sqp: SQPSettings = field(default_factory=_mpc_sqp_settings)
+    solver: str = setting(
+        "auto", description="QP solver: auto (active-set, both modes), a persistent workspace "
+        "(active-set, piqp-persistent, osqp-persistent) or a qpsolvers solver name",
+        choices=("auto", *solver_choices()),
+    )  # fmt: skip
+    mode: MPCMode = setting(
+        MPCMode.SQP, description="sqp (iterate to tolerance or budget) or rti (one QP per tick)",
+        choices=MPCMode, read_only=True,
+    )  # fmt: skip
+    recovery_start: RecoveryStart = setting(
+        RecoveryStart.OFF, description="after a push (the state far from the shifted plan) also "
+        "run the SQP from this guess and keep the better result: off, hover or righting",
+        choices=RecoveryStart,
+    )  # fmt: skip
+    recovery_threshold: float = setting(
+        0.5, description="a push: the largest gap in vx, vy (m/s) or omega (rad/s) between the "
+        "measured state and the shifted plan's", low=0.0, high=100.0, positive=True,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
-        parse_reference_mode(self.reference_mode)
-        if self.mode not in MPC_MODES:
-            raise InvalidParameterError(
-                "mode", f"{self.mode!r} is not one of {', '.join(MPC_MODES)}"
-            )
-        if self.recovery_start not in RECOVERY_STARTS:
-            raise InvalidParameterError(
-                "recovery_start",
-                f"{self.recovery_start!r} is not one of {', '.join(RECOVERY_STARTS)}",
-            )
-        threshold = self.recovery_threshold
-        if (
-            isinstance(threshold, bool)
-            or not isinstance(threshold, (int, float))
-            or not math.isfinite(threshold)
-            or threshold <= 0.0
-        ):
-            raise InvalidParameterError(
-                "recovery_threshold", f"must be a finite number > 0, got {threshold!r}"
-            )
+        check_settings(self)
 
     @classmethod
-    def plain(cls, mode: str = "sqp") -> MPCConfig:
-        """The report's formulation as it was before issue 13, spelled out.
-
-        Soft altitude with w1 = 300, w2 = 30 (PLAIN_ALTITUDE) and nothing added
-        to the SQP tick; every other setting is the default.  Kept so the
-        benchmarks and the independent NMPC cross-checks can name it.
-        """
-        return cls(altitude=PLAIN_ALTITUDE, mode=mode, recovery_start="off")
+    def plain(cls, mode: MPCMode | str = MPCMode.SQP) -> MPCConfig:
+        """The report's soft altitude penalty (w1 = 300, w2 = 30: PLAIN_ALTITUDE) with
+        every other setting the default: the formulation the benchmarks and the
+        independent NMPC cross-checks compare against."""
+        return cls(altitude=PLAIN_ALTITUDE, mode=mode, recovery_start=RecoveryStart.OFF)
 
     @property
     def qp_solver(self) -> str:
@@ -265,15 +248,11 @@ class MPCController:
         self._pose(x, 0)
         z = p.initial_guess("hover")
         self.reset()
-        prime = getattr(self.backend, "prime", None)
-        if prime is not None:
-            for qp in (p.qp(z), p.exact_qp(z, p.zero_multipliers())):
-                if qp is not None:
-                    prime(qp)
-        fallbacks = getattr(self.backend, "fallbacks", None)
+        for qp in (p.qp(z), p.exact_qp(z, p.zero_multipliers())):
+            if qp is not None:
+                self.backend.prime(qp)
         out = self.step(x, 0)
-        if fallbacks is not None:
-            self.backend.fallbacks = fallbacks  # the priming tick is not one of the run's
+        self.backend.reset_counts()  # the priming tick is not one of the run's
         # the backend keeps the active set this solve ended with, as after a tick 0
         self._forget_warm_start()
         if not out.fallback:
@@ -370,7 +349,7 @@ class MPCController:
         p = self.problem
         reference = self._pose(x, step)
         settings = settings or self.config.sqp
-        if self.config.mode == "rti":
+        if self.config.mode is MPCMode.RTI:
             # one QP per tick: no correction QP (its fresh filter takes the full step anyway)
             settings = replace(settings, max_iterations=1, second_order_correction=False)
         prepared, self._prepared = self._prepared, None
@@ -460,7 +439,9 @@ class MPCController:
         Biegler (2009), without the sensitivity update.
         """
         self._prepared = None
-        if self.config.mode != "sqp" or self._last_command is None or self._last_state is None:
+        if self.config.mode is not MPCMode.SQP or self._last_command is None:
+            return False
+        if self._last_state is None:
             return False
         start = time.perf_counter()
         step = self._last_step + 1
@@ -481,7 +462,7 @@ class MPCController:
     def _wants_recovery_start(self, x: np.ndarray) -> bool:
         """A recovery start is on and the measured velocities left the predicted ones
         (the shifted plan's first state, or the solve ahead's predicted state)."""
-        if self.config.recovery_start == "off" or self._predicted_state is None:
+        if self.config.recovery_start is RecoveryStart.OFF or self._predicted_state is None:
             return False
         velocities = [VX, VY, OMEGA]
         gap = np.abs(x[velocities] - self._predicted_state[velocities])
@@ -490,7 +471,7 @@ class MPCController:
     def _recovery_guess(self, x: np.ndarray) -> np.ndarray:
         """The second start: ``hover`` or the ``righting`` rollout from ``x``."""
         p = self.problem
-        if self.config.recovery_start == "hover":
+        if self.config.recovery_start is RecoveryStart.HOVER:
             return p.initial_guess("hover")
         return p.pack(*righting_rollout(x, p.horizon, self.params))
 

@@ -6,14 +6,14 @@ naming the field), so a problem built from them is always well posed.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import CONTROL_DIM, STATE_DIM
+from quad2d_sim.settings import check_settings, setting
 
 # The report's tuned weight set (design §2) and its initial identity set.
 TUNED_STATE_WEIGHTS = (31.25, 0.03125, 31.25, 0.03125, 3.125, 0.03125)
@@ -35,9 +35,18 @@ def _check_diagonal(name: str, values, size: int) -> tuple[float, ...]:
 class CostWeights:
     """Diagonals of Q (6), R (2) and the terminal weight Q_N (6); all >= 0."""
 
-    state: tuple[float, ...] = TUNED_STATE_WEIGHTS
-    control: tuple[float, ...] = TUNED_CONTROL_WEIGHTS
-    terminal: tuple[float, ...] = TUNED_STATE_WEIGHTS
+    state: tuple[float, ...] = setting(
+        TUNED_STATE_WEIGHTS, description="diagonal of Q", param="state_weights", low=0.0,
+        high=1e6,
+    )  # fmt: skip
+    control: tuple[float, ...] = setting(
+        TUNED_CONTROL_WEIGHTS, description="diagonal of R", param="control_weights", low=0.0,
+        high=1e6,
+    )  # fmt: skip
+    terminal: tuple[float, ...] = setting(
+        TUNED_STATE_WEIGHTS, description="diagonal of the terminal weight (default Q; the "
+        "report had none)", param="terminal_weights", low=0.0, high=1e6,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "state", _check_diagonal("state_weights", self.state, STATE_DIM))
@@ -58,7 +67,9 @@ class CostWeights:
         raise InvalidParameterError("weights", f"{name!r} is not one of tuned, identity")
 
 
-class AltitudeMode(str, Enum):
+class AltitudeMode(StrEnum):
+    """How ``py >= py_min`` enters the horizon problem."""
+
     HARD = "hard"  # py_k >= py_min as a bound (offline planner)
     SOFT = "soft"  # exact L1 + quadratic penalty on a slack (MPC, design §4)
     OFF = "off"
@@ -69,32 +80,32 @@ class AltitudeConstraint:
     """``py >= py_min`` (m) and, when soft, its penalty weights.
 
     ``l1_penalty`` (cost per m of violation per step) must exceed the
-    constraint's multiplier for the penalty to be exact; ``l2_penalty`` adds
-    curvature so the QP stays strictly convex in the slacks.
+    constraint's multiplier for the penalty to be exact (docs/ground.md
+    measures the multipliers); ``l2_penalty`` adds curvature so the QP stays
+    strictly convex in the slacks.
     """
 
-    mode: AltitudeMode = AltitudeMode.HARD
-    py_min: float = 0.0
-    # w1: docs/ground.md measures the multipliers it must exceed; the report's
-    # 300 / 30 is PLAIN_ALTITUDE.
-    l1_penalty: float = 1e4
-    l2_penalty: float = 30.0
+    mode: AltitudeMode = setting(
+        AltitudeMode.HARD, description="py >= py_min: soft (exact penalty), hard or off",
+        param="altitude_constraint", choices=AltitudeMode,
+    )  # fmt: skip
+    py_min: float = setting(
+        0.0, description="lowest allowed altitude of the plan, m (0: the ground)", low=-100.0,
+        high=100.0,
+    )  # fmt: skip
+    l1_penalty: float = setting(
+        1e4, description="exact (L1) penalty per m below py_min per step",
+        param="altitude_l1_penalty", low=0.0, high=1e7,
+    )  # fmt: skip
+    l2_penalty: float = setting(
+        30.0, description="quadratic penalty on the altitude slack", param="altitude_l2_penalty",
+        low=0.0, high=1e7,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
-        try:
-            object.__setattr__(self, "mode", AltitudeMode(self.mode))
-        except ValueError:
-            raise InvalidParameterError(
-                "altitude_mode", f"{self.mode!r} is not one of hard, soft, off"
-            ) from None
-        for name in ("py_min", "l1_penalty", "l2_penalty"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise InvalidParameterError(name, f"must be a finite number, got {value!r}")
-        if self.l1_penalty < 0.0 or self.l2_penalty < 0.0:
-            raise InvalidParameterError("l1_penalty", "penalty weights must be >= 0")
+        check_settings(self)
 
 
-# The report's soft altitude constraint as the MPC had it before issue 13
-# (docs/ground.md measures that w1 = 300 is below the multipliers it meets).
+# The report's soft altitude penalty (docs/ground.md: w1 = 300 is below the
+# multipliers the closed loop meets, so it is not exact there).
 PLAIN_ALTITUDE = AltitudeConstraint(mode=AltitudeMode.SOFT, l1_penalty=300.0, l2_penalty=30.0)

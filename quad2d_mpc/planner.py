@@ -8,28 +8,27 @@ import numpy as np
 
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
-from quad2d_mpc.qp import make_backend
-from quad2d_mpc.qp.active_set import ActiveSetBackend
+from quad2d_mpc.qp import ActiveSetBackend, QPBackend, make_backend
 from quad2d_mpc.reference import ReferenceMode, loop_reference
-from quad2d_mpc.sqp import SQPResult, SQPSettings, solve_sqp
+from quad2d_mpc.sqp import Indefinite, SQPResult, SQPSettings, solve_sqp
 from quad2d_sim.model import STATE_DIM, QuadrotorParams
 
 # Active-set corrections per QP for the plan (the MPC's default is 10): the plan's
-# first QPs from y = 0 move 60-100 bounds and settle in up to 13 corrections
-# (docs/exact_hessian.md, session 13).
+# first QPs from y = 0 move many bounds at once (docs/exact_hessian.md).
 PLAN_ACTIVE_SET_CORRECTIONS = 20
 
 
-def plan_backend(solver: str):
+def plan_backend(solver: str) -> QPBackend:
     """The QP backend the planner uses for ``solver``: the active set without the
     MPC's early hand-over of a QP in flux to PIQP (every plan QP settles, so each
     SQP step is the QP's exact solution)."""
-    backend = make_backend(solver)
-    if isinstance(backend, ActiveSetBackend):
-        backend.max_iterations = PLAN_ACTIVE_SET_CORRECTIONS
-        backend.floor_changes_to_fallback = None
-        backend.bound_changes_to_fallback = None
-    return backend
+    if solver == "active-set":
+        return ActiveSetBackend(
+            PLAN_ACTIVE_SET_CORRECTIONS,
+            floor_changes_to_fallback=None,
+            bound_changes_to_fallback=None,
+        )
+    return make_backend(solver)
 
 
 @dataclass(frozen=True)
@@ -70,27 +69,19 @@ class PlanConfig:
         return d
 
 
-# The solvers whose QPs keep the inertia-corrected exact steps cheap (measured,
-# docs/exact_hessian.md "Offline plan"); OSQP's ADMM needs more iterations on them.
+# The solvers whose QPs keep the inertia-corrected exact steps cheap; OSQP's ADMM
+# needs more iterations on them (docs/exact_hessian.md, "Offline plan").
 SHIFT_SOLVERS = ("active-set", "piqp-persistent")
 
 
 def plan_settings(solver: str) -> SQPSettings:
-    """The planner's SQP settings: the exact Hessian after one Gauss-Newton step
-    (from y = 0 the exact Hessian alone ends at the minimum that stops), and an
-    indefinite iteration shifted (Ipopt's inertia correction, 36 iterations to the
-    loop optimum with the active set) or, with the other solvers, the Gauss-Newton
-    QP for that iteration (78 iterations, faster with OSQP).  The second, lower
-    convexification margin and the second-order correction as in the MPC: 26 SQP
-    iterations to the loop optimum with the active set (docs/exact_hessian.md,
-    session 13)."""
-    indefinite = "shift" if solver in SHIFT_SOLVERS else "gauss-newton"
-    return SQPSettings(
-        max_iterations=500,
-        hessian="exact",
-        gauss_newton_start=1,
-        indefinite=indefinite,
-    )
+    """The planner's SQP settings: :class:`SQPSettings`' defaults (the exact Hessian,
+    the low margin, the second-order correction) after one Gauss-Newton step (from
+    y = 0 the exact Hessian alone ends at the minimum that stops), and an
+    indefinite iteration shifted (Ipopt's inertia correction) or, with the solvers
+    outside SHIFT_SOLVERS, the Gauss-Newton QP for that iteration."""
+    indefinite = Indefinite.SHIFT if solver in SHIFT_SOLVERS else Indefinite.GAUSS_NEWTON
+    return SQPSettings(max_iterations=500, gauss_newton_start=1, indefinite=indefinite)
 
 
 @dataclass

@@ -8,7 +8,7 @@ one full flip.  Desired velocities and angular rate are zero.
 from __future__ import annotations
 
 import math
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -28,7 +28,7 @@ LOOP_CORNERS = (
 )
 
 
-class ReferenceMode(str, Enum):
+class ReferenceMode(StrEnum):
     """What the reference does after the first loop."""
 
     REPEAT = "repeat"  # positions repeat every N_WAVE steps, theta keeps growing

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -21,9 +21,12 @@ from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.qp import QPBackend, QpsolversBackend
 from quad2d_mpc.qp_data import Multipliers
 from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.settings import check_settings, setting
 
 
-class SQPStatus(str, Enum):
+class SQPStatus(StrEnum):
+    """How an SQP run ended."""
+
     CONVERGED = "converged"
     MAX_ITERATIONS = "max_iterations"
     LINE_SEARCH_FAILED = "line_search_failed"
@@ -31,14 +34,32 @@ class SQPStatus(str, Enum):
     BUDGET_EXHAUSTED = "budget_exhausted"  # stopped by the caller's time budget
 
 
-HESSIANS = ("gauss-newton", "theta-curvature", "exact")
-GN = HESSIANS[0]
-INDEFINITE = ("gauss-newton", "lift", "shift")
+class Hessian(StrEnum):
+    """The QP's Hessian (:attr:`SQPSettings.hessian`)."""
+
+    GAUSS_NEWTON = "gauss-newton"  # the cost's P (design §2)
+    THETA_CURVATURE = "theta-curvature"  # P plus the dynamics' curvature on the θ diagonal
+    EXACT = "exact"  # the Lagrangian's, its reduced Hessian made positive definite
+
+
+class Indefinite(StrEnum):
+    """What an exact-Hessian iteration does where the reduced Hessian on the free
+    thrusts is not positive definite (:attr:`SQPSettings.indefinite`)."""
+
+    GAUSS_NEWTON = "gauss-newton"  # that iteration's Gauss-Newton QP
+    LIFT = "lift"  # the low pivots lifted: their steps shrink by |l| / lift
+    SHIFT = "shift"  # Ipopt's inertia correction: + δ I (Wächter & Biegler 2006, §3.1)
 
 
 @dataclass(frozen=True)
 class SQPSettings:
-    """Iteration and line search settings.
+    """Iteration, Hessian and line-search settings of :func:`solve_sqp`.
+
+    The defaults are the MPC's per-tick method (exact Hessian, inertia
+    correction, second-order correction); :class:`~quad2d_mpc.mpc.MPCConfig`
+    and the planner change only the iteration cap, the step tolerance and
+    the first Gauss-Newton steps.  Each field's ``description`` says what it
+    does; design §2 gives the method.
 
     Attributes:
         max_iterations: SQP iteration cap (>= 1).
@@ -51,102 +72,81 @@ class SQPSettings:
             current iterate (``None``: no limit): no iteration starts once the
             time spent plus the last iteration's would pass it (the first
             always runs), and the QP gets what is left.
-        hessian: the QP's Hessian: ``gauss-newton`` (design §2: the cost's P)
-            or ``theta-curvature`` (P plus the dynamics' curvature on the θ
-            diagonal, :meth:`TrajectoryProblem.theta_curvature`, from the
-            current multipliers) or ``exact`` (the Lagrangian Hessian from the
-            current multipliers, its reduced Hessian made positive definite,
-            :meth:`TrajectoryProblem.exact_qp`; a Gauss-Newton QP for an
-            iteration where that fails).  The stopping rule is the same, so all
-            end at the same KKT points.
+        hessian: the QP's Hessian (:class:`Hessian`); ``exact`` falls back to
+            a Gauss-Newton QP for an iteration where it fails.  The stopping
+            rule is the same, so all end at the same KKT points.
         regularization: the floor of the exact Hessian's reduced-Hessian
             pivots (a pivot's eigenvalue l below it becomes max(floor, |l|)).
-        indefinite: what an iteration does where the exact Hessian's reduced
-            Hessian on the free thrusts is not positive definite:
-            ``gauss-newton`` (the default here; the MPC takes ``shift`` and the
-            planner chooses by QP solver: the Gauss-Newton QP for that
-            iteration), ``lift`` (the QP with the low pivots lifted: their
-            steps shrink by |l| / lift, and the SQP crawled there on the MPC's
-            ground-contact ticks) or ``shift`` (Ipopt's inertia correction:
-            the exact Hessian plus δ I on every state and thrust, the smallest δ of
-            Ipopt's sequence that makes the reduced Hessian positive definite,
-            :meth:`TrajectoryProblem.exact_qp`).
+        indefinite: an exact-Hessian iteration whose reduced Hessian is not
+            positive definite (:class:`Indefinite`).
         gauss_newton_start: the first this many iterations take the
-            Gauss-Newton QP whatever ``hessian`` says (the same filter goes
-            on).  From the offline plan's flat guess the exact Hessian's first
-            step leads to the stopping minimum; one Gauss-Newton step first
-            and it reaches the loop optimum (docs/exact_hessian.md).
-        low_margin: exact: where the convexification's margin w diag(Q)
-            alone makes the reduced Hessian's test fail, test again with the
-            margin LOW_CONVEXIFY_SHIFT before lifting or shifting (a reduced
-            Hessian positive definite by less than the margin keeps its Newton
-            step; docs/exact_hessian.md, session 12).
+            Gauss-Newton QP whatever ``hessian`` says (the same filter goes on).
+        low_margin: exact: where the convexification's margin w diag(Q) alone
+            makes the reduced Hessian's test fail, test again with the margin
+            LOW_CONVEXIFY_SHIFT before lifting or shifting.
         second_order_correction: where the full step's point is rejected and
             its violation is no lower than the current point's, first try the
             full step corrected for the dynamics' curvature (one more QP, the
-            same matrices; Wächter & Biegler 2006, §2.4) before backtracking:
-            without it the filter cuts such steps to α = 1/2, 1/4 for many
-            iterations (the Maratos effect; docs/exact_hessian.md, session 13).
+            same matrices) before backtracking (Wächter & Biegler 2006, §2.4).
     """
 
-    max_iterations: int = 100
-    tolerance: float = 1e-4
-    step_tolerance: float = 1e-6
-    rho: float = 0.5
-    alpha_min: float = 1e-6
-    time_budget: float | None = None
-    hessian: str = "gauss-newton"
-    regularization: float = 1e-3
-    indefinite: str = "gauss-newton"
-    gauss_newton_start: int = 0
-    low_margin: bool = True
-    second_order_correction: bool = True
+    max_iterations: int = setting(
+        100, description="SQP iterations per solve (a safety bound)", param="max_sqp_iterations",
+        low=1, high=10_000,
+    )  # fmt: skip
+    tolerance: float = setting(
+        1e-4, description="violation and KKT stationarity tolerance", param="sqp_tolerance",
+        low=0.0, high=1.0, positive=True,
+    )  # fmt: skip
+    step_tolerance: float = setting(
+        1e-6, description="scaled step ||d|| / (1 + ||z||) that counts as stationary",
+        param="sqp_step_tolerance", low=0.0, high=1.0, positive=True,
+    )  # fmt: skip
+    rho: float = setting(
+        0.5, description="step reduction factor of the line search, in (0, 1)",
+        param="line_search_rho", low=0.0, high=1.0, positive=True,
+    )  # fmt: skip
+    alpha_min: float = setting(
+        1e-6, description="smallest step length tried, in (0, 1)",
+        param="line_search_alpha_min", low=0.0, high=0.5, positive=True,
+    )  # fmt: skip
+    time_budget: float | None = setting(
+        None, description="wall-clock budget of one solve, s (None: none)",
+        low=0.0, positive=True, optional=True,
+    )  # fmt: skip
+    hessian: Hessian = setting(
+        Hessian.EXACT, description="QP Hessian: exact (Newton steps, reduced Hessian made "
+        "positive definite), gauss-newton (the cost's, design §2) or theta-curvature",
+        choices=Hessian,
+    )  # fmt: skip
+    regularization: float = setting(
+        1e-3, description="exact Hessian: floor of the reduced-Hessian pivots",
+        param="hessian_regularization", low=0.0, high=1e6, positive=True,
+    )  # fmt: skip
+    indefinite: Indefinite = setting(
+        Indefinite.SHIFT, description="exact Hessian, reduced Hessian not positive definite: "
+        "shift (Ipopt's inertia correction), gauss-newton (that iteration's Gauss-Newton QP) "
+        "or lift", choices=Indefinite,
+    )  # fmt: skip
+    gauss_newton_start: int = setting(
+        0, description="the first this many SQP iterations take the Gauss-Newton QP",
+        low=0, high=10_000,
+    )  # fmt: skip
+    low_margin: bool = setting(
+        True, description="exact Hessian: retest a failed convexification with the low margin "
+        "before shifting",
+    )  # fmt: skip
+    second_order_correction: bool = setting(
+        True, description="where the filter rejects a full step, try it corrected for the "
+        "dynamics' curvature (one more QP) before backtracking",
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
-        if self.indefinite not in INDEFINITE:
-            raise InvalidParameterError(
-                "indefinite", f"{self.indefinite!r} is not one of {', '.join(INDEFINITE)}"
-            )
-        if self.hessian not in HESSIANS:
-            raise InvalidParameterError(
-                "hessian", f"{self.hessian!r} is not one of {', '.join(HESSIANS)}"
-            )
-        if (
-            isinstance(self.max_iterations, bool)
-            or not isinstance(self.max_iterations, int)
-            or self.max_iterations < 1
-        ):
-            raise InvalidParameterError(
-                "max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}"
-            )
-        if (
-            isinstance(self.gauss_newton_start, bool)
-            or not isinstance(self.gauss_newton_start, int)
-            or self.gauss_newton_start < 0
-        ):
-            raise InvalidParameterError(
-                "gauss_newton_start",
-                f"must be an integer >= 0, got {self.gauss_newton_start!r}",
-            )
-        for name in ("low_margin", "second_order_correction"):
-            if not isinstance(getattr(self, name), bool):
-                raise InvalidParameterError(
-                    name, f"must be True or False, got {getattr(self, name)!r}"
-                )
-        for name in ("tolerance", "step_tolerance", "alpha_min", "regularization"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
-                raise InvalidParameterError(name, f"must be a finite number > 0, got {v!r}")
-        if not isinstance(self.rho, (int, float)) or not 0.0 < self.rho < 1.0:
-            raise InvalidParameterError("rho", f"must be in (0, 1), got {self.rho!r}")
+        check_settings(self)
         if self.alpha_min >= 1.0:
             raise InvalidParameterError("alpha_min", f"must be < 1, got {self.alpha_min!r}")
-        if self.time_budget is not None and (
-            not isinstance(self.time_budget, (int, float))
-            or not math.isfinite(self.time_budget)
-            or self.time_budget <= 0.0
-        ):
-            raise InvalidParameterError("time_budget", f"must be > 0 s, got {self.time_budget!r}")
+        if self.rho >= 1.0:
+            raise InvalidParameterError("rho", f"must be in (0, 1), got {self.rho!r}")
 
 
 class Filter:
@@ -296,21 +296,22 @@ def solve_sqp(
                 status = SQPStatus.BUDGET_EXHAUSTED
                 break
         qp = None
-        hessian = settings.hessian if len(history) >= settings.gauss_newton_start else GN
-        if hessian == "exact":
-            shift_from = hessian_shift if settings.indefinite == "shift" else None
+        gauss_newton_first = len(history) < settings.gauss_newton_start
+        hessian = Hessian.GAUSS_NEWTON if gauss_newton_first else settings.hessian
+        if hessian is Hessian.EXACT:
+            shift_from = hessian_shift if settings.indefinite is Indefinite.SHIFT else None
             qp = problem.exact_qp(
                 z, lam, settings.regularization, shift_from=shift_from,
                 low_shift=LOW_CONVEXIFY_SHIFT if settings.low_margin else None,
             )  # fmt: skip
             if qp is not None and qp.hessian_shift > 0.0:
                 hessian_shift = qp.hessian_shift
-            if qp is not None and qp.lifted_stages and settings.indefinite != "lift":
+            if qp is not None and qp.lifted_stages and settings.indefinite is not Indefinite.LIFT:
                 qp = None  # indefinite on the free thrusts: Gauss-Newton is the safer step
             if qp is None:
-                hessian = "gauss-newton"  # the defined fallback: this iteration only
+                hessian = Hessian.GAUSS_NEWTON  # the defined fallback: this iteration only
         if qp is None:
-            qp = problem.qp(z, lam if hessian == "theta-curvature" else None)
+            qp = problem.qp(z, lam if hessian is Hessian.THETA_CURVATURE else None)
         t1 = time.perf_counter()
         # Successive Gauss-Newton steps shrink geometrically with nearly the
         # same direction: the last step is a good primal start for the QP (the
@@ -318,9 +319,9 @@ def solve_sqp(
         warm_duals = lam if warm_step is None or soc_failed else None
         soc_failed = False
         res = backend.solve(qp, warm_step, warm_duals, time_limit)
-        if not res.found and hessian == "exact":
+        if not res.found and hessian is Hessian.EXACT:
             # the defined fallback: a Gauss-Newton QP for this iteration
-            hessian = "gauss-newton"
+            hessian = Hessian.GAUSS_NEWTON
             qp = problem.qp(z)
             if settings.time_budget is not None:
                 time_limit = max(settings.time_budget - (time.perf_counter() - start), 1e-6)
@@ -404,7 +405,7 @@ def solve_sqp(
                 qp_iterations=res.iterations,
                 assembly_time=t1 - t0,
                 line_search_time=t3 - t2 - soc_qp_time,
-                hessian=hessian,
+                hessian=hessian.value,
                 lifted_stages=qp.lifted_stages,
                 hessian_shift=qp.hessian_shift,
                 second_order_correction=corrected_step,

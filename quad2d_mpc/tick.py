@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from quad2d_mpc.mpc import MPCController, MPCOutput
+from quad2d_mpc.mpc import MPCController, MPCMode, MPCOutput
 from quad2d_mpc.sqp import SQPSettings
 from quad2d_sim.model import OMEGA, THETA
 from quad2d_sim.simulation import step_of_stamp
@@ -137,7 +137,7 @@ class MPCTicker:
         self.counters.recovery_wins += int(output.recovery_won)
         self.counters.prepared_answers += int(output.prepared)
         converged = output.result is not None and output.result.converged
-        rti = self.controller.config.mode == "rti"  # one iteration by design
+        rti = self.controller.config.mode is MPCMode.RTI  # one iteration by design
         self.counters.not_converged += int(not converged and not rti)
         missed = (not self.lockstep) and output.solve_time > self.controller.params.dt
         self.counters.deadline_misses += int(missed)
@@ -166,7 +166,17 @@ class MPCTicker:
         settings = replace(self.controller.config.sqp, time_budget=budget)
         return self.controller.prepare(settings)
 
+    def continue_from(self, previous: MPCTicker) -> None:
+        """Carry on where ``previous`` (the ticker this one replaces) left off: its
+        counters, the step of the last state (duplicates, late states, time jumps)
+        and the last angle and rate, which unwrap the next angle (a fresh ticker
+        unwraps against the reference, which the quadrotor can lag by more than pi)."""
+        self.counters = previous.counters
+        self._last_step = previous._last_step
+        self._last_theta, self._last_omega = previous._last_theta, previous._last_omega
+
     def reset(self) -> None:
+        """Forget the states seen and the controller's warm start."""
         self._last_step = None
         self._last_theta = None
         self.controller.reset()

@@ -8,12 +8,12 @@ leading dimensions, so a whole horizon is evaluated in one call.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.settings import check_settings, setting
 
 # State layout, defined once for the whole project.
 PX, VX, PY, VY, THETA, OMEGA = range(6)
@@ -32,36 +32,35 @@ GRAVITY = 9.81  # m/s², the course's value
 class QuadrotorParams:
     """Physical and discretization parameters, validated on construction.
 
+    Every field is a node parameter of the same name (:mod:`quad2d_sim.settings`).
+
     Attributes:
         mass: kg, > 0.
         inertia: moment of inertia about the body axis, kg m², > 0.
         arm_length: distance from the centre of mass to each rotor (the
             report's ``r``), m, > 0.
         gravity: m/s², >= 0.
-        dt: Euler step, s, > 0.
+        dt: Euler step, s, in [1e-4, 1].
         thrust_min: lower rotor thrust bound, N.
         thrust_max: upper rotor thrust bound, N, > thrust_min.
     """
 
-    mass: float = 0.5
-    inertia: float = 0.1
-    arm_length: float = 0.15
-    gravity: float = GRAVITY
-    dt: float = 0.04
-    thrust_min: float = 0.0
-    thrust_max: float = 10.0
+    mass: float = setting(0.5, description="mass, kg", low=0.0, positive=True)
+    inertia: float = setting(
+        0.1, description="moment of inertia, kg m^2", low=0.0, positive=True
+    )
+    arm_length: float = setting(
+        0.15, description="centre of mass to rotor, m", low=0.0, positive=True
+    )
+    gravity: float = setting(GRAVITY, description="gravity, m/s^2", low=0.0)
+    dt: float = setting(
+        0.04, description="time step, s (structural)", low=1e-4, high=1.0, read_only=True
+    )
+    thrust_min: float = setting(0.0, description="lower rotor thrust bound, N")
+    thrust_max: float = setting(10.0, description="upper rotor thrust bound, N")
 
     def __post_init__(self) -> None:
-        for name, value in asdict(self).items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise InvalidParameterError(name, f"expected a number, got {value!r}")
-            if not math.isfinite(value):
-                raise InvalidParameterError(name, f"must be finite, got {value!r}")
-        for name in ("mass", "inertia", "arm_length", "dt"):
-            if getattr(self, name) <= 0.0:
-                raise InvalidParameterError(name, f"must be > 0, got {getattr(self, name)!r}")
-        if self.gravity < 0.0:
-            raise InvalidParameterError("gravity", f"must be >= 0, got {self.gravity!r}")
+        check_settings(self)
         if self.thrust_max <= self.thrust_min:
             raise InvalidParameterError(
                 "thrust_max",

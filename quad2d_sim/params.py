@@ -1,5 +1,8 @@
 """Node parameters as plain data: one ``ParamSpec`` per ROS parameter, no rclpy.
 
+Settings dataclasses declare their parameters in field metadata
+(:mod:`quad2d_sim.settings`); the specs here are derived from them.
+
 The ROS side (``quad2d_sim.ros.common``) turns a spec into a parameter
 descriptor and declares it; the logic behind a node (e.g. the simulator's
 ``SimulatorStepper``) builds its configuration from the same specs, so a unit
@@ -8,13 +11,12 @@ test gets exactly the defaults and checks a node would.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import QuadrotorParams
+from quad2d_sim.settings import ParamSpec, param_specs, settings_from_values
 
 __all__ = [
     "ParamSpec",
@@ -25,73 +27,9 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class ParamSpec:
-    """One ROS parameter: default (its Python type is the parameter type), range, doc.
-
-    Use float literals for double parameters: an int default makes an integer
-    parameter and a float range would not apply.
-    """
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    read_only: bool = False
-    choices: tuple[str, ...] | None = None
-    length: int | None = None  # exact length of an array parameter
-
-    def check(self, value: Any) -> Any:
-        """The value as a plain Python object, or InvalidParameterError naming the field."""
-        if isinstance(self.default, bool):
-            if not isinstance(value, bool):
-                raise InvalidParameterError(self.name, f"expected a bool, got {value!r}")
-            return value
-        if isinstance(self.default, str):
-            if not isinstance(value, str):
-                raise InvalidParameterError(self.name, f"expected a string, got {value!r}")
-            if self.choices and value not in self.choices:
-                raise InvalidParameterError(
-                    self.name, f"{value!r} is not one of {', '.join(self.choices)}"
-                )
-            return value
-        if isinstance(self.default, (int, float)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise InvalidParameterError(self.name, f"expected a number, got {value!r}")
-            if isinstance(self.default, int) and not isinstance(value, int):
-                raise InvalidParameterError(self.name, f"expected an integer, got {value!r}")
-            self._check_range(float(value))
-            return value
-        values = [float(v) for v in value]  # double arrays
-        if self.length is not None and len(values) != self.length:
-            raise InvalidParameterError(
-                self.name, f"expected {self.length} values, got {len(values)}"
-            )
-        for v in values:
-            self._check_range(v)
-        return values
-
-    def _check_range(self, v: float) -> None:
-        if not math.isfinite(v):
-            raise InvalidParameterError(self.name, f"must be finite, got {v!r}")
-        if self.low is not None and v < self.low:
-            raise InvalidParameterError(self.name, f"must be >= {self.low}, got {v!r}")
-        if self.high is not None and v > self.high:
-            raise InvalidParameterError(self.name, f"must be <= {self.high}, got {v!r}")
-
-
 def params_from(values: dict[str, Any]) -> QuadrotorParams:
     """The model parameters among a node's parameter values."""
-    return QuadrotorParams(
-        mass=values["mass"],
-        inertia=values["inertia"],
-        arm_length=values["arm_length"],
-        gravity=values["gravity"],
-        dt=values["dt"],
-        thrust_min=values["thrust_min"],
-        thrust_max=values["thrust_max"],
-    )
+    return settings_from_values(QuadrotorParams(), values)
 
 
 def wait_for_subscribers_spec(
@@ -128,16 +66,7 @@ def loop_reliability_spec(name: str, topic: str) -> ParamSpec:
 
 def model_param_specs() -> list[ParamSpec]:
     """The physical parameters every node that models the quadrotor declares."""
-    d = QuadrotorParams()
-    return [
-        ParamSpec("mass", d.mass, "mass, kg", low=1e-6),
-        ParamSpec("inertia", d.inertia, "moment of inertia, kg m^2", low=1e-9),
-        ParamSpec("arm_length", d.arm_length, "centre of mass to rotor, m", low=1e-6),
-        ParamSpec("gravity", d.gravity, "gravity, m/s^2", low=0.0),
-        ParamSpec("dt", d.dt, "time step, s (structural)", low=1e-4, high=1.0, read_only=True),
-        ParamSpec("thrust_min", d.thrust_min, "lower rotor thrust bound, N"),
-        ParamSpec("thrust_max", d.thrust_max, "upper rotor thrust bound, N"),
-    ]
+    return param_specs(QuadrotorParams())
 
 
 def config_from(

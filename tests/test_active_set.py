@@ -9,7 +9,7 @@ from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_backend
-from quad2d_mpc.qp import PiqpBackend, make_backend
+from quad2d_mpc.qp import PiqpBackend, QPBackend, make_backend
 from quad2d_mpc.qp.active_set import ABOVE, AT, AT_LOWER, BELOW, FREE, ActiveSetBackend
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.model import QuadrotorParams
@@ -275,7 +275,7 @@ def test_the_objective_bound_catches_a_point_that_is_not_optimal(qps):
         assert_objective_not_above(qp, worse, piqp.step)
 
 
-class RecordingBackend:
+class RecordingBackend(QPBackend):
     """Passes QPs to a backend and keeps each one with the warm multipliers it came with."""
 
     def __init__(self, backend):

@@ -15,7 +15,7 @@ from quad2d_mpc.qp import PiqpBackend
 from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
-from quad2d_mpc.sqp import HESSIANS, SQPSettings, SQPStatus, solve_sqp
+from quad2d_mpc.sqp import Hessian, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.model import QuadrotorParams, euler_step
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 from tests.qp_checks import dual_value, objective, stationarity_and_feasibility
@@ -87,7 +87,7 @@ def null_space_eigenvalues(qp, H, n_y):
 
 
 def test_exact_is_a_hessian_choice():
-    assert "exact" in HESSIANS
+    assert "exact" in [h.value for h in Hessian]
     assert SQPSettings(hessian="exact").hessian == "exact"
     assert MPCConfig().sqp.hessian == "exact"
 

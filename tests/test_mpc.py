@@ -152,13 +152,59 @@ def test_the_qp_fallbacks_workspaces_are_set_up_before_the_first_tick():
 
 
 def test_the_node_defaults_build_the_controllers_default_sqp():
-    # the node once built SQPSettings field by field and ran Gauss-Newton steps where
-    # the offline MPC shifts the Hessian: one source of defaults, checked
-    pytest.importorskip("rclpy")  # (no DDS: the ticker is built, no node)
-    from quad2d_mpc.ros.mpc_node import build_ticker, mpc_param_specs
+    from quad2d_mpc.node_settings import build_ticker, mpc_param_specs
 
     values = {s.name: s.default for s in mpc_param_specs()}
     assert build_ticker(values).controller.config.sqp == MPCConfig().sqp
     other = {"indefinite": "lift", "second_order_correction": False}
     changed = build_ticker(values | other).controller.config.sqp
     assert (changed.indefinite, changed.second_order_correction) == ("lift", False)
+
+
+def test_every_mpc_setting_is_a_node_parameter_with_the_same_default():
+    """One source: the node's parameters are derived from the config dataclasses, so a
+    field added to MPCConfig (or its nested settings) reaches ``ros2 param`` by itself."""
+    from quad2d_mpc.node_settings import (
+        CONFIG_FIELDS_NOT_PARAMETERS,
+        MpcNodeSettings,
+        mpc_param_specs,
+    )
+    from quad2d_sim.settings import leaf_settings, param_name
+
+    specs = {s.name: s for s in mpc_param_specs()}
+    assert len(specs) == len(mpc_param_specs())  # no name declared twice
+    for config in (MPCConfig(), MpcNodeSettings(), QuadrotorParams()):
+        for path, field, value in leaf_settings(config):
+            if path in CONFIG_FIELDS_NOT_PARAMETERS:
+                continue
+            spec = specs.pop(param_name(path, field))
+            expected = [float(v) for v in value] if isinstance(value, tuple) else value
+            assert spec.default == expected and type(spec.default) is type(
+                getattr(expected, "value", expected)
+            ), path
+            assert spec.description, path
+    assert not specs  # every node parameter is a settings field
+
+
+def test_node_values_build_the_config_they_describe():
+    from quad2d_mpc.node_settings import build_ticker, mpc_param_specs
+
+    values = {s.name: s.default for s in mpc_param_specs()}
+    assert build_ticker(values).controller.config == MPCConfig()
+    changed = values | {
+        "hessian": "gauss-newton",
+        "hessian_regularization": 0.01,
+        "gauss_newton_start": 2,
+        "low_margin": False,
+        "sqp_step_tolerance": 1e-5,
+        "altitude_l1_penalty": 300.0,
+        "recovery_start": "righting",
+    }
+    config = build_ticker(changed).controller.config
+    assert config.sqp.hessian == "gauss-newton" and config.sqp.regularization == 0.01
+    assert config.sqp.gauss_newton_start == 2 and config.sqp.low_margin is False
+    assert config.sqp.step_tolerance == 1e-5 and config.sqp.tolerance == MPCConfig().sqp.tolerance
+    assert config.altitude.l1_penalty == 300.0 and config.recovery_start == "righting"
+    # a value the dataclass refuses is refused under the node parameter's name
+    with pytest.raises(InvalidParameterError, match="sqp_tolerance"):
+        build_ticker(values | {"sqp_tolerance": 0.0})

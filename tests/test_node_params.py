@@ -114,7 +114,7 @@ def test_run_time_change_rebuilds_the_controller():
 
 
 def test_qp_iteration_limit_replaces_the_solver_and_keeps_the_warm_start():
-    from quad2d_mpc.ros.mpc_node import qp_backend
+    from quad2d_mpc.qp import make_backend
 
     with ros_context() as ctx:
         # PIQP needs about a dozen iterations per QP, so a limit of 1 fails every QP
@@ -137,10 +137,12 @@ def test_qp_iteration_limit_replaces_the_solver_and_keeps_the_warm_start():
             assert not ticker.on_state(80_000_000, np.zeros(6)).output.fallback
         finally:
             node.destroy_node()
-    with pytest.raises(InvalidParameterError, match="qp_max_iterations"):
-        qp_backend("not-a-solver", 3)
+    with pytest.raises(InvalidParameterError, match="solver"):
+        make_backend("not-a-solver", 3)
+    with pytest.raises(InvalidParameterError, match="max_iterations"):
+        make_backend("active-set", -1)
     # the active-set solver: at most 3 banded factorizations, then PIQP with 3 iterations
-    limited = qp_backend("active-set", 3)
+    limited = make_backend("active-set", 3)
     assert limited.max_iterations == 3 and limited.fallback.settings["max_iter"] == 3
 
 

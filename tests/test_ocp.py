@@ -189,7 +189,7 @@ def test_bad_inputs_refused():
         CostWeights(control=(1.0,))
     with pytest.raises(InvalidParameterError, match="weights"):
         CostWeights.named("heavy")
-    with pytest.raises(InvalidParameterError, match="altitude_mode"):
+    with pytest.raises(InvalidParameterError, match="mode.*not one of hard, soft, off"):
         AltitudeConstraint(mode="sometimes")
 
 

@@ -7,7 +7,7 @@ import numpy as np
 from quad2d_mpc import tick as tick_module
 from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import PREPARED_STATE_TOLERANCE, MPCConfig, MPCController
-from quad2d_mpc.qp import OsqpBackend
+from quad2d_mpc.qp import OsqpBackend, QPBackend
 from quad2d_mpc.tick import MPCTicker
 from quad2d_sim.model import QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
@@ -15,7 +15,7 @@ from quad2d_sim.simulation import SimulatorCore, disturbance_schedule
 STEPS = 60
 
 
-class CountingBackend:
+class CountingBackend(QPBackend):
     """Passes QPs on and counts them."""
 
     def __init__(self, backend):

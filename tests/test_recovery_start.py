@@ -7,9 +7,9 @@ import pytest
 
 from quad2d_mpc.closed_loop import run_closed_loop
 from quad2d_mpc.mpc import (
-    RECOVERY_STARTS,
     MPCConfig,
     MPCController,
+    RecoveryStart,
     better_result,
     righting_rollout,
 )
@@ -65,7 +65,7 @@ def pushed_tick(config: MPCConfig, push_vy: float = -2.0):
     return controller, controller.step(x, 10)
 
 
-@pytest.mark.parametrize("guess", [g for g in RECOVERY_STARTS if g != "off"])
+@pytest.mark.parametrize("guess", [g for g in RecoveryStart if g is not RecoveryStart.OFF])
 def test_recovery_start_keeps_the_better_of_the_two_solutions(guess):
     base = MPCConfig(horizon=30)
     _, plain = pushed_tick(base)

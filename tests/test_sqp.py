@@ -9,7 +9,7 @@ from scipy.optimize import lsq_linear
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import CostWeights
 from quad2d_mpc.planner import PlanConfig, build_plan_problem, plan_backend, plan_loop
-from quad2d_mpc.qp import QpsolversBackend
+from quad2d_mpc.qp import QPBackend, QpsolversBackend
 from quad2d_mpc.qp.active_set import ActiveSetBackend
 from quad2d_mpc.sqp import Filter, SQPSettings, SQPStatus, solve_sqp
 from quad2d_sim.errors import InvalidParameterError
@@ -189,7 +189,7 @@ def test_max_iterations_status():
     assert r.status is SQPStatus.MAX_ITERATIONS and r.iterations == 3
 
 
-class SlowBackend:
+class SlowBackend(QPBackend):
     """An active-set backend whose every QP takes at least ``delay`` s."""
 
     def __init__(self, delay: float):
@@ -203,7 +203,13 @@ class SlowBackend:
 def test_budget_starts_no_iteration_that_would_pass_it():
     """20 ms iterations, a 55 ms budget: the third would end past it, so it never starts."""
     problem = build_plan_problem(PlanConfig(horizon=40))
-    settings = SQPSettings(max_iterations=50, time_budget=0.055)
+    # one QP per iteration: Gauss-Newton steps, no correction QP
+    settings = SQPSettings(
+        max_iterations=50,
+        time_budget=0.055,
+        hessian="gauss-newton",
+        second_order_correction=False,
+    )
     r = solve_sqp(problem, problem.initial_guess("zero"), settings, SlowBackend(0.02))
     assert r.status is SQPStatus.BUDGET_EXHAUSTED
     assert r.iterations == 2

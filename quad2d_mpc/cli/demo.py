@@ -33,6 +33,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from quad2d_sim.errors import Quad2dError
 from quad2d_sim.ros.processes import ProcessGroup, ros_env
 
 NODES = {
@@ -48,7 +49,7 @@ STALL_TIMEOUT = 3.0  # s without a step after a deliberate kill: the run is over
 BREAKS = ("late-recorder", "kill-mpc")  # deliberately broken runs, to see the check fail
 
 
-class DemoError(RuntimeError):
+class DemoError(Quad2dError, RuntimeError):
     """A demo process failed; the message names it."""
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop, plan_settings
-from quad2d_mpc.sqp import HESSIANS, INDEFINITE
+from quad2d_mpc.sqp import Hessian, Indefinite
 from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
 
@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-iterations", type=int, default=500, help="SQP iteration cap")
     parser.add_argument(
         "--hessian",
-        choices=list(HESSIANS),
+        choices=[h.value for h in Hessian],
         default=PlanConfig().sqp.hessian,
         help="QP Hessian (default exact, after --gauss-newton-start Gauss-Newton iterations)",
     )
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--indefinite",
-        choices=list(INDEFINITE),
+        choices=[i.value for i in Indefinite],
         default=None,
         help="an exact iteration whose reduced Hessian is indefinite: shift (Ipopt's inertia "
         "correction; the default with --solver active-set or piqp-persistent), gauss-newton "

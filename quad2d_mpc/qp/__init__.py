@@ -42,12 +42,40 @@ def solver_choices() -> tuple[str, ...]:
     return (*PERSISTENT_BACKENDS, *qpsolvers.available_solvers)
 
 
-def make_backend(solver: str) -> QPBackend:
-    """A QP backend by name: a persistent workspace, or a qpsolvers solver."""
-    if solver in PERSISTENT_BACKENDS:
-        return PERSISTENT_BACKENDS[solver]()
-    if solver not in qpsolvers.available_solvers:
+def make_backend(solver: str, max_iterations: int = 0) -> QPBackend:
+    """A QP backend by name: a persistent workspace, or a qpsolvers solver.
+
+    Args:
+        solver: one of :func:`solver_choices`.
+        max_iterations: iteration limit of each QP (0: the solver's own); for the
+            active set, corrections per QP, and its PIQP fallback gets the same
+            limit.  A QP that hits it fails.
+
+    Raises:
+        InvalidParameterError: an unknown solver, or a limit for a solver that
+            takes none.
+    """
+    if solver not in solver_choices():
         raise InvalidParameterError(
             "solver", f"{solver!r} is not one of {', '.join(solver_choices())}"
         )
-    return QpsolversBackend(solver)
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int):
+        raise InvalidParameterError("max_iterations", f"must be an integer, got {max_iterations!r}")
+    if max_iterations < 0:
+        raise InvalidParameterError("max_iterations", f"must be >= 0, got {max_iterations}")
+    if max_iterations == 0:
+        if solver in PERSISTENT_BACKENDS:
+            return PERSISTENT_BACKENDS[solver]()
+        return QpsolversBackend(solver)
+    limit = {"max_iter": max_iterations}  # the name OSQP and PIQP both use
+    if solver == "active-set":
+        return ActiveSetBackend(max_iterations, fallback=PiqpBackend(limit))
+    if solver == "piqp-persistent":
+        return PiqpBackend(limit)
+    if solver == "osqp-persistent":
+        return OsqpBackend(limit)
+    if solver in ("osqp", "piqp"):
+        return QpsolversBackend(solver, limit)
+    raise InvalidParameterError(
+        "max_iterations", f"no iteration limit for solver {solver!r}: must be 0"
+    )

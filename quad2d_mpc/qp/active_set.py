@@ -60,7 +60,7 @@ from quad2d_mpc.qp.block_pdas import (  # the states' codes are defined once, th
     deepest_of_runs,
 )
 from quad2d_mpc.qp.piqp_backend import PiqpBackend
-from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp.result import QPBackend, QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.model import CONTROL_DIM, PY, STATE_DIM
 
@@ -81,7 +81,7 @@ def _limit(changes: int | None) -> int:
     return -1 if changes is None else int(changes)
 
 
-class ActiveSetBackend:
+class ActiveSetBackend(QPBackend):
     """Primal-dual active-set solves on the banded KKT system, PIQP as fallback.
 
     Args:
@@ -130,9 +130,7 @@ class ActiveSetBackend:
     def prime(self, qp: QPData) -> None:
         """Set up the fallback's workspace for ``qp``'s pattern (PIQP's first solve
         of a pattern costs several ms); counts no fallback."""
-        prime = getattr(self.fallback, "prime", None)
-        if prime is not None:
-            prime(qp)
+        self.fallback.prime(qp)
 
     # ------------------------------------------------------------------ set-up
     def _setup(self, qp: QPData) -> None:

@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from quad2d_mpc.qp.qpsolvers_backend import DEFAULT_SOLVER_SETTINGS
-from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp.result import QPBackend, QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
 
 # The persistent workspace is warm-started, so it stops early (every 5
@@ -25,7 +25,7 @@ REFINE_EPS = 1e-4
 NO_TIME_LIMIT = 1e10  # s, OSQP's own default
 
 
-class OsqpBackend:
+class OsqpBackend(QPBackend):
     """One persistent ``osqp.OSQP`` workspace for a fixed sparsity pattern.
 
     Set up on the first QP; every later QP with the same pattern only updates

@@ -6,11 +6,11 @@ import time
 
 import numpy as np
 
-from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp.result import QPBackend, QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
 
 
-class PiqpBackend:
+class PiqpBackend(QPBackend):
     """One persistent PIQP (sparse interior point) workspace for a fixed pattern.
 
     Set up on the first QP; later QPs only update the vectors and the

@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import qpsolvers
 
-from quad2d_mpc.qp.result import QPResult
+from quad2d_mpc.qp.result import QPBackend, QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.errors import InvalidParameterError
 
@@ -29,7 +29,7 @@ DEFAULT_SOLVER_SETTINGS: dict[str, dict] = {
 }
 
 
-class QpsolversBackend:
+class QpsolversBackend(QPBackend):
     """Solves :class:`QPData` with ``qpsolvers.solve_problem``.
 
     Args:

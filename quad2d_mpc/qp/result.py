@@ -24,19 +24,22 @@ class QPResult:
 
 
 class QPBackend(Protocol):
-    """What the SQP asks of a QP solver (every backend here has this shape).
+    """What the SQP asks of a QP solver; every backend here subclasses it.
 
     ``solve`` returns the step and the multipliers in qpsolvers' sign
     convention (``P d + g + Aᵀy + Gᵀz + z_box = 0``, ``z >= 0``, ``z_box``
     negative at a lower bound and positive at an upper one); ``warm_step`` and
     ``warm_multipliers`` are hints a solver may ignore; ``time_limit`` (s)
     caps the solve where the solver supports it.  ``reset`` forgets any warm
-    start carried between solves.  A backend may also have ``prime(qp)``: set
-    up what its first solve of ``qp``'s pattern would (workspaces,
-    factorizations' structure), so that no tick pays for it.
+    start carried between solves.  ``prime(qp)`` sets up what the first solve
+    of ``qp``'s pattern would (workspaces, the structure of factorizations),
+    so that no tick pays for it.  ``fallbacks`` counts the QPs the backend
+    handed to another solver (0 for one that never does); ``reset_counts``
+    zeroes it.
     """
 
     solver: str
+    fallbacks: int = 0
 
     def solve(
         self,
@@ -47,3 +50,10 @@ class QPBackend(Protocol):
     ) -> QPResult: ...
 
     def reset(self) -> None: ...
+
+    def prime(self, qp: QPData) -> None:
+        """Set up what a first solve of ``qp``'s pattern would (default: nothing)."""
+
+    def reset_counts(self) -> None:
+        """Zero :attr:`fallbacks`."""
+        self.fallbacks = 0

@@ -10,32 +10,15 @@ thrust readers to match is retried by a timer.
 from __future__ import annotations
 
 import sys
-from dataclasses import replace
-from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from quad2d_mpc.mpc import (
-    MPC_MODES,
-    RECOVERY_STARTS,
-    MPCConfig,
-    MPCController,
-    trajectory_reference,
-)
-from quad2d_mpc.ocp_config import AltitudeConstraint, CostWeights
-from quad2d_mpc.qp import (
-    OsqpBackend,
-    PiqpBackend,
-    QpsolversBackend,
-    make_backend,
-    solver_choices,
-)
-from quad2d_mpc.qp.active_set import ActiveSetBackend
-from quad2d_mpc.sqp import HESSIANS, INDEFINITE
-from quad2d_mpc.tick import MPCTicker, budget_from_fraction
+from quad2d_mpc.mpc import MPCMode
+from quad2d_mpc.node_settings import build_ticker, mpc_param_specs
+from quad2d_mpc.tick import MPCTicker
 from quad2d_msgs_util import (
     LEVEL_ERROR,
     LEVEL_OK,
@@ -47,7 +30,7 @@ from quad2d_msgs_util import (
     thrust_to_msg,
     time_to_nanoseconds,
 )
-from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.errors import InvalidInputError
 from quad2d_sim.ros.common import (
     CONTROL_QOS,
     DEFAULT_QOS,
@@ -57,16 +40,13 @@ from quad2d_sim.ros.common import (
     STATE_TOPIC,
     THRUST_TOPIC,
     ParameterSet,
-    ParamSpec,
     enough_subscribers,
     has_readers,
     loop_reader_qos,
-    loop_reliability_spec,
-    model_param_specs,
-    params_from,
     run_node,
-    wait_for_subscribers_spec,
 )
+
+__all__ = ["MpcNode", "build_ticker", "main", "mpc_param_specs"]
 
 # The state reader keeps one sample: the MPC answers the newest state.  States
 # queued while the node was busy or still connecting (a burst of the backlog
@@ -74,238 +54,9 @@ from quad2d_sim.ros.common import (
 # by one, each command for a state long gone.  Its reliability: loop_reader_qos.
 
 
-def mpc_param_specs() -> list[ParamSpec]:
-    """The MPC node's parameters; defaults come from :class:`MPCConfig` (one source)."""
-    d = MPCConfig()
-    return model_param_specs() + [
-        ParamSpec("horizon", d.horizon, "prediction horizon H, steps (structural)", 2, 500, True),
-        ParamSpec("state_weights", list(d.weights.state), "diagonal of Q", 0.0, 1e6, length=6),
-        ParamSpec("control_weights", list(d.weights.control), "diagonal of R", 0.0, 1e6, length=2),
-        ParamSpec(
-            "terminal_weights",
-            list(d.weights.terminal),
-            "diagonal of the terminal weight (default Q; the report had none)",
-            0.0,
-            1e6,
-            length=6,
-        ),
-        ParamSpec(
-            "altitude_constraint",
-            d.altitude.mode.value,
-            "py >= py_min: soft (exact penalty), hard, off",
-            choices=("soft", "hard", "off"),
-        ),
-        ParamSpec(
-            "py_min",
-            d.altitude.py_min,
-            "lowest allowed altitude of the plan, m (default 0: the ground; 0.05 keeps a "
-            "margin above it, docs/ground.md)",
-            -100.0,
-            100.0,
-        ),
-        ParamSpec(
-            "altitude_l1_penalty",
-            d.altitude.l1_penalty,
-            "exact (L1) penalty per m below py_min per step",
-            0.0,
-            1e7,
-        ),
-        ParamSpec(
-            "altitude_l2_penalty",
-            d.altitude.l2_penalty,
-            "quadratic penalty on the altitude slack",
-            0.0,
-            1e7,
-        ),
-        ParamSpec(
-            "reference_mode",
-            d.reference_mode,
-            "after the first loop: repeat or hold",
-            choices=("repeat", "hold"),
-        ),
-        ParamSpec(
-            "trajectory_file", "", "track this quad2d-plan trajectory.npz instead of the loop"
-        ),
-        ParamSpec(
-            "max_sqp_iterations",
-            d.sqp.max_iterations,
-            "SQP iterations per tick (the lockstep budget)",
-            1,
-            1000,
-        ),
-        ParamSpec(
-            "sqp_tolerance",
-            d.sqp.tolerance,
-            "violation / stationarity / scaled step tolerance",
-            1e-12,
-            1.0,
-        ),
-        ParamSpec(
-            "hessian",
-            d.sqp.hessian,
-            "QP Hessian: exact (the Lagrangian's, reduced Hessian made positive definite: "
-            "Newton steps, the default), gauss-newton (the cost's, design §2) or theta-curvature "
-            "(plus the dynamics' curvature on the attitude diagonal)",
-            choices=HESSIANS,
-        ),
-        ParamSpec(
-            "indefinite",
-            d.sqp.indefinite,
-            "an exact-Hessian iteration whose reduced Hessian is not positive definite: shift "
-            "(Ipopt's inertia correction, the default), gauss-newton (that iteration's "
-            "Gauss-Newton QP) or lift",
-            choices=INDEFINITE,
-        ),
-        ParamSpec(
-            "second_order_correction",
-            d.sqp.second_order_correction,
-            "where the filter rejects a full step, try it corrected for the dynamics' curvature "
-            "(one more QP) before backtracking",
-        ),
-        ParamSpec(
-            "line_search_rho", d.sqp.rho, "step reduction factor of the line search", 1e-3, 0.999
-        ),
-        ParamSpec("line_search_alpha_min", d.sqp.alpha_min, "smallest step tried", 1e-12, 0.5),
-        ParamSpec(
-            "qp_max_iterations",
-            0,
-            "iteration limit of each QP solve (0: the solver's own); a QP that hits it "
-            "fails and the fallback command answers; changed at run time, the warm start stays",
-            0,
-            10**6,
-        ),
-        ParamSpec(
-            "mode",
-            d.mode,
-            "sqp (iterate to tolerance/budget) or rti (one QP per tick)",
-            choices=MPC_MODES,
-        ),
-        ParamSpec(
-            "recovery_start",
-            d.recovery_start,
-            "after a push (the state far from the shifted plan) also run the SQP from this "
-            "guess and keep the better result: off, hover or righting (a level-and-stop-the-fall "
-            "rollout); off, with py_min 0.0 and altitude penalties 300 / 30, is the plain "
-            "formulation",
-            choices=RECOVERY_STARTS,
-        ),
-        ParamSpec(
-            "recovery_threshold",
-            d.recovery_threshold,
-            "a push: the largest difference in vx, vy (m/s) or omega (rad/s) between the "
-            "measured state and the shifted plan's",
-            1e-3,
-            100.0,
-        ),
-        ParamSpec("lockstep", False, "budget in SQP iterations only (deterministic results)"),
-        ParamSpec(
-            "prepare_next",
-            True,
-            "realtime, mode sqp: once a command is out, solve the next step's tick at the state "
-            "the model predicts; a state that matches it is answered at once, any other starts "
-            "from that solution (lockstep: off)",
-        ),
-        ParamSpec(
-            "events_executor",
-            True,
-            "spin on rclpy's EventsExecutor (rclpy.experimental; less CPU per tick than the "
-            "SingleThreadedExecutor)",
-            read_only=True,
-        ),
-        ParamSpec(
-            "tick_budget_fraction",
-            0.35,
-            "realtime wall-clock budget per tick, fraction of dt (leaves room for the OS)",
-            0.01,
-            1.0,
-        ),
-        ParamSpec(
-            "solver",
-            d.solver,
-            "QP solver: auto (active-set, both modes), a persistent workspace or a qpsolvers "
-            "solver name",
-            choices=("auto", *solver_choices()),
-        ),
-        wait_for_subscribers_spec(THRUST_TOPIC, "answer states"),
-        loop_reliability_spec("state_reliability", STATE_TOPIC),
-    ]
-
-
 # Parameters applied to the running controller instead of rebuilding it: the
 # warm start, the plan a fallback shifts and the angle unwrapping carry on.
 LIVE_PARAMETERS = frozenset({"qp_max_iterations", "prepare_next"})
-
-
-def qp_backend(solver: str, max_iterations: int = 0):
-    """The QP backend ``solver`` with an iteration limit per QP (0: the solver's default)."""
-    if max_iterations == 0:
-        return make_backend(solver)
-    limit = {"max_iter": max_iterations}  # the name OSQP and PIQP both use
-    if solver == "active-set":
-        # an iteration = one banded factorization; PIQP, which takes the QPs
-        # that do not settle, gets the same limit
-        return ActiveSetBackend(max_iterations, fallback=PiqpBackend(limit))
-    if solver == "piqp-persistent":
-        return PiqpBackend(limit)
-    if solver == "osqp-persistent":
-        return OsqpBackend(limit)
-    if solver in ("osqp", "piqp"):
-        return QpsolversBackend(solver, limit)
-    raise InvalidParameterError(
-        "qp_max_iterations", f"no iteration limit for solver {solver!r}: must be 0"
-    )
-
-
-def build_ticker(values: dict[str, Any]) -> MPCTicker:
-    """A ticker from the node's parameter values; InvalidParameterError names the bad one."""
-    params = params_from(values)
-    weights = CostWeights(
-        values["state_weights"], values["control_weights"], values["terminal_weights"]
-    )
-    altitude = AltitudeConstraint(
-        values["altitude_constraint"],
-        values["py_min"],
-        values["altitude_l1_penalty"],
-        values["altitude_l2_penalty"],
-    )
-    tol = values["sqp_tolerance"]
-    sqp = replace(
-        MPCConfig().sqp,  # what the node has no parameter for stays the MPC's default
-        max_iterations=values["max_sqp_iterations"],
-        tolerance=tol,
-        step_tolerance=tol,
-        rho=values["line_search_rho"],
-        alpha_min=values["line_search_alpha_min"],
-        hessian=values["hessian"],
-        indefinite=values["indefinite"],
-        second_order_correction=values["second_order_correction"],
-    )
-    config = MPCConfig(
-        values["horizon"],
-        weights,
-        altitude,
-        values["reference_mode"],
-        sqp,
-        values["solver"],
-        values["mode"],
-        values["recovery_start"],
-        values["recovery_threshold"],
-    )
-    reference = None
-    if values["trajectory_file"]:
-        try:
-            reference = trajectory_reference(values["trajectory_file"], values["reference_mode"])
-        except OSError as exc:
-            raise InvalidParameterError("trajectory_file", str(exc)) from None
-    try:
-        budget = budget_from_fraction(params.dt, values["tick_budget_fraction"])
-    except ValueError as exc:
-        raise InvalidParameterError("tick_budget_fraction", str(exc)) from None
-    backend = None
-    if values["qp_max_iterations"]:
-        backend = qp_backend(config.qp_solver, values["qp_max_iterations"])
-    controller = MPCController(params, config, reference, backend)
-    return MPCTicker(controller, lockstep=values["lockstep"], tick_budget=budget)
 
 
 class MpcNode(Node):
@@ -353,14 +104,7 @@ class MpcNode(Node):
             if "prepare_next" in changed:
                 self.get_logger().info(f"prepare_next {values['prepare_next']}")
             return
-        old = self.ticker
-        ticker.counters = old.counters
-        # What the ticker knows of the states so far carries on: the step (for
-        # duplicates and time jumps) and the last angle and rate, which unwrap
-        # the next angle.  A fresh ticker would unwrap it against the reference,
-        # and the quadrotor can lag that by more than pi: the wrong turn.
-        ticker._last_step, ticker._last_theta = old._last_step, old._last_theta
-        ticker._last_omega = old._last_omega
+        ticker.continue_from(self.ticker)
         self.ticker = ticker
         self.get_logger().info("parameters changed: controller rebuilt, warm start reset")
 
@@ -456,7 +200,7 @@ class MpcNode(Node):
             level, message = LEVEL_ERROR, f"fallback command: {out.reason}"
         elif tick.deadline_missed:
             level, message = LEVEL_WARN, "deadline missed"
-        elif not r.converged and self.ticker.controller.config.mode == "sqp":
+        elif not r.converged and self.ticker.controller.config.mode is MPCMode.SQP:
             level, message = LEVEL_WARN, f"SQP {r.status.value}, best iterate used"
         elif tick.time_jump:
             level, message = LEVEL_WARN, "time jumped backwards: warm start reset"
@@ -482,9 +226,7 @@ class MpcNode(Node):
             "solver": self.ticker.controller.config.qp_solver,
             **self._counter_values(),
         }
-        backend = self.ticker.controller.backend
-        if hasattr(backend, "fallbacks"):  # the active-set solver: QPs it left to PIQP
-            values["qp_solver_fallbacks"] = backend.fallbacks
+        values["qp_solver_fallbacks"] = self.ticker.controller.backend.fallbacks
         self._publish_diagnostics(tick.stamp_ns, level, message, values)
 
     def _publish_diagnostics(self, stamp_ns: int, level: int, message: str, values: dict) -> None:

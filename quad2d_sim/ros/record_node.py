@@ -103,7 +103,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from quad2d_msgs_util import LEVEL_OK, diagnostic_array, diagnostic_status
 from quad2d_msgs_util.topics import CONTROL_TOPICS, TOPIC_TYPES, our_topic
-from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.errors import InvalidParameterError, Quad2dError
 from quad2d_sim.ros.common import (
     CLOCK_TOPIC,
     CONTROL_QOS,
@@ -130,7 +130,7 @@ def typestore():
     return _typestore
 
 
-class RecorderError(Exception):
+class RecorderError(Quad2dError):
     """The recorder cannot start (e.g. the bag folder exists already)."""
 
 
