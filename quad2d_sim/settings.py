@@ -48,6 +48,7 @@ class ParamSpec:
     read_only: bool = False
     choices: tuple[str, ...] | None = None
     length: int | None = None  # exact length of an array parameter
+    low_open: bool = False  # the value must be > low (the descriptor's range stays [low, high])
 
     def check(self, value: Any) -> Any:
         """The value as a plain Python object, or InvalidParameterError naming the field."""
@@ -183,13 +184,13 @@ def _check_value(name: str, default: Any, value: Any, spec: ParamSpec) -> Any:
             raise InvalidParameterError(name, f"expected a number, got {value!r}")
         if isinstance(default, int) and not isinstance(value, int):
             raise InvalidParameterError(name, f"expected an integer, got {value!r}")
-        _check_number(name, float(value), spec.low, spec.high)
+        _check_number(name, float(value), spec.low, spec.high, spec.low_open)
         return value
     values = [float(v) for v in value]  # double arrays
     if spec.length is not None and len(values) != spec.length:
         raise InvalidParameterError(name, f"expected {spec.length} values, got {len(values)}")
     for v in values:
-        _check_number(name, v, spec.low, spec.high)
+        _check_number(name, v, spec.low, spec.high, spec.low_open)
     return values
 
 
@@ -240,11 +241,12 @@ def param_specs(obj: Any, exclude: Sequence[str] = ()) -> list[ParamSpec]:
                 param_name(path, f),
                 default,
                 info.description,
-                info.low,  # an open bound (positive) is the dataclass's own check
+                info.low,
                 info.high,
                 info.read_only,
                 info.choice_values(),
                 length,
+                info.positive,
             )
         )
     return specs

@@ -110,7 +110,8 @@ class MpcNode(Node):
 
     def _on_state(self, msg: Odometry) -> None:
         # Solved here, not through a guard condition: the reader keeps only the
-        # newest state (depth 1), and a second executor wake per tick cost 0.25 ms.
+        # newest state (depth 1), and a second executor wake per tick costs time
+        # (docs/benchmarks.md).
         self._pending = msg
         self._solve_pending()
 
