@@ -3,15 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
-from quad2d_mpc.qp import ActiveSetBackend, QPBackend, make_backend
+from quad2d_mpc.qp import ActiveSetBackend, QPBackend, make_backend, solver_choices
 from quad2d_mpc.reference import ReferenceMode, loop_reference
 from quad2d_mpc.sqp import Indefinite, SQPResult, SQPSettings, solve_sqp
+from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import STATE_DIM, QuadrotorParams
+from quad2d_sim.settings import (
+    ParamSpec,
+    check_settings,
+    param_specs,
+    setting,
+    settings_from_values,
+)
 
 # Active-set corrections per QP for the plan (the MPC's default is 10): the plan's
 # first QPs from y = 0 move many bounds at once (docs/exact_hessian.md).
@@ -31,35 +40,75 @@ def plan_backend(solver: str) -> QPBackend:
     return make_backend(solver)
 
 
+class WeightSet(StrEnum):
+    """The cost weights of the plan (design §2)."""
+
+    TUNED = "tuned"  # the report's tuned Q, R; Q_N = Q
+    IDENTITY = "identity"  # Q = I6, R = I2
+
+
+class InitialGuess(StrEnum):
+    """Where the plan's SQP starts (:meth:`TrajectoryProblem.initial_guess`)."""
+
+    ZERO = "zero"  # the report's flat guess y = 0
+    HOVER = "hover"
+
+
+# Fields of PlanConfig (dotted paths) that are no option of quad2d-plan, and why.
+PLAN_FIELDS_NOT_OPTIONS = {"sqp.time_budget": "the offline plan runs to its stopping rule"}
+
+
 @dataclass(frozen=True)
 class PlanConfig:
-    """Everything that defines one planning run.
+    """Everything that defines one planning run; each field (nested ones included) is
+    an option of ``quad2d-plan`` (:func:`plan_specs`).
 
     Attributes:
         horizon: number of steps N (N controls, N+1 states).
-        weights: ``tuned`` or ``identity`` (design §2).
-        initial_guess: ``zero`` (the report's y = 0) or ``hover``.
+        weights: :class:`WeightSet`.
+        initial_guess: :class:`InitialGuess`.
         altitude: enforce ``py >= 0`` as a hard constraint (the default) or not.
-        solver: ``osqp`` (through qpsolvers, the default), any other qpsolvers
-            solver, or a persistent workspace: ``active-set``, ``osqp-persistent``,
-            ``piqp-persistent``.
-        x_init: initial state, 6 numbers.
-        reference_mode: ``repeat`` or ``hold`` beyond the first loop.
+        solver: a QP solver of :func:`quad2d_mpc.qp.solver_choices`.
+        x_init: initial state, 6 numbers (m, m/s, m, m/s, rad, rad/s).
+        reference_mode: :class:`ReferenceMode` beyond the first loop.
+        params: the model.
         sqp: the SQP settings; ``None`` takes :func:`plan_settings` of ``solver``
             when the config is built (``dataclasses.replace`` keeps the resolved ones).
     """
 
-    horizon: int = 100
-    weights: str = "tuned"
-    initial_guess: str = "zero"
-    altitude: bool = True
-    solver: str = "osqp"
-    x_init: tuple[float, ...] = (0.0,) * STATE_DIM
-    reference_mode: str = ReferenceMode.REPEAT.value
+    horizon: int = setting(
+        100, description="number of steps N (N controls, N+1 states)", low=2, high=100_000
+    )
+    weights: WeightSet = setting(
+        WeightSet.TUNED, description="cost weights: tuned (the report's Q, R) or identity",
+        choices=WeightSet,
+    )  # fmt: skip
+    initial_guess: InitialGuess = setting(
+        InitialGuess.ZERO, description="SQP start: the flat guess y = 0 or hover",
+        choices=InitialGuess,
+    )  # fmt: skip
+    altitude: bool = setting(True, description="the hard constraint py >= 0")
+    solver: str = setting(
+        "osqp", description="QP solver: a qpsolvers solver or a persistent workspace "
+        "(active-set, osqp-persistent, piqp-persistent)", choices=solver_choices(),
+    )  # fmt: skip
+    x_init: tuple[float, ...] = setting(
+        (0.0,) * STATE_DIM, description="initial state [px, vx, py, vy, theta, omega]",
+        param="initial_state", low=-1e6, high=1e6,
+    )  # fmt: skip
+    reference_mode: ReferenceMode = setting(
+        ReferenceMode.REPEAT, description="the loop reference beyond the first loop: repeat or "
+        "hold", choices=ReferenceMode,
+    )  # fmt: skip
     params: QuadrotorParams = field(default_factory=QuadrotorParams)
     sqp: SQPSettings | None = None  # None: plan_settings(solver)
 
     def __post_init__(self) -> None:
+        check_settings(self)
+        x_init = tuple(float(v) for v in np.asarray(self.x_init, dtype=float).reshape(-1))
+        if len(x_init) != STATE_DIM or not all(np.isfinite(x_init)):
+            raise InvalidParameterError("x_init", f"must be {STATE_DIM} finite numbers")
+        object.__setattr__(self, "x_init", x_init)
         if self.sqp is None:
             object.__setattr__(self, "sqp", plan_settings(self.solver))
 
@@ -67,6 +116,20 @@ class PlanConfig:
         d = asdict(self)
         d["x_init"] = list(self.x_init)
         return d
+
+
+def plan_specs(config: PlanConfig | None = None) -> list[ParamSpec]:
+    """The options (and planner parameters) of a plan: :class:`PlanConfig`'s fields,
+    nested ones included, with ``config``'s values (default ``PlanConfig()``) as defaults."""
+    return param_specs(config or PlanConfig(), exclude=PLAN_FIELDS_NOT_OPTIONS)
+
+
+def plan_config_from(given: dict) -> PlanConfig:
+    """The PlanConfig of the options ``given`` (by parameter name); what is not given
+    is the default, the SQP's as :func:`plan_settings` of the solver chosen."""
+    base = PlanConfig(solver=given.get("solver", PlanConfig().solver))
+    values = {s.name: s.default for s in plan_specs(base)} | dict(given)
+    return settings_from_values(base, values, exclude=PLAN_FIELDS_NOT_OPTIONS)
 
 
 # The solvers whose QPs keep the inertia-corrected exact steps cheap; OSQP's ADMM
@@ -97,7 +160,7 @@ def build_plan_problem(config: PlanConfig) -> TrajectoryProblem:
     """The loop NLP of design §2 for ``config`` (reference and x_init set)."""
     altitude = AltitudeConstraint(mode=AltitudeMode.HARD if config.altitude else AltitudeMode.OFF)
     problem = TrajectoryProblem(
-        config.params, config.horizon, CostWeights.named(config.weights), altitude
+        config.params, config.horizon, CostWeights.named(config.weights.value), altitude
     )
     problem.set_reference(loop_reference(0, config.horizon + 1, config.reference_mode))
     problem.set_initial_state(np.asarray(config.x_init, dtype=float))

@@ -10,6 +10,7 @@ so a new field reaches ``ros2 param`` with no second edit.  No rclpy here.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -21,6 +22,8 @@ from quad2d_sim.errors import InvalidParameterError
 
 __all__ = [
     "ParamSpec",
+    "add_setting_options",
+    "given_settings",
     "SettingInfo",
     "check_settings",
     "leaf_settings",
@@ -278,3 +281,36 @@ def _rebuild(obj: Any, values: Mapping[str, Any], exclude: set[str], prefix: str
             raise
         reason = str(exc).split(": ", 1)[-1]
         raise InvalidParameterError(param_name(f.name, f), reason) from None
+
+
+def add_setting_options(
+    parser: argparse.ArgumentParser,
+    specs: Sequence[ParamSpec],
+    aliases: Mapping[str, str] | None = None,
+) -> None:
+    """One command-line option per spec: ``--name-with-dashes`` (``aliases``: a short
+    form per name, e.g. ``{"horizon": "-N"}``), typed by the spec's default, with its
+    choices and description; a bool gets ``--name`` / ``--no-name``.  Every option
+    defaults to None ("not given": :func:`given_settings` leaves it out)."""
+    aliases = aliases or {}
+    for spec in specs:
+        flags = [f"--{spec.name.replace('_', '-')}"]
+        if spec.name in aliases:
+            flags.insert(0, aliases[spec.name])
+        default = spec.default
+        shown = default if not isinstance(default, list) else " ".join(map(str, default))
+        kwargs: dict[str, Any] = {"default": None, "help": f"{spec.description} (default {shown})"}
+        if isinstance(default, bool):
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif isinstance(default, (int, float, str)):
+            kwargs["type"] = type(default)
+            if spec.choices:
+                kwargs["choices"] = list(spec.choices)
+        else:
+            kwargs.update(type=float, nargs=spec.length or "+", metavar="X")
+        parser.add_argument(*flags, dest=spec.name, **kwargs)
+
+
+def given_settings(args: argparse.Namespace, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """The options of :func:`add_setting_options` that were given, by parameter name."""
+    return {s.name: getattr(args, s.name) for s in specs if getattr(args, s.name) is not None}

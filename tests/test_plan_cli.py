@@ -56,3 +56,30 @@ def test_quad2d_plan_reports_bad_options(tmp_path, capsys):
         main(["--weights", "heavy"])
     with pytest.raises(SystemExit):
         main(["--indefinite", "mirror"])
+
+
+def test_every_plan_setting_is_an_option_and_reaches_the_config():
+    from quad2d_mpc.cli.plan import build_parser
+    from quad2d_mpc.planner import (
+        PLAN_FIELDS_NOT_OPTIONS,
+        PlanConfig,
+        plan_config_from,
+        plan_settings,
+        plan_specs,
+    )
+    from quad2d_sim.settings import given_settings, leaf_settings
+
+    parser = build_parser()
+    options = {a.dest for a in parser._actions}
+    leaves = [path for path, _, _ in leaf_settings(PlanConfig())]
+    assert len(plan_specs()) == len(leaves) - len(PLAN_FIELDS_NOT_OPTIONS)
+    assert {s.name for s in plan_specs()} <= options
+    args = parser.parse_args(
+        ["--solver", "active-set", "--mass", "0.6", "--no-second-order-correction", "-N", "40"]
+    )
+    config = plan_config_from(given_settings(args, plan_specs()))
+    assert config.params.mass == 0.6 and config.horizon == 40
+    assert config.sqp.second_order_correction is False
+    # what is not given is the planner's choice for that solver
+    assert config.sqp.indefinite == plan_settings("active-set").indefinite == "shift"
+    assert plan_config_from({}) == PlanConfig()

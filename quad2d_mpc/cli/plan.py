@@ -6,67 +6,25 @@ import argparse
 import csv
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from quad2d_mpc.planner import PlanConfig, PlanResult, plan_loop, plan_settings
-from quad2d_mpc.sqp import Hessian, Indefinite
+from quad2d_mpc.planner import PlanResult, plan_config_from, plan_loop, plan_specs
 from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
+from quad2d_sim.settings import add_setting_options, given_settings
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The options: one per :class:`PlanConfig` field (:func:`plan_specs`), and the outputs."""
     parser = argparse.ArgumentParser(
         prog="quad2d-plan",
-        description="Optimize the planar quadrotor's loop with SQP and a filter line search.",
+        description="Optimize the planar quadrotor's loop with SQP and a filter line search. "
+        "Every option not given keeps PlanConfig's default (the SQP's: plan_settings of the "
+        "solver); docs/parameters.md lists them.",
     )
-    parser.add_argument(
-        "--weights",
-        choices=["tuned", "identity"],
-        default="tuned",
-        help="cost weight set (default: tuned, the report's Q/R)",
-    )
-    parser.add_argument(
-        "-N", "--horizon", type=int, default=100, help="number of steps (default 100)"
-    )
-    parser.add_argument(
-        "--initial-guess",
-        choices=["zero", "hover"],
-        default="zero",
-        help="SQP start: the flat guess y = 0 (default) or hover",
-    )
-    parser.add_argument("--no-altitude", action="store_true", help="drop the py >= 0 constraint")
-    parser.add_argument(
-        "--solver",
-        default="osqp",
-        help="QP solver: osqp (qpsolvers, default), active-set, osqp-persistent, piqp-persistent, "
-        "or another qpsolvers solver",
-    )
-    parser.add_argument("--max-iterations", type=int, default=500, help="SQP iteration cap")
-    parser.add_argument(
-        "--hessian",
-        choices=[h.value for h in Hessian],
-        default=PlanConfig().sqp.hessian,
-        help="QP Hessian (default exact, after --gauss-newton-start Gauss-Newton iterations)",
-    )
-    parser.add_argument(
-        "--gauss-newton-start",
-        type=int,
-        default=PlanConfig().sqp.gauss_newton_start,
-        help="iterations that take the Gauss-Newton QP first (default 1: from y = 0 the exact "
-        "Hessian alone ends at the minimum that stops instead of looping)",
-    )
-    parser.add_argument(
-        "--indefinite",
-        choices=[i.value for i in Indefinite],
-        default=None,
-        help="an exact iteration whose reduced Hessian is indefinite: shift (Ipopt's inertia "
-        "correction; the default with --solver active-set or piqp-persistent), gauss-newton "
-        "(its QP for that iteration; the default with OSQP, faster there) or lift",
-    )
-    parser.add_argument("--reference-mode", choices=["repeat", "hold"], default="repeat")
+    add_setting_options(parser, plan_specs(), aliases={"horizon": "-N"})
     parser.add_argument(
         "--out", type=Path, default=Path("plan"), help="output folder (default ./plan)"
     )
@@ -158,21 +116,7 @@ def write_outputs(result: PlanResult, out: Path, animation: bool = True) -> list
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config = PlanConfig(
-            horizon=args.horizon,
-            weights=args.weights,
-            initial_guess=args.initial_guess,
-            altitude=not args.no_altitude,
-            solver=args.solver,
-            reference_mode=args.reference_mode,
-            sqp=replace(
-                plan_settings(args.solver),  # what has no option stays the planner's choice
-                max_iterations=args.max_iterations,
-                hessian=args.hessian,
-                gauss_newton_start=args.gauss_newton_start,
-                indefinite=args.indefinite or plan_settings(args.solver).indefinite,
-            ),
-        )
+        config = plan_config_from(given_settings(args, plan_specs()))
         result = plan_loop(config)
     except Quad2dError as exc:
         print(f"quad2d-plan: {exc}", file=sys.stderr)
