@@ -1,4 +1,4 @@
-"""Our SQP against CasADi + Ipopt, both timed in the same run (issue 6).
+"""Our SQP against CasADi + Ipopt, both timed in the same run.
 
 (a) Offline plan (N = 100, tuned weights, hard py >= 0, start y = 0): our
     SQP with each QP backend against Ipopt on the identical NLP (the same
@@ -16,12 +16,16 @@
     parameters x_init and the reference window change).  Every controller
     drives the same plant (``SimulatorCore``, same pushes, applied after the
     step from k to k+1 as in ``run_closed_loop``).  No wall-clock budget:
-    ours stops at its tolerance or 30 SQP iterations, as in lockstep.
+    ours stops at its tolerance or its SQP iteration cap, as in lockstep.
 
 (c) Optionally (``--seed-sweep 0 1 ... 9``), the closed loop of our MPC and
     of the Ipopt NMPC for several push seeds: RMSE, min py, final theta.
 
-    python -m bench.bench_compare [--repeats 10] [--steps 300] [--out DIR]
+    python -m bench.bench_compare [--repeats 10] [--steps 300] [--out DIR] [--result FILE]
+
+The markdown goes to ``--out`` and to the result file, by default
+docs/results/bench_compare.md (docs/results/bench_compare_seed_sweep.md for a run of
+the seed sweep alone).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import numpy as np
 from bench.casadi_models import FatropNMPC, IpoptNMPC, build_ipopt_plan
 from bench.common import (
     MONITOR,
+    RESULTS,
     TimedBackend,
     fmt,
     header_lines,
@@ -636,15 +641,15 @@ def mpc_markdown(m: dict) -> str:
     return "\n".join(lines)
 
 
-# Issue 6's bars: (name, target, unit, "max" when the measured value must not exceed the
-# target, "min" when it must reach it).
+# The performance bars (docs/benchmarks.md): (name, target, unit, "max" when the measured
+# value must not exceed the target, "min" when it must reach it).
 BAR_TARGETS = {
     "full-SQP tick p99": (5.0, "ms", "max"),
     "RTI tick p99": (2.0, "ms", "max"),
     "full SQP converged ticks": (99.0, "%", "min"),
     "Ipopt p99 / full-SQP p99": (2.0, "x", "min"),
     "RTI RMSE over full-SQP RMSE": (105.0, "%", "max"),
-    "Fatrop p99 / full-SQP p99": (1.0, "x", "min"),  # issue 11: reported; 1 = as fast
+    "Fatrop p99 / full-SQP p99": (1.0, "x", "min"),  # reported; 1 = as fast
     "plan wall time / Ipopt": (1.0, "x", "max"),
     "plan cost difference vs Ipopt": (0.1, "%", "max"),
 }
@@ -737,7 +742,7 @@ def bars_markdown(rows: list[dict]) -> str:
     ]
     return "\n".join(
         [
-            "### Bars (issue 6)",
+            "### Bars",
             "",
             table(["bar", "where", "target", "measured", "verdict"], cells),
             "",
@@ -803,7 +808,16 @@ def main() -> None:
     parser.add_argument("--skip-plan", action="store_true")
     parser.add_argument("--skip-mpc", action="store_true")
     parser.add_argument("--out", help="output folder (default runs/bench/bench_compare)")
+    parser.add_argument(
+        "--result",
+        default=None,
+        help="result file (default docs/results/bench_compare.md, or "
+        "docs/results/bench_compare_seed_sweep.md for the seed sweep alone; '' for none)",
+    )
     args = parser.parse_args()
+    if args.result is None:
+        alone = args.skip_plan and args.skip_mpc and args.seed_sweep
+        args.result = str(RESULTS / ("bench_compare_seed_sweep.md" if alone else "bench_compare.md"))
     out = output_dir(args.out, "bench_compare")
     data: dict = {"args": vars(args)}
     parts = header_lines(
@@ -823,7 +837,7 @@ def main() -> None:
         )
         parts += [mpc_markdown(data["mpc"]), ""]
         plot_ticks(data["mpc"], out / "tick_time_cdf.png")
-        parts.append("Plot: `tick_time_cdf.png` (CDF of tick times, log x).")
+        parts.append("Plot: `tick_time_cdf.png` in `--out` (CDF of tick times, log x).")
     if args.seed_sweep:
         print("(c) seed sweep ...", flush=True)
         data["seed_sweep"] = seed_sweep(
@@ -835,7 +849,7 @@ def main() -> None:
         parts += [bars_markdown(data["bars"]), ""]
     parts.insert(n_head, monitor.line())
     data["concurrent_processes"] = monitor.stop()
-    write_outputs(out, "bench_compare", data, "\n".join(parts))
+    write_outputs(out, "bench_compare", data, "\n".join(parts), result=args.result)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Shared helpers of the benchmark scripts: statistics, output folder, ROS env.
+"""Shared helpers of the benchmark scripts: statistics, output folder, result files, ROS env.
 
 Nothing here imports rclpy; :func:`private_ros_env` must run before anything
 that does.
@@ -20,6 +20,8 @@ from bench.bench_plan import machine
 from quad2d_sim.ros.processes import KILLED, ros_env
 
 REPO = Path(__file__).resolve().parent.parent
+# Where a benchmark writes its result file by default (docs/benchmarks.md cites them).
+RESULTS = REPO / "docs" / "results"
 
 
 def stats(values, scale: float = 1.0) -> dict:
@@ -162,21 +164,43 @@ class ConcurrencyMonitor:
 MONITOR = ConcurrencyMonitor()
 
 
+def utc_now() -> str:
+    """The date and time of a result, UTC, to the minute."""
+    now = datetime.datetime.now(datetime.timezone.utc)
+    return now.strftime("%Y-%m-%d %H:%M UTC")
+
+
 def header_lines(name: str, command: str) -> list[str]:
-    """Machine, time, revision, load and concurrent quad2d processes; call at the start."""
+    """A result's header: machine, commit, date, command, load, concurrent quad2d processes.
+
+    Call at the start of the run (the load and the processes are the start's).
+    """
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     others = other_quad2d_processes()
     return [
         f"# {name}",
         "",
         f"- machine: {machine()}",
-        f"- load average at start: {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}",
-        f"- started: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- revision: {git_revision()}",
+        f"- commit: {git_revision()}",
+        f"- date: {utc_now()}",
         f"- command: `{command}`",
+        f"- load average at start: {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}",
         f"- other quad2d/pytest processes at start: {len(others)}"
         + (" (" + "; ".join(others[:4]) + ")" if others else ""),
     ]
+
+
+def add_result_argument(parser, name: str) -> None:
+    """``--result PATH``: where the run's markdown goes besides ``--out``.
+
+    Default ``docs/results/<name>.md``, the file docs/benchmarks.md cites; ``--result ''``
+    writes none (a trial run that should not replace the kept result).
+    """
+    parser.add_argument(
+        "--result",
+        default=str(RESULTS / f"{name}.md"),
+        help=f"result file (default docs/results/{name}.md; '' for none)",
+    )
 
 
 def output_dir(out: str | None, name: str) -> Path:
@@ -185,13 +209,29 @@ def output_dir(out: str | None, name: str) -> Path:
     return path
 
 
-def write_outputs(out: Path, name: str, data: dict, markdown: str) -> None:
-    """``<name>.json`` and ``<name>.md`` in ``out``; prints the markdown."""
+def write_outputs(
+    out: Path, name: str, data: dict, markdown: str, result: str | Path | None = None
+) -> None:
+    """``<name>.json`` and ``<name>.md`` in ``out``, the markdown also to ``result``; prints it.
+
+    ``markdown`` starts with :func:`header_lines`, so a result file names its machine,
+    commit and date.
+    """
     data = {"machine": machine(), "revision": git_revision(), **data}
     (out / f"{name}.json").write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
     (out / f"{name}.md").write_text(markdown + "\n")
+    written = [out / f"{name}.json", out / f"{name}.md"]
+    if result:
+        write_result(Path(result), markdown)
+        written.append(Path(result))
     print(markdown)
-    print(f"\nwritten: {out / (name + '.json')}, {out / (name + '.md')}")
+    print("\nwritten: " + ", ".join(str(w) for w in written))
+
+
+def write_result(path: Path, markdown: str) -> None:
+    """Write a result file (its folder made if needed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(markdown + "\n")
 
 
 def _json_default(o):

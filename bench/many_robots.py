@@ -1,4 +1,4 @@
-"""Many robots at once: K simulator + MPC pairs on this machine, realtime (issue 5).
+"""Many robots at once: K simulator + MPC pairs on this machine, realtime.
 
 For each MPC mode and K = 1, 2, 3, ... the benchmark starts K MPC nodes and K
 simulators as 2K separate OS processes in one DDS domain, pair i in its own
@@ -53,6 +53,7 @@ from bench.common import (
     SpinningNode,
     exit_report,
     fmt,
+    add_result_argument,
     header_lines,
     other_quad2d_processes,
     output_dir,
@@ -493,6 +494,7 @@ def main(argv: list[str] | None = None) -> int:
         help="an MPC node parameter for every robot, repeatable (e.g. solver:=active-set)",
     )
     parser.add_argument("--out", help="output folder (default runs/bench/many_robots)")
+    add_result_argument(parser, "many_robots")
     args = parser.parse_args(argv)
     out = output_dir(args.out, "many_robots")
     command = " ".join(["python -m bench.many_robots"] + (argv or sys.argv[1:]))
@@ -537,12 +539,13 @@ def main(argv: list[str] | None = None) -> int:
     head.append(monitor.line())
     md = markdown(results, head, domain, args)
     plot(results, out / "many_robots.png")
-    md += "\n\nFigure: `many_robots.png`; each node's log: `logs/<mode>_K<k>/`."
+    md += "\n\nFigure: `many_robots.png` in `--out`; each node's log: `logs/<mode>_K<k>/`."
     write_outputs(
         out,
         "many_robots",
         {"args": vars(args), "domain": domain, "results": results, "concurrent": monitor.stop()},
         md,
+        result=args.result,
     )
     return 0
 

@@ -4,22 +4,24 @@ Runs the closed loop of ``bench_mpc`` (300 steps, seed 3, the MPC's defaults) wi
 timer around each step of an SQP iteration and prints, per function, the total over
 the run, the calls and the mean per call, with the tick median / p99.  The timers
 add about 1 us per call.  ``--period-ms 40`` paces the ticks like the 25 Hz loop
-(``bench_mpc --period-ms``); the best of ``--repeats`` runs is kept per row.
+(``bench_mpc --period-ms``); the best of ``--repeats`` runs is kept per row.  The
+table is printed and written to the result file (default docs/results/tick_profile.md).
 
-    python -m bench.tick_profile [--seed 3] [--period-ms 0] [--repeats 3]
+    python -m bench.tick_profile [--seed 3] [--period-ms 0] [--repeats 3] [--result FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
 from bench.bench_mpc import pace
-from bench.bench_plan import machine
-from bench.common import git_revision
+from bench.common import add_result_argument, header_lines, write_result
 from quad2d_mpc import mpc as mpc_module
 from quad2d_mpc import ocp
 from quad2d_mpc.closed_loop import run_closed_loop
@@ -82,21 +84,33 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--period-ms", type=float, default=0.0)
     parser.add_argument("--repeats", type=int, default=3)
+    add_result_argument(parser, "tick_profile")
     args = parser.parse_args()
+    command = " ".join(["python -m bench.tick_profile"] + sys.argv[1:])
+    lines = header_lines("tick_profile", command)
     profile(args.seed, 0.0)  # compile / load every kernel, warm the caches
     runs = [profile(args.seed, 1e-3 * args.period_ms) for _ in range(args.repeats)]
     ticks = min((r[1] for r in runs), key=lambda t: float(np.sum(t))) * 1e3
     pacing = f"each tick {args.period_ms:g} ms after the last" if args.period_ms else "back to back"
-    print(f"machine: {machine()}; revision {git_revision()}; seed {args.seed}; ticks {pacing}")
     spread = f"{np.median(ticks):.2f} / {np.percentile(ticks, 99):.2f} / {ticks.max():.2f}"
-    print(f"tick median / p99 / max: {spread} ms over {ticks.size} ticks (the least total run)")
-    print("| function | total ms (best of runs) | calls | us per call |")
-    print("|---|---|---|---|")
+    lines += [
+        "",
+        f"Seed {args.seed}, ticks {pacing}, best of {args.repeats} runs per row.",
+        f"Tick median / p99 / max: {spread} ms over {ticks.size} ticks (the least total run).",
+        "",
+        "| function | total ms (best of runs) | calls | us per call |",
+        "|---|---|---|---|",
+    ]
     for _, _, label in TIMED:
         total = min(r[0][label][0] for r in runs)
         n = runs[0][0][label][1]
         per_call = f"{1e6 * total / n:.1f}" if n else "-"
-        print(f"| {label} | {1e3 * total:.1f} | {n} | {per_call} |")
+        lines.append(f"| {label} | {1e3 * total:.1f} | {n} | {per_call} |")
+    md = "\n".join(lines)
+    print(md)
+    if args.result:
+        write_result(Path(args.result), md)
+        print(f"\nwritten: {args.result}")
 
 
 if __name__ == "__main__":
