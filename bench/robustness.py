@@ -32,7 +32,7 @@ primal warm start from the shifted solution, tolerance 1e-4 as bench_compare's
 NMPC; needs the ``crosscheck`` extra).
 
 Each mode's runs go to ``robustness_<mode>.json`` in ``--out``; the table
-(``robustness.md``) and the figure (``robustness.png``) are rebuilt from every
+(``robustness.md``) and the figure (``robustness.png``, or ``--figure``) are rebuilt from every
 mode's file there, so a long ``sqp`` run and a short ``rti`` run made one
 after the other (or in parallel) end up side by side.  ``--run-time-cap``
 stops a run that takes longer (wall clock) and reports it as timed out
@@ -431,6 +431,12 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="run nothing: rebuild the table and the figure from the results in --out",
     )
+    parser.add_argument(
+        "--figure",
+        type=Path,
+        help="where the figure goes (default --out/robustness.png; docs/ground.md's is "
+        "docs/figures/ground/robustness_formulations.png)",
+    )
     args = parser.parse_args(argv)
     modes = [] if args.table_only else args.modes or [args.mode or "sqp"]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -448,8 +454,9 @@ def main(argv: list[str] | None = None) -> None:
     text = f"machine: {machine()}\n\n" + markdown(results)
     print(text)
     (args.out / "robustness.md").write_text(text + "\n")
-    figure(results, args.out / "robustness.png")
-    print(f"\nwritten: {args.out / 'robustness.md'}, {args.out / 'robustness.png'}")
+    figure_path = args.figure or args.out / "robustness.png"
+    figure(results, figure_path)
+    print(f"\nwritten: {args.out / 'robustness.md'}, {figure_path}")
 
 
 COLORS = {"sqp": "tab:blue", "rti": "tab:orange", "plain": "tab:gray", "ipopt-plain": "tab:red"}
