@@ -1,4 +1,4 @@
-"""How large are the altitude constraint's multipliers in the closed loop? (issue 13)
+"""How large are the altitude constraint's multipliers in the closed loop?
 
 The MPC's altitude constraint is soft: ``py_k + s_j >= py_min`` with the
 penalty ``w1 Σ s + ½ w2 Σ s²`` (``l1_penalty`` w1, ``l2_penalty`` w2).  The

@@ -817,7 +817,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.result is None:
         alone = args.skip_plan and args.skip_mpc and args.seed_sweep
-        args.result = str(RESULTS / ("bench_compare_seed_sweep.md" if alone else "bench_compare.md"))
+        name = "bench_compare_seed_sweep" if alone else "bench_compare"
+        args.result = str(RESULTS / f"{name}.md")
     out = output_dir(args.out, "bench_compare")
     data: dict = {"args": vars(args)}
     parts = header_lines(

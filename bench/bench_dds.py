@@ -1,4 +1,4 @@
-"""End to end over DDS: simulator and MPC as separate OS processes (issue 6).
+"""End to end over DDS: simulator and MPC as separate OS processes.
 
 For each MPC mode (``rti``, ``sqp``) the benchmark starts
 ``python -m quad2d_mpc.ros.mpc_node --ros-args -p mode:=<mode>`` and then

@@ -5,7 +5,7 @@ warm-started from the shifted previous solution, iteration cap as in lockstep
 (no wall-clock budget, so the numbers show the real cost).
 Back to back by default; ``--period-ms 40`` starts each tick one period after the
 last one started, sleeping between them as the 25 Hz loop does (a tick after an
-idle wait costs more on this VM: docs/exact_hessian.md, "Session 9").
+idle wait costs more on this VM: docs/benchmarks.md, "Back to back, or paced like the loop").
 Prints tick median / p99 / max, SQP iterations per tick, the converged
 fraction and the closed-loop figures, without and with unit pushes.
 

@@ -1,4 +1,4 @@
-"""How tick and plan time grow with the horizon (issue 6, scaling).
+"""How tick and plan time grow with the horizon.
 
 MPC: tick time of the full SQP (``sqp``, warm-started from the shifted
 previous solution, tolerance or 30 iterations, no wall-clock budget) and of

@@ -166,7 +166,7 @@ MONITOR = ConcurrencyMonitor()
 
 def utc_now() -> str:
     """The date and time of a result, UTC, to the minute."""
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     return now.strftime("%Y-%m-%d %H:%M UTC")
 
 

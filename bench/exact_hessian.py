@@ -1,15 +1,14 @@
-"""How many SQP iterations a tick needs with each Hessian (an experiment, not a product path).
+"""SQP iterations per tick with each Hessian, the exact one condensed (an experiment).
 
-The MPC's SQP is Gauss-Newton (design §2), whose convergence is linear here;
-``theta-curvature`` adds the dynamics' curvature on the attitude diagonal.
-This script adds a third, the *exact* Lagrangian Hessian (the θθ curvature
-and the θ-thrust cross terms), which makes the stage blocks indefinite: no
-QP solver of the product takes it.  So its QPs are condensed here (the
-states eliminated through the dynamics), the dense reduced Hessian is made
-positive definite by clipping its eigenvalues at ``--clip``, and PIQP's
-dense solver takes them.  It answers one question — how far the iteration
-counts fall with the missing curvature — not how fast such a tick could be
-(the condensing and eigen-decompositions are dense and slow here).
+The MPC's default is the exact Lagrangian Hessian, made convex on the stage structure by
+a Riccati sweep and solved by the active set's block path (docs/exact_hessian.md).  This
+script is the experiment that preceded it: beside Gauss-Newton (design §2) and
+``theta-curvature`` (the dynamics' curvature on the attitude diagonal), it condenses each
+QP with the exact Hessian's curvature (the states eliminated through the dynamics),
+makes the dense reduced Hessian positive definite by clipping its eigenvalues at
+``--clip``, and hands it to PIQP's dense solver.  It shows how far the iteration counts
+fall with the missing curvature when the reduced Hessian is convexified as a whole, not
+how fast a tick is (the condensing and eigen-decompositions are dense and slow).
 
     python -m bench.exact_hessian [--steps 300] [--seed 3] [--clip 1e-3]
 """
@@ -205,7 +204,7 @@ def main() -> None:
             "pushes",
             "SQP iterations median / p99 / max",
             "total",
-            "converged (cap 30)",
+            "converged",
             "RMSE m",
             "QPs with the reduced Hessian clipped",
         ],

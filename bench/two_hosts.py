@@ -1,4 +1,4 @@
-"""The graph on two hosts (issue 14): simulator and MPC in different network namespaces.
+"""The graph on two hosts: simulator and MPC in different network namespaces.
 
 Host A runs the simulator, the disturbance node, the recorder and an observer
 node; host B runs the MPC.  The hosts are Linux network namespaces made by

@@ -4,7 +4,7 @@ The same functions as :mod:`quad2d_sim.model` (the reference, which the tests
 compare these with), written as loops over the stages of one decision vector
 ``z = [x0, u0, x1, u1, ..., x(N-1), u(N-1), xN, slacks]`` so that an SQP
 iteration evaluates them without numpy's per-call overhead on (N, 6) arrays
-(docs/exact_hessian.md, "Session 9").
+(docs/exact_hessian.md, "Compiled kernels").
 
 Model constants are passed as one array ``consts = [dt, mass, gravity,
 arm_length / inertia]`` (:func:`model_constants`).

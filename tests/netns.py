@@ -1,4 +1,4 @@
-"""Test hosts made of Linux network namespaces (issue 14): the graph on two hosts.
+"""Test hosts made of Linux network namespaces: the graph on two hosts.
 
 :class:`NetnsLab` makes N namespaces joined to the first one by veth pairs
 (one /24 per link, ``10.231.<i>.1`` on the first host, ``10.231.<i>.2`` on

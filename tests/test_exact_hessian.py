@@ -273,7 +273,7 @@ def test_a_reduced_hessian_pd_by_less_than_the_margin_keeps_its_newton_step():
     assert diff.max() < 1e-7 * (1.0 + np.abs(H_exact).max())
     for blocks in qp.stage_hessians[0]:
         assert np.linalg.eigvalsh(blocks).min() > 0.0
-    # the MPC and (with the second-order correction, session 13) the planner use it
+    # the MPC and (with the second-order correction) the planner use it
     assert PlanConfig(solver="active-set").sqp.low_margin is True
     assert MPCConfig().sqp.low_margin is True
 

@@ -149,7 +149,7 @@ def test_markers_show_the_applied_thrusts(graph_run):
             assert length == pytest.approx(THRUST_ARROW_SCALE * thrust, abs=1e-12)
 
 
-# With the MPC's defaults (issue 13's exact penalty) seed 8 at amplitude 1 no longer
+# With the MPC's defaults (the exact altitude penalty) seed 8 at amplitude 1 no longer
 # touches the ground in 120 steps; seed 0 at amplitude 2 touches down fast near
 # step 111: above crash_speed 2.5, a crash, and after_crash stop ends the run there.
 GROUND_SEED, GROUND_AMPLITUDE, GROUND_STEPS, GROUND_CRASH_SPEED = 0, 2.0, 120, 2.5

@@ -1,4 +1,4 @@
-"""Issue 13's MPC side: the recovery start, the plain formulation, their parameters."""
+"""The MPC's altitude options: the recovery start, the plain formulation, their parameters."""
 
 from dataclasses import replace
 

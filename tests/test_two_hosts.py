@@ -1,4 +1,4 @@
-"""The graph on two hosts (issue 14): MPC in one network namespace, the rest in another.
+"""The graph on two hosts: MPC in one network namespace, the rest in another.
 
 Host A (simulator, disturbance node, recorder, an observer) and host B (the
 MPC) are network namespaces made by ``tests/netns.py``, joined by a veth pair

@@ -93,16 +93,14 @@ class ActiveSetBackend:
             (a floor segment in flux takes PDAS one or two pairs per
             correction; ``None``: never).
         bound_changes_to_fallback: the same for bounds: a first correction that
-            moves this many is far from the answer (the plan's first QPs from
-            y = 0 move 66-94 thrust bounds and do not settle in
-            ``max_iterations``; an MPC tick's first corrections move at most ~50).
+            moves this many is far from the answer (a QP from a flat guess, not a
+            warm-started tick's; ``None``: never).
     """
 
     solver = "active-set"
 
-    # Most QPs settle in 1-2 corrections; up to 10 is still cheaper than PIQP (~1.7
-    # ms); the few that need more are floor segments whose pins come and go, where
-    # PIQP is the cheaper way to the answer (docs/exact_hessian.md, session 11).
+    # Up to max_iterations warm-started corrections cost less than one PIQP solve; a QP
+    # that needs more is a floor segment in flux, where PIQP is cheaper (design.md).
     def __init__(
         self,
         max_iterations: int = 10,

@@ -65,7 +65,7 @@ def deepest_of_runs(score, margin):
     order): py crossing the floor over a run of steps usually touches it at
     one of them at the optimum, so pinning every crossed step at once
     over-constrains the step, and PDAS then pins and frees pairs for many
-    corrections (docs/exact_hessian.md, session 11).
+    corrections (design.md, the active-set solver).
     """
     n = score.shape[0]
     i = 0
@@ -206,9 +206,8 @@ def block_correction(
         mu_negative[i] = -mu[i] if state == AT else -np.inf
         nu_positive[i] = nu_s[i] if state == AT else -np.inf
 
-    # a floor pin whose multiplier has the wrong sign distorts the whole step: release
-    # those alone first (PDAS otherwise re-pinned and freed 5-16 pairs a correction,
-    # 7-40 corrections on the MPC's floor segments; docs/exact_hessian.md)
+    # a floor pin whose multiplier has the wrong sign distorts the whole step (py is a
+    # pure state constraint): release those alone first (design.md, the active set)
     release_first = False
     for i in range(na):
         if mu_negative[i] > tol or nu_positive[i] > tol:

@@ -22,8 +22,8 @@ class PiqpBackend:
     solver = "piqp-persistent"
 
     def __init__(self, settings: dict | None = None):
-        # no Ruiz equilibration: these QPs are scaled by their weights already, and
-        # re-equilibrating on every update cost ~0.3 ms a QP (docs/exact_hessian.md)
+        # no Ruiz equilibration: these QPs are scaled by their weights already, and the
+        # workspace would re-equilibrate on every update (docs/qp_solvers.md)
         self.settings = {
             "eps_abs": 1e-8,
             "eps_rel": 1e-9,
