@@ -18,8 +18,8 @@ import numpy as np
 
 from quad2d_mpc.newton import LOW_CONVEXIFY_SHIFT
 from quad2d_mpc.ocp import TrajectoryProblem
-from quad2d_mpc.qp import QPBackend, QpsolversBackend
-from quad2d_mpc.qp_data import Multipliers
+from quad2d_mpc.qp import QPBackend, QPResult, QpsolversBackend
+from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.settings import check_settings, setting
 
@@ -242,6 +242,42 @@ class SQPResult:
         return out
 
 
+class _Clock:
+    """The wall-clock budget of one run (``seconds`` None: no limit)."""
+
+    def __init__(self, seconds: float | None):
+        self.seconds, self.start = seconds, time.perf_counter()
+
+    def left(self) -> float | None:
+        """Seconds left (None: no limit)."""
+        return None if self.seconds is None else self.seconds - (time.perf_counter() - self.start)
+
+    def spent(self) -> bool:
+        return self.seconds is not None and time.perf_counter() - self.start >= self.seconds
+
+
+@dataclass
+class _Step:
+    """One iteration's QP step: the QP, the Hessian it had, the solver's result."""
+
+    qp: QPData
+    hessian: Hessian
+    result: QPResult
+
+
+@dataclass
+class _Trial:
+    """What the line search accepted (``accepted`` False: nothing, the run ends)."""
+
+    accepted: bool
+    point: np.ndarray | None = None
+    cost: float = math.nan
+    violation: float = math.nan
+    alpha: float = 0.0
+    corrected: bool = False  # the point is the corrected full step's (design §2)
+    correction: QPResult | None = None  # the correction QP's result, if one was solved
+
+
 def solve_sqp(
     problem: TrajectoryProblem,
     z0: np.ndarray,
@@ -251,6 +287,11 @@ def solve_sqp(
     resume: SQPResume | None = None,
 ) -> SQPResult:
     """Run the SQP from ``z0`` on ``problem`` (its reference and x_init already set).
+
+    Each iteration: the QP at the current point with the chosen Hessian
+    (:func:`_step_qp`), its solve (:func:`_solve_step`), the stopping test on
+    the step, the filter line search with the second-order correction
+    (:func:`_filter_line_search`), the stopping test at the new point.
 
     Args:
         problem: the NLP.
@@ -266,171 +307,165 @@ def solve_sqp(
     """
     settings = settings or SQPSettings()
     backend = backend or QpsolversBackend()
-    start = time.perf_counter()
+    clock = _Clock(settings.time_budget)
     z = np.array(z0, dtype=float)
     if z.shape != (problem.n_z,) or not np.all(np.isfinite(z)):
         raise InvalidParameterError("z0", f"must be {problem.n_z} finite numbers")
     lam = multipliers if multipliers is not None else problem.zero_multipliers()
-    cost = problem.cost(z)
-    violation = problem.violation(z)
-    stationarity = math.inf
+    cost, violation, stationarity = problem.cost(z), problem.violation(z), math.inf
     filt = Filter()
     history: list[IterationRecord] = []
-    status = SQPStatus.MAX_ITERATIONS
-    qp_status = "not run"
-    warm_step = None
-    soc_failed = False  # the last correction QP failed (its backend may keep no active set)
-    hessian_shift = 0.0  # the last δ of the inertia correction (0: none yet)
+    status, qp_status = SQPStatus.MAX_ITERATIONS, "not run"
+    warm_step, shift = None, 0.0  # the last step; the last δ of the inertia correction
     if resume is not None:
         for pair in resume.filter_pairs:
             filt.add(*pair)
-        hessian_shift, warm_step = resume.hessian_shift, resume.warm_step
+        shift, warm_step = resume.hessian_shift, resume.warm_step
+    warm_duals = lam if warm_step is None else None
     last_iteration = 0.0  # s, the budget's estimate of the next iteration
 
     for _ in range(settings.max_iterations):
-        time_limit = None
         t0 = time.perf_counter()
-        if settings.time_budget is not None:
-            time_limit = settings.time_budget - (t0 - start)
-            if time_limit <= 0.0 or time_limit < last_iteration:
-                status = SQPStatus.BUDGET_EXHAUSTED
-                break
-        qp = None
-        gauss_newton_first = len(history) < settings.gauss_newton_start
-        hessian = Hessian.GAUSS_NEWTON if gauss_newton_first else settings.hessian
-        if hessian is Hessian.EXACT:
-            shift_from = hessian_shift if settings.indefinite is Indefinite.SHIFT else None
-            qp = problem.exact_qp(
-                z, lam, settings.regularization, shift_from=shift_from,
-                low_shift=LOW_CONVEXIFY_SHIFT if settings.low_margin else None,
-            )  # fmt: skip
-            if qp is not None and qp.hessian_shift > 0.0:
-                hessian_shift = qp.hessian_shift
-            if qp is not None and qp.lifted_stages and settings.indefinite is not Indefinite.LIFT:
-                qp = None  # indefinite on the free thrusts: Gauss-Newton is the safer step
-            if qp is None:
-                hessian = Hessian.GAUSS_NEWTON  # the defined fallback: this iteration only
-        if qp is None:
-            qp = problem.qp(z, lam if hessian is Hessian.THETA_CURVATURE else None)
-        t1 = time.perf_counter()
-        # Successive Gauss-Newton steps shrink geometrically with nearly the
-        # same direction: the last step is a good primal start for the QP (the
-        # multipliers too, after a correction QP that failed and left no active set).
-        warm_duals = lam if warm_step is None or soc_failed else None
-        soc_failed = False
-        res = backend.solve(qp, warm_step, warm_duals, time_limit)
-        if not res.found and hessian is Hessian.EXACT:
-            # the defined fallback: a Gauss-Newton QP for this iteration
-            hessian = Hessian.GAUSS_NEWTON
-            qp = problem.qp(z)
-            if settings.time_budget is not None:
-                time_limit = max(settings.time_budget - (time.perf_counter() - start), 1e-6)
-            res = backend.solve(qp, warm_step, warm_duals, time_limit)
-        qp_status = res.status
-        if res.found:
-            res.multipliers = qp.original_multipliers(res.step, res.multipliers)
-        if not res.found:
-            timed_out = (
-                time_limit is not None and time.perf_counter() - start >= settings.time_budget
-            )
-            status = SQPStatus.BUDGET_EXHAUSTED if timed_out else SQPStatus.QP_FAILED
+        time_limit = clock.left()
+        if time_limit is not None and (time_limit <= 0.0 or time_limit < last_iteration):
+            status = SQPStatus.BUDGET_EXHAUSTED
             break
-        step = warm_step = res.step
-        step_norm = float(np.max(np.abs(step))) / (1.0 + float(np.max(np.abs(z))))
-        # A thrust pinned at its bound (exact Hessian) that moves anyway moves by
-        # a step its pin shrank: the step then says nothing about stationarity.
-        step_says_stationary = qp.pinned is None or not np.any(
-            np.abs(step[problem.control_index][qp.pinned]) > settings.step_tolerance
-        )
-        if (
-            violation < settings.tolerance
-            and step_norm < settings.step_tolerance
-            and step_says_stationary
-        ):
-            # The QP at z returns (almost) no step: z is a KKT point and the
-            # QP's multipliers are its multipliers.
+        qp, hessian, shift = _step_qp(problem, z, lam, settings, len(history), shift)
+        t1 = time.perf_counter()
+        step = _solve_step(problem, backend, qp, hessian, z, warm_step, warm_duals, clock)
+        qp_status, res = step.result.status, step.result
+        if not res.found:
+            status = SQPStatus.BUDGET_EXHAUSTED if clock.spent() else SQPStatus.QP_FAILED
+            break
+        warm_step = res.step
+        step_norm = float(np.max(np.abs(res.step))) / (1.0 + float(np.max(np.abs(z))))
+        if violation < settings.tolerance and _stationary_step(problem, step, step_norm, settings):
+            # no step from z: z is a KKT point and the QP's multipliers are its multipliers
             lam = res.multipliers
             stationarity = problem.stationarity(z, lam)
             status = SQPStatus.CONVERGED
             break
-
-        main_qp_time = res.solve_time
         t2 = time.perf_counter()
-        alpha = 1.0
-        accepted = corrected_step = False
-        soc_qp_time = 0.0  # s, the correction QP's solve (counted as QP time)
-        while alpha >= settings.alpha_min:
-            trial = z + alpha * step
-            trial_cost = problem.cost(trial)
-            trial_violation = problem.violation(trial)
-            if filt.acceptable(trial_cost, trial_violation):
-                accepted = True
-                break
-            if alpha == 1.0 and settings.second_order_correction and trial_violation >= violation:
-                soc_limit = None
-                if settings.time_budget is not None:
-                    soc_limit = settings.time_budget - (time.perf_counter() - start)
-                corrected, soc_res = _second_order_correction(
-                    problem, backend, qp, trial, step, filt, soc_limit
-                )
-                if soc_res is not None:
-                    soc_qp_time = soc_res.solve_time
-                    soc_failed = not soc_res.found
-                if corrected is not None:
-                    trial, trial_cost, trial_violation = corrected
-                    step = warm_step = soc_res.step
-                    soc_res.iterations += res.iterations
-                    res = soc_res
-                    corrected_step = True
-                    accepted = True
-                    break
-            alpha *= settings.rho
+        trial = _filter_line_search(problem, backend, filt, z, step, violation, settings, clock)
         t3 = time.perf_counter()
-        if not accepted:
+        if not trial.accepted:
             status = SQPStatus.LINE_SEARCH_FAILED
             break
-        filt.add(trial_cost, trial_violation)
-        z, cost, violation = trial, trial_cost, trial_violation
-        lam = lam.blend(res.multipliers, alpha)
+        correction = trial.correction
+        soc_time = correction.solve_time if correction is not None else 0.0
+        if trial.corrected:
+            correction.iterations += res.iterations
+            res = correction
+            warm_step = correction.step
+        filt.add(trial.cost, trial.violation)
+        z, cost, violation = trial.point, trial.cost, trial.violation
+        lam = lam.blend(res.multipliers, trial.alpha)
         stationarity = problem.stationarity(z, lam)
+        # successive steps are alike: the last one is the next QP's primal warm start;
+        # after a correction QP that failed (its backend may keep no active set) the
+        # multipliers are the dual one
+        warm_duals = lam if correction is not None and not correction.found else None
         last_iteration = time.perf_counter() - t0
-        history.append(
-            IterationRecord(
-                alpha=alpha,
-                cost=cost,
-                violation=violation,
-                stationarity=stationarity,
-                step_norm=step_norm,
-                qp_time=main_qp_time + soc_qp_time,
-                qp_iterations=res.iterations,
-                assembly_time=t1 - t0,
-                line_search_time=t3 - t2 - soc_qp_time,
-                hessian=hessian.value,
-                lifted_stages=qp.lifted_stages,
-                hessian_shift=qp.hessian_shift,
-                second_order_correction=corrected_step,
-            )
-        )
+        history.append(IterationRecord(
+            alpha=trial.alpha, cost=cost, violation=violation, stationarity=stationarity,
+            step_norm=step_norm, qp_time=step.result.solve_time + soc_time,
+            qp_iterations=res.iterations, assembly_time=t1 - t0,
+            line_search_time=t3 - t2 - soc_time, hessian=step.hessian.value,
+            lifted_stages=step.qp.lifted_stages, hessian_shift=step.qp.hessian_shift,
+            second_order_correction=trial.corrected,
+        ))  # fmt: skip
         if violation < settings.tolerance and stationarity < settings.tolerance:
             status = SQPStatus.CONVERGED
             break
 
     x, u = problem.split(z)
     return SQPResult(
-        status=status,
-        z=z,
-        x=x,
-        u=u,
-        cost=cost,
-        violation=violation,
-        stationarity=stationarity,
-        iterations=len(history),
-        multipliers=lam,
-        wall_time=time.perf_counter() - start,
-        qp_status=qp_status,
-        history=history,
-        resume=SQPResume(filt.pairs(), hessian_shift, warm_step),
-    )
+        status=status, z=z, x=x, u=u, cost=cost, violation=violation,
+        stationarity=stationarity, iterations=len(history), multipliers=lam,
+        wall_time=time.perf_counter() - clock.start, qp_status=qp_status, history=history,
+        resume=SQPResume(filt.pairs(), shift, warm_step),
+    )  # fmt: skip
+
+
+def _step_qp(
+    problem: TrajectoryProblem,
+    z: np.ndarray,
+    lam: Multipliers,
+    settings: SQPSettings,
+    iteration: int,
+    hessian_shift: float,
+) -> tuple[QPData, Hessian, float]:
+    """This iteration's QP, the Hessian it has, and the δ of the inertia correction
+    to remember (the next shift starts from it).
+
+    The first ``gauss_newton_start`` iterations take the Gauss-Newton QP; an exact
+    Hessian whose reduced Hessian is indefinite on the free thrusts is shifted
+    (``indefinite`` shift), lifted (lift) or replaced by the Gauss-Newton QP
+    for this iteration only (gauss-newton, and where the exact QP cannot be built).
+    """
+    hessian = Hessian.GAUSS_NEWTON if iteration < settings.gauss_newton_start else settings.hessian
+    if hessian is Hessian.EXACT:
+        qp = problem.exact_qp(
+            z, lam, settings.regularization,
+            shift_from=hessian_shift if settings.indefinite is Indefinite.SHIFT else None,
+            low_shift=LOW_CONVEXIFY_SHIFT if settings.low_margin else None,
+        )  # fmt: skip
+        if qp is not None and qp.hessian_shift > 0.0:
+            hessian_shift = qp.hessian_shift
+        if qp is not None and (not qp.lifted_stages or settings.indefinite is Indefinite.LIFT):
+            return qp, hessian, hessian_shift
+        hessian = Hessian.GAUSS_NEWTON
+    curvature = lam if hessian is Hessian.THETA_CURVATURE else None
+    return problem.qp(z, curvature), hessian, hessian_shift
+
+
+def _solve_step(problem, backend, qp, hessian, z, warm_step, warm_duals, clock) -> _Step:
+    """Solve the step's QP in the time left; where an exact-Hessian QP fails, the
+    Gauss-Newton QP of this iteration (the defined fallback).  The multipliers are
+    mapped back to the original constraints."""
+    res = backend.solve(qp, warm_step, warm_duals, clock.left())
+    if not res.found and hessian is Hessian.EXACT:
+        hessian, qp = Hessian.GAUSS_NEWTON, problem.qp(z)
+        left = clock.left()
+        res = backend.solve(qp, warm_step, warm_duals, None if left is None else max(left, 1e-6))
+    if res.found:
+        res.multipliers = qp.original_multipliers(res.step, res.multipliers)
+    return _Step(qp, hessian, res)
+
+
+def _stationary_step(problem, step: _Step, step_norm: float, settings: SQPSettings) -> bool:
+    """The scaled step is below the step tolerance, and no thrust pinned at its bound
+    (exact Hessian) moves: a pinned thrust's step is shrunk by its pin, so it says
+    nothing about stationarity."""
+    if step_norm >= settings.step_tolerance:
+        return False
+    pinned = step.qp.pinned
+    thrust_step = step.result.step[problem.control_index]
+    return pinned is None or not np.any(np.abs(thrust_step[pinned]) > settings.step_tolerance)
+
+
+def _filter_line_search(
+    problem, backend, filt, z, step: _Step, violation, settings, clock
+) -> _Trial:
+    """Backtrack from the full step (α = 1, ρ α, ...) until the filter accepts the
+    point (design §2); where it rejects the full step's point and that point's
+    violation is no lower than the current one's, first try the corrected full step
+    (one more QP, :func:`_second_order_correction`)."""
+    direction = step.result.step
+    alpha, correction = 1.0, None
+    while alpha >= settings.alpha_min:
+        trial = z + alpha * direction
+        trial_cost, trial_violation = problem.cost(trial), problem.violation(trial)
+        if filt.acceptable(trial_cost, trial_violation):
+            return _Trial(True, trial, trial_cost, trial_violation, alpha, False, correction)
+        if alpha == 1.0 and settings.second_order_correction and trial_violation >= violation:
+            corrected, correction = _second_order_correction(
+                problem, backend, step.qp, trial, direction, filt, clock.left()
+            )
+            if corrected is not None:
+                return _Trial(True, *corrected, 1.0, True, correction)
+        alpha *= settings.rho
+    return _Trial(False, correction=correction)
 
 
 def _second_order_correction(problem, backend, qp, trial, step, filt, time_limit):
