@@ -14,6 +14,9 @@ from quad2d_sim.simulation import GroundState, SimulatorCore, SimulatorCounters
 
 @dataclass
 class ClosedLoopRun:
+    """What :func:`run_closed_loop` returns: the states, commands and reference of the
+    run and per-tick figures (one row per tick; shapes in the field comments)."""
+
     x: np.ndarray  # (steps+1, 6) states, row k at time k dt
     u: np.ndarray  # (steps, 2) commands applied
     x_ref: np.ndarray  # (steps+1, 6)

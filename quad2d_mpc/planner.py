@@ -149,6 +149,10 @@ def plan_settings(solver: str) -> SQPSettings:
 
 @dataclass
 class PlanResult:
+    """One plan: its config, the problem it solved, the SQP's result (``sqp.x`` (N+1, 6)
+    states, ``sqp.u`` (N, 2) thrusts in N, cost, status, history), the times ``t``
+    (N+1,) in s and the loop reference ``x_ref`` (N+1, 6)."""
+
     config: PlanConfig
     problem: TrajectoryProblem
     sqp: SQPResult

@@ -51,6 +51,9 @@ def validate_disturbance(dv, max_push: float = np.inf) -> np.ndarray:
 
 @dataclass
 class SimulatorCounters:
+    """What the simulator core counted: steps taken, commands clamped into the thrust
+    bounds or rejected, pushes applied or rejected, touchdowns and crashes."""
+
     steps: int = 0
     clamped_commands: int = 0
     rejected_commands: int = 0
