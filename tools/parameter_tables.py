@@ -18,13 +18,15 @@ PAGE = Path(__file__).resolve().parents[1] / "docs" / "parameters.md"
 def node_specs() -> dict:
     """{node name: its ParamSpecs}, in the order the nodes declare them."""
     from quad2d_mpc.node_settings import mpc_param_specs
+    from quad2d_mpc.planner import plan_specs
     from quad2d_sim.ros.disturbance_node import disturbance_param_specs
     from quad2d_sim.simulator_params import simulator_param_specs
 
     return {
-        "mpc": mpc_param_specs(),
-        "simulator": simulator_param_specs("quad2d/state"),
-        "disturbance": disturbance_param_specs(),
+        "`mpc`": mpc_param_specs(),
+        "`simulator`": simulator_param_specs("quad2d/state"),
+        "`disturbance`": disturbance_param_specs(),
+        "`quad2d-plan` (the options are `--name-with-dashes`)": plan_specs(),
     }
 
 
@@ -76,7 +78,7 @@ def render() -> str:
     ]
     for node, specs in node_specs().items():
         lines += [
-            f"## `{node}`",
+            f"## {node}",
             "",
             "| parameter | type | default | range / choices | read-only | description |",
             "|---|---|---|---|---|---|",
