@@ -16,7 +16,7 @@ from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.qp import make_backend
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
 from quad2d_sim.errors import InvalidParameterError
-from quad2d_sim.params import LOOP_RELIABILITY_CHOICES, model_param_specs, params_from
+from quad2d_sim.params import LoopReliability, model_param_specs, params_from
 from quad2d_sim.settings import (
     ParamSpec,
     check_settings,
@@ -63,9 +63,9 @@ class MpcNodeSettings:
         1, description="answer states only once quad2d/thrust has this many matched "
         "subscribers", low=1, high=1000, read_only=True,
     )  # fmt: skip
-    state_reliability: str = setting(
-        "auto", description="quad2d/state reader: auto (reliable in lockstep, best effort in "
-        "realtime), reliable or best_effort", choices=LOOP_RELIABILITY_CHOICES, read_only=True,
+    state_reliability: LoopReliability = setting(
+        LoopReliability.AUTO, description="quad2d/state reader: auto (reliable in lockstep, best effort in "
+        "realtime), reliable or best_effort", choices=LoopReliability, read_only=True,
     )  # fmt: skip
 
     def __post_init__(self) -> None:

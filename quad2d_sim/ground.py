@@ -34,13 +34,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
-from quad2d_sim.errors import InvalidParameterError, Quad2dError
+from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import OMEGA, PY, THETA, VX, VY, QuadrotorParams
+from quad2d_sim.settings import check_settings, setting
 
-AFTER_CRASH = ("stop", "continue")
+
+class AfterCrash(StrEnum):
+    """What the simulator does after a crash."""
+
+    STOP = "stop"  # no more steps or pushes (like finished)
+    CONTINUE = "continue"
+
+
+AFTER_CRASH = tuple(m.value for m in AfterCrash)
 
 
 class CrashedError(Quad2dError, RuntimeError):
@@ -67,34 +77,33 @@ class GroundConfig:
         after_crash: ``stop`` (no more steps) or ``continue``.
     """
 
-    enabled: bool = False
-    ground_height: float = 0.0
-    crash_speed: float = 2.5  # m/s: above a push alone at amplitude 2 (docs/ground.md)
-    crash_tilt: float = math.pi / 2  # on its side: a rotor hits first
-    friction: float = 0.5
-    after_crash: str = "stop"
+    enabled: bool = setting(
+        False, description="a ground at ground_height: no penetration, touchdowns, crashes",
+        param="ground_enabled", read_only=True,
+    )  # fmt: skip
+    ground_height: float = setting(
+        0.0, description="ground level, m", low=-1e6, high=1e6, read_only=True
+    )
+    crash_speed: float = setting(
+        2.5, description="a touchdown faster than this crashes, m/s (docs/ground.md)",
+        low=0.0, high=1e3, positive=True,
+    )  # fmt: skip
+    crash_tilt: float = setting(
+        math.pi / 2, description="on the ground tilted past this (|theta| wrapped to "
+        "(-pi, pi]) crashes, rad (default: on its side, a rotor hits first)",
+        low=0.0, high=math.pi, positive=True,
+    )  # fmt: skip
+    friction: float = setting(
+        0.5, description="Coulomb friction of the contact on vx, omega", param="ground_friction",
+        low=0.0, high=1e3,
+    )  # fmt: skip
+    after_crash: AfterCrash = setting(
+        AfterCrash.STOP, description="stop (stepping stops, like finished) or continue",
+        choices=AfterCrash, read_only=True,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise InvalidParameterError("enabled", f"expected a bool, got {self.enabled!r}")
-        for name in ("ground_height", "crash_speed", "crash_tilt", "friction"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise InvalidParameterError(name, f"expected a number, got {value!r}")
-            if not math.isfinite(value):
-                raise InvalidParameterError(name, f"must be finite, got {value!r}")
-        if self.crash_speed <= 0.0:
-            raise InvalidParameterError("crash_speed", f"must be > 0, got {self.crash_speed!r}")
-        if not 0.0 < self.crash_tilt <= math.pi:
-            raise InvalidParameterError(
-                "crash_tilt", f"must be in (0, pi], got {self.crash_tilt!r}"
-            )
-        if self.friction < 0.0:
-            raise InvalidParameterError("friction", f"must be >= 0, got {self.friction!r}")
-        if self.after_crash not in AFTER_CRASH:
-            raise InvalidParameterError(
-                "after_crash", f"{self.after_crash!r} is not one of {', '.join(AFTER_CRASH)}"
-            )
+        check_settings(self)
 
 
 @dataclass(frozen=True)

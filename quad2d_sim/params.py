@@ -12,6 +12,7 @@ test gets exactly the defaults and checks a node would.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from enum import StrEnum
 from typing import Any
 
 from quad2d_sim.errors import InvalidParameterError
@@ -47,9 +48,16 @@ def wait_for_subscribers_spec(
     )
 
 
-# The control loop's own readers: "auto" is reliable in lockstep, best effort in
-# realtime (quad2d_sim.ros.common.loop_reader_qos; why: docs/two_hosts.md).
-LOOP_RELIABILITY_CHOICES = ("auto", "reliable", "best_effort")
+class LoopReliability(StrEnum):
+    """The reliability of a control-loop reader (quad2d_sim.ros.common.loop_reader_qos;
+    why best effort in realtime: docs/two_hosts.md)."""
+
+    AUTO = "auto"  # reliable in lockstep, best effort in realtime
+    RELIABLE = "reliable"
+    BEST_EFFORT = "best_effort"
+
+
+LOOP_RELIABILITY_CHOICES = tuple(m.value for m in LoopReliability)
 
 
 def loop_reliability_spec(name: str, topic: str) -> ParamSpec:

@@ -6,11 +6,10 @@ the same configuration with ``simulator_config(**overrides)``.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from quad2d_sim.errors import InvalidParameterError
-from quad2d_sim.ground import AFTER_CRASH, GroundConfig
+from quad2d_sim.ground import GroundConfig
 from quad2d_sim.model import PY, STATE_DIM
 from quad2d_sim.params import (
     ParamSpec,
@@ -20,6 +19,7 @@ from quad2d_sim.params import (
     params_from,
     wait_for_subscribers_spec,
 )
+from quad2d_sim.settings import param_specs, settings_from_values
 
 
 def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpec]:
@@ -95,58 +95,15 @@ def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpe
     ]
 
 
-# ROS parameter -> GroundConfig field (quad2d_sim.ground).
-GROUND_PARAMS = {
-    "ground_enabled": "enabled",
-    "ground_height": "ground_height",
-    "crash_speed": "crash_speed",
-    "crash_tilt": "crash_tilt",
-    "ground_friction": "friction",
-    "after_crash": "after_crash",
-}
-
-
 def ground_param_specs() -> list[ParamSpec]:
-    """The ground model's parameters (off by default: the plain Euler model of design §1)."""
-    d = GroundConfig()
-    return [
-        ParamSpec(
-            "ground_enabled",
-            d.enabled,
-            "a ground at ground_height: no penetration, touchdowns, crashes",
-            read_only=True,
-        ),
-        ParamSpec("ground_height", d.ground_height, "ground level, m", -1e6, 1e6, read_only=True),
-        ParamSpec(
-            "crash_speed", d.crash_speed, "a touchdown faster than this crashes, m/s", 1e-6, 1e3
-        ),
-        ParamSpec(
-            "crash_tilt",
-            d.crash_tilt,
-            "on the ground tilted past this (|theta| wrapped to (-pi, pi]) crashes, rad",
-            1e-6,
-            math.pi,
-        ),
-        ParamSpec(
-            "ground_friction", d.friction, "Coulomb friction of the contact on vx, omega", 0.0, 1e3
-        ),
-        ParamSpec(
-            "after_crash",
-            d.after_crash,
-            "stop (stepping stops, like finished) or continue",
-            choices=AFTER_CRASH,
-            read_only=True,
-        ),
-    ]
+    """The ground model's parameters, from :class:`GroundConfig`'s fields (off by
+    default: the plain Euler model of design §1)."""
+    return param_specs(GroundConfig())
 
 
 def ground_from(values: dict[str, Any]) -> GroundConfig:
     """The GroundConfig of a node's parameter values; errors name the ROS parameter."""
-    try:
-        return GroundConfig(**{field: values[name] for name, field in GROUND_PARAMS.items()})
-    except InvalidParameterError as exc:
-        name = next(n for n, f in GROUND_PARAMS.items() if f == exc.field)
-        raise InvalidParameterError(name, str(exc).split(": ", 1)[-1]) from None
+    return settings_from_values(GroundConfig(), values)
 
 
 def build_simulator_config(values: dict[str, Any]) -> dict[str, Any]:
