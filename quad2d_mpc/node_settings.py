@@ -64,8 +64,9 @@ class MpcNodeSettings:
         "subscribers", low=1, high=1000, read_only=True,
     )  # fmt: skip
     state_reliability: LoopReliability = setting(
-        LoopReliability.AUTO, description="quad2d/state reader: auto (reliable in lockstep, best effort in "
-        "realtime), reliable or best_effort", choices=LoopReliability, read_only=True,
+        LoopReliability.AUTO, description="quad2d/state reader: auto (reliable in lockstep, "
+        "best effort in realtime), reliable or best_effort", choices=LoopReliability,
+        read_only=True,
     )  # fmt: skip
 
     def __post_init__(self) -> None:
