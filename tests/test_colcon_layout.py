@@ -11,7 +11,26 @@ import pytest
 pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
 
 ROOT = Path(__file__).resolve().parents[1]
-EXECUTABLES = ["plan", "simulator", "mpc", "disturbance", "record", "report", "demo"]
+EXECUTABLES = ["plan", "simulator", "mpc", "disturbance", "record", "report", "demo", "warm_up"]
+# A shell whose PATH lacks the venv: the wrappers must not depend on which python3 is first.
+CLEAN_PATH = "/usr/local/bin:/usr/bin:/bin"
+
+
+def console_script(exe: str) -> str:
+    """The console script a lib/quad2d wrapper runs (setup.cfg's entry points)."""
+    return "quad2d-" + exe.replace("_", "-")
+
+
+def copy_checkout(dest: Path) -> Path:
+    """A copy of the checkout to build from, so the checkout gets no build artefacts."""
+    shutil.copytree(
+        ROOT,
+        dest,
+        ignore=shutil.ignore_patterns(
+            ".git", ".venv*", "build", "install", "log", "runs", "*.egg-info", "__pycache__", ".ros"
+        ),
+    )
+    return dest
 
 
 @pytest.fixture(scope="module")
@@ -20,15 +39,7 @@ def colcon_install(tmp_path_factory):
     if not Path(colcon).exists():
         pytest.skip("colcon is not installed (pip install colcon-core colcon-ros)")
     work = tmp_path_factory.mktemp("colcon")
-    src = work / "src" / "quad2d"
-    # Build from a copy so the checkout gets no build artefacts.
-    shutil.copytree(
-        ROOT,
-        src,
-        ignore=shutil.ignore_patterns(
-            ".git", ".venv", "build", "install", "log", "runs", "*.egg-info", "__pycache__", ".ros"
-        ),
-    )
+    copy_checkout(work / "src" / "quad2d")
     subprocess.run(
         [
             colcon,
@@ -71,10 +82,11 @@ def test_visualization_configs_are_installed(colcon_install):
     assert shown == {"quad2d/markers", "quad2d/plan", "quad2d/reference"}
 
 
-def ros2_run(prefix: Path, exe: str, env: dict[str, str], interpreter: list[str]) -> None:
+def ros2_run(prefix: Path, exe: str, env: dict[str, str]) -> None:
     """Find ``exe`` as ``ros2 run quad2d <exe>`` does (the package's prefix from the ament
-    index on AMENT_PREFIX_PATH, then an executable file lib/quad2d/<exe> under it), run it
-    and check that it starts: a tool prints its usage, a node refuses a bad parameter."""
+    index on AMENT_PREFIX_PATH, then an executable file lib/quad2d/<exe> under it), exec it
+    from a PATH without the venv and check that it starts: a tool prints its usage, a node
+    refuses a bad parameter."""
     env = {**env, "AMENT_PREFIX_PATH": str(prefix)}
     found = subprocess.run(
         [
@@ -91,14 +103,14 @@ def ros2_run(prefix: Path, exe: str, env: dict[str, str], interpreter: list[str]
     assert found.returncode == 0, found.stderr
     path = Path(found.stdout.strip()) / "lib" / "quad2d" / exe
     assert path.is_file() and os.access(path, os.X_OK)
-    if exe in ("plan", "record", "report", "demo"):
+    if exe in ("plan", "record", "report", "demo", "warm_up"):
         args = ["--help"]
     else:  # a node: it starts, reads its parameters and refuses a bad one by name
         bad = "period_steps:=0" if exe == "disturbance" else "dt:=-1.0"
         args = ["--ros-args", "-p", bad]
     done = subprocess.run(
-        [*interpreter, str(path), *args],
-        env=env,
+        [str(path), *args],  # as ros2 run does: the file's #! line picks the interpreter
+        env={**env, "PATH": CLEAN_PATH},
         capture_output=True,
         text=True,
         timeout=60,
@@ -119,7 +131,7 @@ def test_executables_in_lib_quad2d(colcon_install, exe):
         **os.environ,
         "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
     }
-    ros2_run(colcon_install, exe, env, [sys.executable])
+    ros2_run(colcon_install, exe, env)
     imported = subprocess.run(
         [sys.executable, "-c", "import quad2d_mpc, sys; print(quad2d_mpc.__file__)"],
         env={**env, "AMENT_PREFIX_PATH": str(colcon_install)},
@@ -133,17 +145,15 @@ def test_executables_in_lib_quad2d(colcon_install, exe):
 
 @pytest.fixture(scope="module")
 def editable_prefix(tmp_path_factory):
-    """What `make` adds to its editable venv: the data files, wrappers on this Python."""
+    """What `make` adds to its editable venv: the data files, next to the console scripts
+    pip installed with this Python (prefix/bin is this interpreter's folder)."""
+    bin_dir = Path(sys.executable).parent
+    if not (bin_dir / console_script("mpc")).exists():
+        pytest.skip(f"no quad2d console scripts in {bin_dir} (not a pip-installed venv)")
     prefix = tmp_path_factory.mktemp("venv-prefix")
+    (prefix / "bin").symlink_to(bin_dir)
     subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "tools" / "install_ros_layout.py"),
-            "--prefix",
-            str(prefix),
-            "--python",
-            sys.executable,
-        ],
+        [sys.executable, str(ROOT / "tools" / "install_ros_layout.py"), "--prefix", str(prefix)],
         check=True,
         capture_output=True,
         timeout=60,
@@ -153,8 +163,7 @@ def editable_prefix(tmp_path_factory):
 
 @pytest.mark.parametrize("exe", EXECUTABLES)
 def test_ros2_run_finds_the_editable_install(editable_prefix, exe):
-    # run as ros2 run does: exec the file itself, so its #! line picks the interpreter
-    ros2_run(editable_prefix, exe, dict(os.environ), [])
+    ros2_run(editable_prefix, exe, dict(os.environ))
 
 
 def test_make_venv_has_what_ros2_run_needs():
@@ -165,4 +174,6 @@ def test_make_venv_has_what_ros2_run_needs():
     for exe in EXECUTABLES:
         wrapper = prefix / "lib" / "quad2d" / exe
         assert os.access(wrapper, os.X_OK)
-        assert wrapper.read_text().splitlines()[0] == f"#!{prefix / 'bin' / 'python'}"
+        assert wrapper.read_bytes() == (ROOT / "scripts" / exe).read_bytes()
+        script = prefix / "bin" / console_script(exe)
+        assert script.read_text().splitlines()[0] == f"#!{prefix / 'bin' / 'python'}"
