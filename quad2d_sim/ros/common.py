@@ -5,6 +5,7 @@ Only node modules import this (it imports rclpy); the algorithm does not.
 
 from __future__ import annotations
 
+import difflib
 import gc
 import math
 import signal
@@ -157,6 +158,30 @@ class ParameterSet:
         return SetParametersResult(successful=True)
 
 
+def undeclared_overrides(node: Node) -> list[str]:
+    """The parameters given to ``node`` at start (``--ros-args -p``, a params file) that it
+    does not declare: rclpy drops them silently and the node runs its default."""
+    overrides = getattr(node, "_parameter_overrides", {})  # rclpy has no public getter
+    return sorted(name for name in overrides if not node.has_parameter(name))
+
+
+def unknown_parameters_warning(node: Node) -> str | None:
+    """The start-up warning naming ``node``'s undeclared overrides (None: there are none)."""
+    unknown = undeclared_overrides(node)
+    if not unknown:
+        return None
+    declared = node.list_parameters([], 0).names
+    named = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, declared, n=1)
+        named.append(f"{name} (did you mean {close[0]}?)" if close else name)
+    return (
+        f"ignoring unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(named)}: "
+        f"this node runs its default instead; `ros2 param list {node.get_fully_qualified_name()}`"
+        " lists the parameters it has"
+    )
+
+
 # How long the executor waits at most before it looks at the stop flag again, s.
 STOP_POLL_PERIOD = 0.1
 # At a stop, how long (s, in all) a node waits for its readers to acknowledge
@@ -227,6 +252,9 @@ def run_node(
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = make_node()
+        warning = unknown_parameters_warning(node)
+        if warning is not None:
+            node.get_logger().warn(warning)
         # The start-up objects (rclpy, numpy, scipy, numba's registries) out of the
         # collector's scans: a full collection of them took 13-58 ms (docs/reliability.md).
         gc.collect()
