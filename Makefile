@@ -7,14 +7,15 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/plan
 
-# DDS stays on this machine and every run gets its own domain and log folder.
+# DDS stays on this machine and every run gets its own domain (1..87, the tests' share of
+# ROS 2's safe 0..101: tests/ros_helpers.py) and log folder.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
-export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 100 )))
+export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 87 + 1 )))
 export ROS_HOME ?= $(CURDIR)/.ros
 export ROS_LOG_DIR ?= $(CURDIR)/.ros/log
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test test-fast test-latest lint bench plan clean constraints
+.PHONY: demo test test-fast test-install test-latest lint bench plan clean constraints
 
 # constraints.txt pins every package to the versions CI last tested; setup.cfg
 # holds the ranges a user's `pip install .` may resolve (see docs/dependencies.md).
@@ -23,8 +24,8 @@ $(STAMP): setup.cfg setup.py package.xml constraints.txt
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -c constraints.txt -e ".[ros,test,crosscheck]"
 	$(PY) tools/install_ros_layout.py --prefix $(VENV) > /dev/null
-	# compile the numba kernels once into their cache (else the first MPC process pays ~10 s)
-	$(PY) -c "from quad2d_mpc.compiled import warm_up; warm_up()"
+	# compile the numba kernels once into their cache (else the first MPC process pays for it)
+	$(VENV)/bin/quad2d-warm-up
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -39,6 +40,11 @@ test: $(STAMP)
 # The pure tests only (no DDS, no processes; the tests marked `dds` are skipped).
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not dds" tests
+
+# Only the README's pip path: a fresh `pip install '.[ros]'` into a temp venv, the
+# warm-up, the lib/quad2d wrappers from a shell without the venv (about 2 min).
+test-install: $(STAMP)
+	$(PY) -m pytest -q -m slow tests
 
 # The newest releases setup.cfg allows (LATEST_FLAGS=--unbounded: newer than our
 # upper bounds too), in a venv of their own, through the same tests.

@@ -211,11 +211,11 @@ def loglog_slope(sizes, times) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-# The tests take domains 20..219 (tests/ros_helpers.py), the demo 30..99, make/CI
-# 100..199; Fast DDS accepts up to 232.  The benchmarks use 220..232, and check
+# DDS domains stay in 0..101 (ROS 2's safe range on Linux): the tests take 1..87
+# (tests/ros_helpers.py), the demo 30..99.  The benchmarks use 88..101, and check
 # that the domain is empty before and while they measure.
-DOMAIN_FIRST = 220
-DOMAIN_COUNT = 13
+DOMAIN_FIRST = 88
+DOMAIN_COUNT = 14
 
 
 def private_ros_env(domain_id: int | None = None) -> dict[str, str]:

@@ -8,7 +8,7 @@ import os
 import tempfile
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 87))  # tests/ros_helpers.py
 _ros_home = tempfile.mkdtemp(prefix="quad2d-test-ros-")
 os.environ.setdefault("ROS_HOME", _ros_home)
 os.environ.setdefault("ROS_LOG_DIR", os.path.join(_ros_home, "log"))
@@ -19,3 +19,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 from quad2d_mpc.compiled import warm_up  # noqa: E402
 
 warm_up()
+
+
+def pytest_configure(config):
+    """Under `colcon test` (colcon sets COLCON) without a `-m`: the tests without DDS or
+    processes, the quick selection; `colcon test --pytest-args -m dds` runs the rest."""
+    if os.environ.get("COLCON") and not config.option.markexpr:
+        config.option.markexpr = "not dds"

@@ -39,11 +39,19 @@ from quad2d_sim.ros.common import (
 
 _domain_counter = itertools.count()
 
+# DDS domains stay in 0..101, the ones ROS 2 calls safe on Linux (higher ones take ports
+# from the ephemeral range): tests 1..87 (make, CI and conftest seed ROS_DOMAIN_ID there
+# from the PID), the benchmarks 88..101 (bench/common.py), the demo 30..99.
+TEST_DOMAIN_FIRST = 1
+TEST_DOMAIN_COUNT = 87
+
 
 def fresh_domain_id() -> int:
-    """A DDS domain for one test: distinct per test within this process and per process."""
-    base = int(os.environ.get("ROS_DOMAIN_ID", "100"))
-    return (base + 7 * next(_domain_counter) + 1) % 200 + 20
+    """A DDS domain for one test: distinct per test within this process (87 in a row) and
+    per process (from the process's ROS_DOMAIN_ID)."""
+    base = int(os.environ.get("ROS_DOMAIN_ID", "1"))
+    step = 7 * (next(_domain_counter) + 1)  # 7 and 87 are coprime: a full cycle
+    return TEST_DOMAIN_FIRST + (base - TEST_DOMAIN_FIRST + step) % TEST_DOMAIN_COUNT
 
 
 @contextmanager
