@@ -7,6 +7,8 @@
   <maintainer email="quad2d@example.invalid">quad2d developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every requirement of setup.cfg (install_requires and the ros and test extras;
+       tests/test_install.py checks it); keys ending in -pip install from PyPI. -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
@@ -17,13 +19,20 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-qpsolvers-pip</exec_depend>
   <exec_depend>python3-osqp-pip</exec_depend>
   <exec_depend>python3-piqp-pip</exec_depend>
   <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-yaml</test_depend>
+  <test_depend>python3-mcap-pip</test_depend>
+  <test_depend>python3-colcon-core</test_depend>
+  <test_depend>python3-colcon-ros</test_depend>
+  <test_depend>python3-ruff-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -7,12 +7,14 @@ The fresh-venv tests are marked ``slow`` (minutes: `make test-install` runs them
 
 from __future__ import annotations
 
+import configparser
 import os
 import re
 import signal
 import subprocess
 import sys
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -20,6 +22,51 @@ import pytest
 from tests.test_colcon_layout import CLEAN_PATH, EXECUTABLES, ROOT, copy_checkout, ros2_run
 
 ANNOUNCE = "compiling the solver's kernels once per install"
+
+# setup.cfg's requirement -> package.xml's keys (rosdep keys; -pip: from PyPI).
+ROSDEP_KEYS = {
+    "numpy": ["python3-numpy"],
+    "scipy": ["python3-scipy"],
+    "qpsolvers": ["python3-qpsolvers-pip"],
+    "osqp": ["python3-osqp-pip"],
+    "piqp": ["python3-piqp-pip"],
+    "numba": ["python3-numba"],
+    "matplotlib": ["python3-matplotlib"],
+    "pillow": ["python3-pil"],
+    "ros-jazzy-rclpy": ["rclpy"],
+    "ros-jazzy-common-interfaces": [
+        "std_msgs", "geometry_msgs", "nav_msgs", "diagnostic_msgs", "visualization_msgs"
+    ],
+    "rosbags": ["python3-rosbags-pip"],
+    "pytest": ["python3-pytest"],
+    "hypothesis": ["python3-hypothesis"],
+    "colcon-core": ["python3-colcon-core"],
+    "colcon-ros": ["python3-colcon-ros"],
+    "ruff": ["python3-ruff-pip"],
+    "mcap": ["python3-mcap-pip"],
+    "pyyaml": ["python3-yaml"],
+}  # fmt: skip
+
+
+def requirement_names(text: str) -> set[str]:
+    return {
+        re.split(r"[\[<>=!~ ]", line.strip())[0].lower()
+        for line in text.splitlines()
+        if line.strip()
+    }
+
+
+def test_package_xml_declares_every_run_and_test_requirement_of_setup_cfg():
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / "setup.cfg")
+    run = requirement_names(cfg["options"]["install_requires"])
+    run |= requirement_names(cfg["options.extras_require"]["ros"])
+    test = requirement_names(cfg["options.extras_require"]["test"])
+    xml = ET.parse(ROOT / "package.xml").getroot()
+    declared = {tag: {e.text for e in xml.iter(tag)} for tag in ("exec_depend", "test_depend")}
+    assert run | test <= set(ROSDEP_KEYS), "a new requirement: give it its rosdep key here"
+    assert {k for name in run for k in ROSDEP_KEYS[name]} <= declared["exec_depend"]
+    assert {k for name in test for k in ROSDEP_KEYS[name]} <= declared["test_depend"]
 
 
 def test_the_kernel_cache_check_sees_a_filled_and_an_empty_cache(tmp_path):
