@@ -127,10 +127,17 @@ def ros2_run(prefix: Path, exe: str, env: dict[str, str]) -> None:
 @pytest.mark.parametrize("exe", EXECUTABLES)
 def test_executables_in_lib_quad2d(colcon_install, exe):
     site = next((colcon_install / "lib").glob("python3*/site-packages"))
-    env = {
-        **os.environ,
-        "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
-    }
+    # the README's `source install/setup.bash` (colcon-bash); colcon-core writes setup.sh
+    sourced = subprocess.run(
+        ["sh", "-c", f'. "{colcon_install.parent}/setup.sh" && env -0'],
+        env={"HOME": os.environ.get("HOME", "/"), "PATH": CLEAN_PATH},
+        capture_output=True,
+        check=True,
+        timeout=60,
+    )
+    setup = dict(v.split("=", 1) for v in sourced.stdout.decode().split("\0") if "=" in v)
+    assert str(site) in setup["PYTHONPATH"].split(os.pathsep)
+    env = {**os.environ, **setup}
     ros2_run(colcon_install, exe, env)
     imported = subprocess.run(
         [sys.executable, "-c", "import quad2d_mpc, sys; print(quad2d_mpc.__file__)"],
