@@ -69,6 +69,7 @@ def test_package_xml_declares_every_run_and_test_requirement_of_setup_cfg():
     assert {k for name in test for k in ROSDEP_KEYS[name]} <= declared["test_depend"]
 
 
+@pytest.mark.dds  # (starts a process)
 def test_the_kernel_cache_check_sees_a_filled_and_an_empty_cache(tmp_path):
     from quad2d_mpc.compiled import kernels, uncached
 

@@ -136,6 +136,7 @@ def main() -> int:
     parser.add_argument("--timeout", type=float, default=180.0)
     args = parser.parse_args()
     prefix = args.prefix.absolute()
+    # the benchmarks' domains, 88..101 (bench/common.py)
     domain = args.domain if args.domain is not None else 88 + os.getpid() % 14
     removed = clear_kernel_cache(prefix) if args.fresh_cache else 0
     results = []
