@@ -8,7 +8,8 @@
   <license>Apache-2.0</license>
 
   <!-- Every requirement of setup.cfg (install_requires and the ros and test extras;
-       tests/test_install.py checks it); keys ending in -pip install from PyPI. -->
+       tests/test_install.py checks it); keys ending in -pip install from PyPI, the ones
+       rosdistro lacks are defined in rosdep/quad2d.yaml. -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
@@ -30,8 +31,7 @@
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-yaml</test_depend>
   <test_depend>python3-mcap-pip</test_depend>
-  <test_depend>python3-colcon-core</test_depend>
-  <test_depend>python3-colcon-ros</test_depend>
+  <test_depend>python3-colcon-common-extensions</test_depend>
   <test_depend>python3-ruff-pip</test_depend>
 
   <export>

@@ -40,8 +40,8 @@ ROSDEP_KEYS = {
     "rosbags": ["python3-rosbags-pip"],
     "pytest": ["python3-pytest"],
     "hypothesis": ["python3-hypothesis"],
-    "colcon-core": ["python3-colcon-core"],
-    "colcon-ros": ["python3-colcon-ros"],
+    "colcon-core": ["python3-colcon-common-extensions"],
+    "colcon-ros": ["python3-colcon-common-extensions"],
     "ruff": ["python3-ruff-pip"],
     "mcap": ["python3-mcap-pip"],
     "pyyaml": ["python3-yaml"],
@@ -67,6 +67,9 @@ def test_package_xml_declares_every_run_and_test_requirement_of_setup_cfg():
     assert run | test <= set(ROSDEP_KEYS), "a new requirement: give it its rosdep key here"
     assert {k for name in run for k in ROSDEP_KEYS[name]} <= declared["exec_depend"]
     assert {k for name in test for k in ROSDEP_KEYS[name]} <= declared["test_depend"]
+    # the keys rosdistro lacks, defined here for rosdep: each one package.xml uses
+    own = re.findall(r"^(\S+):$", (ROOT / "rosdep/quad2d.yaml").read_text(), re.MULTILINE)
+    assert own and set(own) <= declared["exec_depend"] | declared["test_depend"]
 
 
 @pytest.mark.dds  # (starts a process)
