@@ -182,6 +182,13 @@ def unknown_parameters_warning(node: Node) -> str | None:
     )
 
 
+def warn_unknown_parameters(node: Node) -> None:
+    """Log :func:`unknown_parameters_warning` as a WARN, if there is one (a node's start)."""
+    warning = unknown_parameters_warning(node)
+    if warning is not None:
+        node.get_logger().warn(warning)
+
+
 # How long the executor waits at most before it looks at the stop flag again, s.
 STOP_POLL_PERIOD = 0.1
 # At a stop, how long (s, in all) a node waits for its readers to acknowledge
@@ -252,9 +259,7 @@ def run_node(
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = make_node()
-        warning = unknown_parameters_warning(node)
-        if warning is not None:
-            node.get_logger().warn(warning)
+        warn_unknown_parameters(node)
         # The start-up objects (rclpy, numpy, scipy, numba's registries) out of the
         # collector's scans: a full collection of them took 13-58 ms (docs/reliability.md).
         gc.collect()
