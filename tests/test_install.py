@@ -230,3 +230,15 @@ def test_warm_up_then_the_mpc_starts_from_a_shell_without_the_venv(pip_venv, tmp
 @pytest.mark.parametrize("exe", EXECUTABLES)
 def test_every_wrapper_of_the_pip_install_runs_without_the_venv(pip_venv, tmp_path, exe):
     ros2_run(pip_venv, exe, user_env(pip_venv, tmp_path))
+
+
+def test_dds_domains_stay_in_the_range_ros2_calls_safe():
+    from bench.common import DOMAIN_COUNT, DOMAIN_FIRST
+    from tests.ros_helpers import TEST_DOMAIN_COUNT, TEST_DOMAIN_FIRST, fresh_domain_id
+
+    run = [fresh_domain_id() for _ in range(TEST_DOMAIN_COUNT)]
+    assert len(set(run)) == TEST_DOMAIN_COUNT  # distinct in a row
+    assert set(run) == set(range(TEST_DOMAIN_FIRST, TEST_DOMAIN_FIRST + TEST_DOMAIN_COUNT))
+    tests = range(TEST_DOMAIN_FIRST, TEST_DOMAIN_FIRST + TEST_DOMAIN_COUNT)
+    bench = range(DOMAIN_FIRST, DOMAIN_FIRST + DOMAIN_COUNT)
+    assert set(tests).isdisjoint(bench) and min(tests) >= 0 and max(bench) <= 101
