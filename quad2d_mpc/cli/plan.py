@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from quad2d_mpc.compiled import warm_up
 from quad2d_mpc.planner import PlanResult, plan_config_from, plan_loop, plan_specs
 from quad2d_sim.errors import Quad2dError
 from quad2d_sim.model import CONTROL_NAMES, PY, STATE_NAMES, THETA
@@ -117,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         config = plan_config_from(given_settings(args, plan_specs()))
+        warm_up()  # says so first when the kernels still have to be compiled
         result = plan_loop(config)
     except Quad2dError as exc:
         print(f"quad2d-plan: {exc}", file=sys.stderr)

@@ -121,8 +121,11 @@ class ParameterSet:
 
     ``build`` turns a full ``{name: value}`` dict into the node's configuration
     object and raises InvalidParameterError for values that are wrong together
-    (e.g. thrust_max <= thrust_min).  A rejected change leaves the previous
-    values and configuration in place; ``on_change`` sees accepted ones.
+    (e.g. thrust_max <= thrust_min).  At start each value is checked against its
+    spec as it is declared and ``build`` runs once, on all of them (an MPC's build
+    compiles and primes its solvers); at run time every change is built.  A
+    rejected change leaves the previous values and configuration in place;
+    ``on_change`` sees accepted ones.
     """
 
     def __init__(
@@ -136,9 +139,11 @@ class ParameterSet:
         self._build = build
         self._on_change = None
         self.values: dict[str, Any] = {s.name: s.default for s in specs}
+        self._declaring = True
         node.add_on_set_parameters_callback(self._on_set)
         for spec in specs:
             node.declare_parameter(spec.name, spec.default, descriptor(spec))
+        self._declaring = False
         self.config = build(self.values)
         self._on_change = on_change
 
@@ -149,6 +154,9 @@ class ParameterSet:
                 spec = self._specs.get(p.name)
                 if spec is not None:
                     candidate[p.name] = spec.check(p.value)
+            if self._declaring:  # built once, when every parameter is declared
+                self.values = candidate
+                return SetParametersResult(successful=True)
             config = self._build(candidate)
         except InvalidParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
