@@ -6,6 +6,9 @@ The public API; everything else is an implementation module::
 
 - the MPC: :class:`MPCController`, :class:`MPCConfig` (:class:`MPCMode`,
   :class:`RecoveryStart`), :class:`MPCOutput`, :func:`trajectory_reference`;
+- what it tracks: :class:`Reference` (:class:`LoopReference`, :class:`FileReference`,
+  :class:`HoverReference`, :class:`TrajectoryReference` of a :class:`Trajectory`,
+  :class:`ScheduledReference`), :func:`feed_forward_thrusts`;
 - the offline plan: :func:`plan_loop`, :class:`PlanConfig`, :class:`PlanResult`;
 - the closed loop offline: :func:`run_closed_loop`, :class:`ClosedLoopRun`,
   :func:`tracking_rmse`, :func:`loop_metrics`;
@@ -53,6 +56,14 @@ _EXPORTS = {
     "AltitudeMode": "quad2d_mpc.ocp_config",
     "CostWeights": "quad2d_mpc.ocp_config",
     "ReferenceMode": "quad2d_mpc.reference",
+    "Reference": "quad2d_mpc.reference",
+    "LoopReference": "quad2d_mpc.reference",
+    "FileReference": "quad2d_mpc.reference",
+    "HoverReference": "quad2d_mpc.reference",
+    "TrajectoryReference": "quad2d_mpc.reference",
+    "ScheduledReference": "quad2d_mpc.reference",
+    "Trajectory": "quad2d_sim.trajectory",
+    "feed_forward_thrusts": "quad2d_sim.trajectory",
     "loop_reference": "quad2d_mpc.reference",
     "QPBackend": "quad2d_mpc.qp",
     "QPResult": "quad2d_mpc.qp",

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
@@ -19,9 +18,16 @@ from quad2d_mpc.compiled import warm_up
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import PLAIN_ALTITUDE, AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import make_backend, solver_choices
-from quad2d_mpc.reference import ReferenceMode, loop_reference, parse_reference_mode
+from quad2d_mpc.reference import (
+    FileReference,
+    LoopReference,
+    Reference,
+    ReferenceFn,
+    ReferenceMode,
+    as_reference,
+)
 from quad2d_mpc.sqp import SQPResult, SQPSettings, SQPStatus, solve_sqp
-from quad2d_sim.errors import InvalidInputError, InvalidParameterError
+from quad2d_sim.errors import InvalidInputError
 from quad2d_sim.model import (
     CONTROL_DIM,
     OMEGA,
@@ -61,9 +67,6 @@ RIGHTING_GAINS = (40.0, 10.0, 4.0)
 # A prepared tick answers a measured state this close to the predicted one (max abs
 # difference over the six entries): θ comes through a quaternion, ~1e-16 off.
 PREPARED_STATE_TOLERANCE = 1e-9
-
-# A reference provider maps (first step, count) to desired states (count, 6).
-ReferenceFn = Callable[[int, int], np.ndarray]
 
 
 def _mpc_sqp_settings() -> SQPSettings:
@@ -204,18 +207,19 @@ class MPCController:
         self,
         params: QuadrotorParams,
         config: MPCConfig | None = None,
-        reference: ReferenceFn | None = None,
+        reference: Reference | ReferenceFn | None = None,
         backend=None,
     ):
-        """``backend``: the QP backend (default: ``make_backend`` of the config's solver)."""
+        """``reference``: what to track (default the loop, :class:`LoopReference` of the
+        config's ``reference_mode``; a plain function gives states only);
+        ``backend``: the QP backend (default: ``make_backend`` of the config's solver)."""
         self.params = params
         self.config = config or MPCConfig()
         self.problem = TrajectoryProblem(
             params, self.config.horizon, self.config.weights, self.config.altitude
         )
-        mode = self.config.reference_mode
-        self.reference: ReferenceFn = reference or (
-            lambda start, count: loop_reference(start, count, mode)
+        self.reference: Reference = as_reference(
+            reference or LoopReference(self.config.reference_mode)
         )
         self.backend = backend or make_backend(self.config.qp_solver)
         warm_up()  # compile (or load) the numba kernels before the first tick
@@ -257,6 +261,16 @@ class MPCController:
         self._forget_warm_start()
         if not out.fallback:
             self._prepared = PreparedTick(0, x, out.result, out.solve_time, warm_start=False)
+
+    def set_reference(self, reference: Reference | ReferenceFn) -> None:
+        """Track ``reference`` from the next tick on; the warm start stays (the plan is
+        the best start there is), a solve ahead made for the old reference is dropped.
+        Before the first tick the solvers are primed again at the new reference's start."""
+        self.reference = as_reference(reference)
+        if self._last_step is None:
+            self.prime_solvers()
+        else:
+            self._prepared = None
 
     def reset(self) -> None:
         """Forget the warm start and any solve ahead (cold start on the next tick)."""
@@ -316,8 +330,9 @@ class MPCController:
     def _pose(self, x: np.ndarray, step: int) -> np.ndarray:
         """Set the problem's reference window for ``step`` and its initial state ``x`` (6,);
         returns the window (H+1, 6)."""
-        reference = self.reference(step, self.problem.horizon + 1)
-        self.problem.set_reference(reference)
+        horizon = self.problem.horizon
+        reference = self.reference.states(step, horizon + 1)
+        self.problem.set_reference(reference, self.reference.controls(step, horizon))
         self.problem.set_initial_state(x)
         return reference
 
@@ -525,29 +540,15 @@ def clamp_command(u: np.ndarray, params: QuadrotorParams) -> np.ndarray:
     return np.clip(u, params.thrust_min, params.thrust_max)
 
 
-def trajectory_reference(path, reference_mode: str = "hold") -> ReferenceFn:
-    """A reference provider from a ``quad2d-plan`` ``trajectory.npz`` (its ``x``).
+def trajectory_reference(
+    path, reference_mode: str = "hold", params: QuadrotorParams | None = None
+) -> FileReference:
+    """The reference of a ``quad2d-plan`` ``trajectory.npz``: its states ``x`` and its
+    planned thrusts ``u`` fed forward (:class:`~quad2d_mpc.reference.FileReference`).
 
     Beyond the file's last state the reference holds that state (``hold``) or
     repeats the loop shape (``repeat``: positions periodic, theta advanced by
-    the file's total turn per period).
+    the file's total turn per period).  ``params``: the model (default
+    :class:`QuadrotorParams`), for the thrusts of resting after the end.
     """
-    data = np.load(path)
-    if "x" not in data:
-        raise InvalidParameterError("trajectory_file", f"{path} has no array 'x'")
-    states = np.asarray(data["x"], dtype=float)
-    if states.ndim != 2 or states.shape[1] != STATE_DIM or not np.all(np.isfinite(states)):
-        raise InvalidParameterError("trajectory_file", f"{path}: 'x' must be finite (T, 6)")
-    mode = parse_reference_mode(reference_mode).value
-    period = states.shape[0] - 1
-
-    def provider(start: int, count: int) -> np.ndarray:
-        k = np.arange(start, start + count)
-        if mode == "hold":
-            return states[np.minimum(k, period)]
-        loops, phase = np.divmod(k, period)
-        out = states[phase].copy()
-        out[:, 4] += loops * (states[-1, 4] - states[0, 4])
-        return out
-
-    return provider
+    return FileReference.load(path, params or QuadrotorParams(), reference_mode)
