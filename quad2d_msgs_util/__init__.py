@@ -54,6 +54,7 @@ from quad2d_msgs_util.state import (
     wrap_angle,
     yaw_to_quaternion,
 )
+from quad2d_msgs_util.trajectory import TRAJECTORY_JOINT, msg_to_trajectory, trajectory_to_msg
 
 __all__ = [
     "BASE_FRAME",
@@ -65,6 +66,7 @@ __all__ = [
     "LEVEL_WARN",
     "NS_PER_S",
     "THRUST_LABEL",
+    "TRAJECTORY_JOINT",
     "WORLD_FRAME",
     "DiagnosticValue",
     "clock_msg",
@@ -77,6 +79,7 @@ __all__ = [
     "format_value",
     "msg_to_disturbance",
     "msg_to_thrust",
+    "msg_to_trajectory",
     "nanoseconds_to_time",
     "odometry_to_state",
     "path_to_states",
@@ -89,6 +92,7 @@ __all__ = [
     "thrust_to_msg",
     "time_to_nanoseconds",
     "time_to_seconds",
+    "trajectory_to_msg",
     "unwrap_to_hint",
     "wrap_angle",
     "yaw_to_quaternion",

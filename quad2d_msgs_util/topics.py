@@ -12,6 +12,7 @@ THRUST_TOPIC = "quad2d/thrust"
 DISTURBANCE_TOPIC = "quad2d/disturbance"
 PLAN_TOPIC = "quad2d/plan"
 REFERENCE_TOPIC = "quad2d/reference"
+TRAJECTORY_TOPIC = "quad2d/trajectory"
 MARKER_TOPIC = "quad2d/markers"
 CLOCK_TOPIC = "/clock"
 DIAGNOSTICS_TOPIC = "/diagnostics"
@@ -20,6 +21,7 @@ ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 THRUST_TYPE = "std_msgs/msg/Float64MultiArray"
 DISTURBANCE_TYPE = "geometry_msgs/msg/TwistStamped"
 PATH_TYPE = "nav_msgs/msg/Path"
+TRAJECTORY_TYPE = "trajectory_msgs/msg/MultiDOFJointTrajectory"
 MARKER_TYPE = "visualization_msgs/msg/MarkerArray"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
@@ -31,6 +33,7 @@ TOPIC_TYPES: dict[str, str] = {
     DISTURBANCE_TOPIC: DISTURBANCE_TYPE,
     PLAN_TOPIC: PATH_TYPE,
     REFERENCE_TOPIC: PATH_TYPE,
+    TRAJECTORY_TOPIC: TRAJECTORY_TYPE,
     MARKER_TOPIC: MARKER_TYPE,
     CLOCK_TOPIC: CLOCK_TYPE,
     DIAGNOSTICS_TOPIC: DIAGNOSTICS_TYPE,
