@@ -1,7 +1,7 @@
 """The ``mpc`` node's parameters and the ticker they build, without rclpy.
 
 :class:`MpcNodeSettings` is what the node adds to :class:`~quad2d_mpc.mpc.MPCConfig`
-(timing, the hand-shake, the trajectory file, spinning); :func:`mpc_param_specs`
+(timing, the hand-shake, the reference, spinning); :func:`mpc_param_specs`
 derives every node parameter from the settings dataclasses and
 :func:`build_ticker` builds the node's :class:`~quad2d_mpc.tick.MPCTicker` from
 their values.
@@ -14,7 +14,9 @@ from typing import Any
 
 from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
 from quad2d_mpc.qp import make_backend
+from quad2d_mpc.reference import HoverReference, LoopReference, Reference, ReferenceSource
 from quad2d_mpc.tick import MPCTicker, budget_from_fraction
+from quad2d_mpc.trajectory_input import TrajectoryInput
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.params import LOOP_RELIABILITY_CHOICES, model_param_specs, params_from
 from quad2d_sim.settings import (
@@ -35,9 +37,19 @@ CONFIG_FIELDS_NOT_PARAMETERS = {
 class MpcNodeSettings:
     """The ``mpc`` node's own settings (the controller's are :class:`MPCConfig`'s)."""
 
+    reference: ReferenceSource = setting(
+        ReferenceSource.LOOP, description="what the MPC tracks: loop (design §3, reference_mode), "
+        "file (trajectory_file), hover (hover_point) or topic (hover where it is until a "
+        "quad2d/trajectory arrives, then fly it)", choices=ReferenceSource,
+    )  # fmt: skip
     trajectory_file: str = setting(
-        "", description="track this quad2d-plan trajectory.npz (its states) instead of the loop"
-    )
+        "", description="reference file (or loop, as before): track this quad2d-plan "
+        "trajectory.npz, its states and its thrusts fed forward",
+    )  # fmt: skip
+    hover_point: tuple[float, float] = setting(
+        (0.0, 0.0), description="reference hover: the point held at rest, [px, py] m; reference "
+        "topic: hovered at until the first state", low=-1e6, high=1e6,
+    )  # fmt: skip
     qp_max_iterations: int = setting(
         0, description="iteration limit of each QP solve (0: the solver's own); a QP that hits "
         "it fails and the fallback command answers; changed at run time, the warm start stays",
@@ -88,16 +100,35 @@ def build_ticker(values: dict[str, Any]) -> MPCTicker:
     params = params_from(values)
     config = settings_from_values(MPCConfig(), values, exclude=CONFIG_FIELDS_NOT_PARAMETERS)
     node = settings_from_values(MpcNodeSettings(), values)
-    reference = None
-    if node.trajectory_file:
-        try:
-            reference = trajectory_reference(node.trajectory_file, config.reference_mode)
-        except OSError as exc:
-            raise InvalidParameterError("trajectory_file", str(exc)) from None
+    reference = node_reference(node, config, params)
     budget = budget_from_fraction(params.dt, node.tick_budget_fraction)
     try:
         backend = make_backend(config.qp_solver, node.qp_max_iterations)
     except InvalidParameterError as exc:
         raise InvalidParameterError("qp_max_iterations", str(exc).split(": ", 1)[-1]) from None
     controller = MPCController(params, config, reference, backend)
-    return MPCTicker(controller, lockstep=node.lockstep, tick_budget=budget)
+    reference_input = None
+    if node.reference is ReferenceSource.TOPIC:
+        reference_input = TrajectoryInput(controller, node.hover_point)
+    return MPCTicker(
+        controller, lockstep=node.lockstep, tick_budget=budget, reference_input=reference_input
+    )
+
+
+def node_reference(node: MpcNodeSettings, config: MPCConfig, params) -> Reference:
+    """The reference the node's settings choose (``topic``: hover, until a trajectory)."""
+    source = node.reference
+    if source is ReferenceSource.LOOP and node.trajectory_file:
+        source = ReferenceSource.FILE  # trajectory_file alone chooses the file, as before
+    if node.trajectory_file and source is not ReferenceSource.FILE:
+        raise InvalidParameterError("trajectory_file", f"is not read with reference {source}")
+    if source is ReferenceSource.FILE:
+        if not node.trajectory_file:
+            raise InvalidParameterError("trajectory_file", "reference file needs a file")
+        try:
+            return trajectory_reference(node.trajectory_file, config.reference_mode, params)
+        except OSError as exc:
+            raise InvalidParameterError("trajectory_file", str(exc)) from None
+    if source is ReferenceSource.LOOP:
+        return LoopReference(config.reference_mode)
+    return HoverReference(*node.hover_point, params)

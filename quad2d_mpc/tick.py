@@ -18,6 +18,7 @@ import numpy as np
 
 from quad2d_mpc.mpc import MPCController, MPCMode, MPCOutput
 from quad2d_mpc.sqp import SQPSettings
+from quad2d_mpc.trajectory_input import TrajectoryInput
 from quad2d_sim.model import OMEGA, THETA
 from quad2d_sim.simulation import step_of_stamp
 
@@ -49,6 +50,8 @@ class TickCounters:
     recovery_starts: int = 0  # ticks that also ran the SQP from the recovery guess
     recovery_wins: int = 0  # of those, ticks whose command came from that second start
     prepared_answers: int = 0  # ticks answered with a solve ahead (prepare_next; the step-0 one)
+    trajectories_accepted: int = 0  # reference topic: trajectories taken
+    trajectories_refused: int = 0  # reference topic: trajectories refused (invalid)
 
 
 @dataclass
@@ -69,12 +72,14 @@ class MPCTicker:
         lockstep: budget in SQP iterations only (deterministic) when True.
         tick_budget: wall-clock budget per tick in realtime, s.
         counters: running counts for diagnostics.
+        reference_input: the ``topic`` reference's schedule (None: the reference is fixed).
     """
 
     controller: MPCController
     lockstep: bool = False
     tick_budget: float | None = None
     counters: TickCounters = field(default_factory=TickCounters)
+    reference_input: TrajectoryInput | None = None
     _last_step: int | None = None
     _last_theta: float | None = None
     _last_omega: float = 0.0
@@ -129,6 +134,8 @@ class MPCTicker:
             self.counters.time_jumps += 1
             self.controller.reset()
         self._tick_started = started
+        if self.reference_input is not None:
+            self.reference_input.before_tick(step, x)
         output = self.controller.step(x, step, self._settings())
         self._last_step, self._last_theta, self._last_omega = step, float(x[THETA]), float(x[OMEGA])
         self.counters.ticks += 1
@@ -172,6 +179,8 @@ class MPCTicker:
         and the last angle and rate, which unwrap the next angle (a fresh ticker
         unwraps against the reference, which the quadrotor can lag by more than pi)."""
         self.counters = previous.counters
+        if self.reference_input is not None and previous.reference_input is not None:
+            self.reference_input.continue_from(previous.reference_input)
         self._last_step = previous._last_step
         self._last_theta, self._last_omega = previous._last_theta, previous._last_omega
 

@@ -20,21 +20,28 @@ SEED = 3
 
 
 def offline_run(
-    seed: int = SEED,
+    seed: int | None = SEED,
     steps: int = STEPS,
     amplitude: float = 1.0,
     ground: GroundConfig | None = None,
     core: list | None = None,
+    mpc_values: dict | None = None,
+    before=None,
 ):
     """The same scenario with the pure library: same ticker, same pushes, same conversions.
 
-    ``core``, if given, receives the SimulatorCore at the end (its counters)."""
+    ``core``, if given, receives the SimulatorCore at the end (its counters);
+    ``mpc_values``: MPC parameters other than the defaults; ``before(ticker)`` runs
+    before state 0 (e.g. offers the trajectories the graph's MPC got first);
+    ``seed`` None: no pushes."""
     values = {s.name: s.default for s in mpc_param_specs()}
-    values["lockstep"] = True
+    values.update(lockstep=True, **(mpc_values or {}))
     ticker = build_ticker(values)
+    if before is not None:
+        before(ticker)
     params = ticker.controller.params
     sim = SimulatorCore(params, ground=ground or GroundConfig())
-    pushes = disturbance_schedule(steps, seed, amplitude)
+    pushes = {} if seed is None else disturbance_schedule(steps, seed, amplitude)
     xs, us = [sim.state.copy()], []
     for k in range(steps + 1):
         stamp_ns = int(round(k * params.dt * 1e9))

@@ -1,1 +1,1 @@
-"""The controller's ROS 2 adapter: the MPC node (the only module here that imports rclpy)."""
+"""The controller's ROS 2 adapters: the MPC node and the planner node (only these import rclpy)."""

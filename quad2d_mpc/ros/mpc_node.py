@@ -1,5 +1,9 @@
 """``mpc`` node: answers every ``quad2d/state`` with a ``quad2d/thrust`` command.
 
+With ``reference:=topic`` it flies the trajectories of ``quad2d/trajectory``
+(:mod:`quad2d_msgs_util.trajectory`); a bad one is refused with a WARN status
+naming the reason, and the last good reference goes on.
+
 Thin adapter around :class:`quad2d_mpc.tick.MPCTicker`: parameters in,
 messages converted by :mod:`quad2d_msgs_util`, one ``on_state`` per state,
 command, plan, reference and diagnostics out.  The state callback solves at
@@ -15,9 +19,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from quad2d_mpc.mpc import MPCMode
 from quad2d_mpc.node_settings import build_ticker, mpc_param_specs
+from quad2d_mpc.reference import step_nanoseconds
+from quad2d_mpc.ros.trajectory_topic import TRAJECTORY_QOS
 from quad2d_mpc.tick import MPCTicker
 from quad2d_msgs_util import (
     LEVEL_ERROR,
@@ -25,11 +32,13 @@ from quad2d_msgs_util import (
     LEVEL_WARN,
     diagnostic_array,
     diagnostic_status,
+    msg_to_trajectory,
     odometry_to_state,
     states_to_path,
     thrust_to_msg,
     time_to_nanoseconds,
 )
+from quad2d_msgs_util.topics import TRAJECTORY_TOPIC
 from quad2d_sim.errors import InvalidInputError
 from quad2d_sim.ros.common import (
     CONTROL_QOS,
@@ -79,6 +88,9 @@ class MpcNode(Node):
         values = self._params.values
         state_qos = loop_reader_qos(values["state_reliability"], values["lockstep"], 1)
         self.create_subscription(Odometry, STATE_TOPIC, self._on_state, state_qos)
+        self.create_subscription(
+            MultiDOFJointTrajectory, TRAJECTORY_TOPIC, self._on_trajectory, TRAJECTORY_QOS
+        )
         # A command published before the simulator's subscription has matched
         # would be lost and stall a lockstep run: hold the state until then.  The
         # retry timer runs only while a state waits (a 50 Hz wake-up costs CPU).
@@ -177,6 +189,38 @@ class MpcNode(Node):
         if self._params.values["prepare_next"]:
             ticker.prepare_next()
 
+    def _on_trajectory(self, msg: MultiDOFJointTrajectory) -> None:
+        ticker = self.ticker
+        c = ticker.counters
+        at = 0 if ticker.last_step is None else ticker.last_step
+        stamp_ns = int(step_nanoseconds(at, ticker.controller.params.dt))
+        about = {
+            "trajectory_stamp_ns": time_to_nanoseconds(msg.header.stamp),
+            "trajectory_points": len(msg.points),
+        }
+        if ticker.reference_input is None:
+            message = f"trajectory ignored: reference is {self._params.values['reference']}"
+            self.get_logger().warning(message)
+            self._publish_diagnostics(stamp_ns, LEVEL_WARN, message, about)
+            return
+        try:
+            hint = ticker.theta_hint(0 if ticker.last_step is None else ticker.last_step + 1)
+            trajectory, start_ns = msg_to_trajectory(msg, theta_hint=hint)
+            step = ticker.reference_input.offer(trajectory, start_ns)
+        except Exception as exc:  # noqa: BLE001 - no message may stop the MPC
+            c.trajectories_refused += 1
+            level = LEVEL_WARN if isinstance(exc, InvalidInputError) else LEVEL_ERROR
+            message = f"trajectory refused: {exc}"
+            self.get_logger().warning(f"{message}; the last good reference goes on")
+            self._publish_diagnostics(stamp_ns, level, message, {**about, **self._counter_values()})
+            return
+        c.trajectories_accepted += 1
+        start = "the next tick" if step is None else f"step {step}"
+        message = f"trajectory accepted: {len(trajectory)} points, from {start}"
+        self.get_logger().info(message)
+        values = {**about, "trajectory_start_step": -1 if step is None else step}
+        self._publish_diagnostics(stamp_ns, LEVEL_OK, message, {**values, **self._counter_values()})
+
     def _counter_values(self) -> dict:
         c = self.ticker.counters
         return {
@@ -191,6 +235,8 @@ class MpcNode(Node):
             "recovery_starts": c.recovery_starts,
             "recovery_wins": c.recovery_wins,
             "prepared_answers": c.prepared_answers,
+            "trajectories_accepted": c.trajectories_accepted,
+            "trajectories_refused": c.trajectories_refused,
             "ticks": c.ticks,
         }
 

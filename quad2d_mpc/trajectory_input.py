@@ -1,0 +1,96 @@
+"""The ``topic`` reference without the messages: hover, then the trajectories that arrive.
+
+Until the first trajectory the MPC hovers where the first state is; a
+trajectory is flown from its start time (its stamp), or from the next tick
+when its stamp is zero, and replaces whatever was scheduled from then on.
+The MPC node feeds it the trajectories of ``quad2d/trajectory``; the
+:class:`~quad2d_mpc.tick.MPCTicker` calls :meth:`TrajectoryInput.before_tick`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from quad2d_mpc.mpc import MPCController
+from quad2d_mpc.reference import (
+    HoverReference,
+    ScheduledReference,
+    TrajectoryReference,
+    step_nanoseconds,
+)
+from quad2d_sim.model import PX, PY, THETA
+from quad2d_sim.trajectory import Trajectory
+
+# A first state this close (m) to the hover point is hovered at the hover point itself.
+HOVER_POINT_TOLERANCE = 1e-9
+
+
+class TrajectoryInput:
+    """The schedule of ``controller``'s reference for the ``topic`` choice.
+
+    Args:
+        controller: the MPC; its reference becomes the schedule.
+        hover_point: (px, py), m: hovered at until the first state (and then
+            where that state is, until a trajectory arrives).
+    """
+
+    def __init__(self, controller: MPCController, hover_point: tuple[float, float]):
+        self.controller = controller
+        self.params = controller.params
+        self.hover = HoverReference(*hover_point, self.params)
+        self.schedule = ScheduledReference(self.hover)
+        self.controller.set_reference(self.schedule)
+        self._received = False
+        # in arrival order, from a zero stamp (the next tick's) on: (trajectory, stamp_ns)
+        self._pending: list[tuple[Trajectory, int]] = []
+        self._ticked = False
+
+    def offer(self, trajectory: Trajectory, stamp_ns: int) -> int | None:
+        """Fly ``trajectory`` from sim time ``stamp_ns`` (int ns; 0: from the next tick).
+
+        Returns the step it takes over from, or None when that is known at the next
+        tick only (a zero stamp, or one after it: they are scheduled in arrival order).
+        """
+        self._received = True
+        if stamp_ns == 0 or self._pending:
+            self._pending.append((trajectory, stamp_ns))
+            return None
+        step = self._schedule(TrajectoryReference(trajectory, self.params, stamp_ns))
+        self.controller.set_reference(self.schedule)  # drops a solve ahead for the old one
+        return step
+
+    def _schedule(self, reference: TrajectoryReference) -> int:
+        step = reference.first_step
+        self.schedule.replace_from(step, reference)
+        return step
+
+    def before_tick(self, step: int, x: np.ndarray) -> None:
+        """Called with the state ``x`` (6,) of ``step`` before it is solved."""
+        if not self._ticked:
+            self._ticked = True
+            if not self._received:
+                self._hover_where(step, x)
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        for trajectory, stamp_ns in pending:
+            start_ns = stamp_ns or int(step_nanoseconds(step, self.params.dt))
+            self._schedule(TrajectoryReference(trajectory, self.params, start_ns))
+        self.controller.set_reference(self.schedule)
+
+    def _hover_where(self, step: int, x: np.ndarray) -> None:
+        here = np.array([x[PX], x[PY]])
+        if np.max(np.abs(here - self.hover.state[[PX, PY]])) <= HOVER_POINT_TOLERANCE:
+            return
+        upright = math.tau * round(float(x[THETA]) / math.tau)
+        self.schedule.replace_from(step, HoverReference(*here, self.params, theta=upright))
+        self.controller.set_reference(self.schedule)
+
+    def continue_from(self, previous: TrajectoryInput) -> None:
+        """Carry on the schedule of ``previous`` (the input of a ticker this one replaces)."""
+        self.schedule.pieces = list(previous.schedule.pieces)
+        self._received, self._pending = previous._received, list(previous._pending)
+        self._ticked = previous._ticked
+        self.controller.set_reference(self.schedule)
