@@ -8,10 +8,13 @@ import numpy as np
 
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
-from quad2d_mpc.qp import ActiveSetBackend, QPBackend, make_backend
-from quad2d_mpc.reference import ReferenceMode, loop_reference
+from quad2d_mpc.qp import ActiveSetBackend, QPBackend, make_backend, solver_choices
+from quad2d_mpc.reference import N_WAVE, ReferenceMode, loop_reference
 from quad2d_mpc.sqp import Indefinite, SQPResult, SQPSettings, solve_sqp
-from quad2d_sim.model import STATE_DIM, QuadrotorParams
+from quad2d_sim.errors import InvalidParameterError
+from quad2d_sim.model import OMEGA, PX, PY, STATE_DIM, THETA, VX, VY, QuadrotorParams
+from quad2d_sim.settings import check_settings, setting
+from quad2d_sim.trajectory import Trajectory
 
 # Active-set corrections per QP for the plan (the MPC's default is 10): the plan's
 # first QPs from y = 0 move many bounds at once (docs/exact_hessian.md).
@@ -45,6 +48,8 @@ class PlanConfig:
             ``piqp-persistent``.
         x_init: initial state, 6 numbers.
         reference_mode: ``repeat`` or ``hold`` beyond the first loop.
+        hold_after: from this step on the reference holds its state there (the
+            loop's end after whole loops: the plan ends at rest); None: never.
         sqp: the SQP settings; ``None`` takes :func:`plan_settings` of ``solver``
             when the config is built (``dataclasses.replace`` keeps the resolved ones).
     """
@@ -58,6 +63,18 @@ class PlanConfig:
     reference_mode: str = ReferenceMode.REPEAT.value
     params: QuadrotorParams = field(default_factory=QuadrotorParams)
     sqp: SQPSettings | None = None  # None: plan_settings(solver)
+    hold_after: int | None = None
+
+    @classmethod
+    def loops(cls, loops: int = 1, hold_steps: int = 0, **kwargs) -> PlanConfig:
+        """``loops`` loops of design §3 (each a full flip), then ``hold_steps`` steps
+        held at their end, (0, 0) at theta = 2 pi loops."""
+        if loops < 1 or hold_steps < 0:
+            raise InvalidParameterError(
+                "loops", f"need loops >= 1, hold_steps >= 0: {loops}, {hold_steps}"
+            )
+        horizon = loops * N_WAVE + hold_steps
+        return cls(horizon=horizon, hold_after=loops * N_WAVE if hold_steps else None, **kwargs)
 
     def __post_init__(self) -> None:
         if self.sqp is None:
@@ -99,7 +116,10 @@ def build_plan_problem(config: PlanConfig) -> TrajectoryProblem:
     problem = TrajectoryProblem(
         config.params, config.horizon, CostWeights.named(config.weights), altitude
     )
-    problem.set_reference(loop_reference(0, config.horizon + 1, config.reference_mode))
+    reference = loop_reference(0, config.horizon + 1, config.reference_mode)
+    if config.hold_after is not None:
+        reference[config.hold_after :] = reference[config.hold_after]
+    problem.set_reference(reference)
     problem.set_initial_state(np.asarray(config.x_init, dtype=float))
     return problem
 
@@ -112,3 +132,48 @@ def plan_loop(config: PlanConfig | None = None, backend=None) -> PlanResult:
     result = solve_sqp(problem, problem.initial_guess(config.initial_guess), config.sqp, backend)
     t = config.params.dt * np.arange(config.horizon + 1)
     return PlanResult(config, problem, result, t, problem.x_ref.copy())
+
+
+def plan_trajectory(result: PlanResult) -> Trajectory:
+    """The plan as a :class:`Trajectory`: its states at ``result.t`` and the accelerations
+    its thrusts give on the Euler model, (v(k+1) - v(k)) / dt, so that
+    :func:`~quad2d_sim.trajectory.feed_forward_thrusts` gives back the planned
+    thrusts; zero at the last point (at rest after it)."""
+    x, dt = result.sqp.x, result.config.params.dt
+    velocities = x[:, [VX, VY, OMEGA]]
+    accelerations = np.zeros_like(velocities)
+    accelerations[:-1] = np.diff(velocities, axis=0) / dt
+    return Trajectory(result.t, x[:, [PX, PY, THETA]], velocities, accelerations)
+
+
+@dataclass(frozen=True)
+class PlannerNodeSettings:
+    """The ``planner`` node's parameters (the plan of quad2d-plan: tuned weights, y = 0)."""
+
+    loops: int = setting(1, description="loops of design §3 to plan, each a full flip", low=1,
+                         high=100)  # fmt: skip
+    hold_steps: int = setting(
+        50, description="steps after the loops whose reference holds their end, (0, 0) upright: "
+        "the plan ends at rest, where the MPC holds it after the last point", low=0, high=10**5,
+    )  # fmt: skip
+    weights: str = setting("tuned", description="cost weights: tuned or identity (design §2)",
+                           choices=("tuned", "identity"))  # fmt: skip
+    initial_guess: str = setting("zero", description="SQP start: zero (y = 0) or hover",
+                                 choices=("zero", "hover"))  # fmt: skip
+    solver: str = setting(
+        "active-set", description="QP solver of the plan (quad2d-plan --solver; active-set: the "
+        "same plan as osqp, faster)", choices=solver_choices(),
+    )  # fmt: skip
+    start_time: float = setting(
+        0.0, description="sim time the trajectory starts at, s (its header.stamp); 0: the MPC's "
+        "next tick", low=0.0, high=1e9,
+    )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+    def plan_config(self, params: QuadrotorParams) -> PlanConfig:
+        return PlanConfig.loops(
+            self.loops, self.hold_steps, weights=self.weights, initial_guess=self.initial_guess,
+            solver=self.solver, params=params,
+        )  # fmt: skip

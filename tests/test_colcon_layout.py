@@ -11,7 +11,7 @@ import pytest
 pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
 
 ROOT = Path(__file__).resolve().parents[1]
-EXECUTABLES = ["plan", "simulator", "mpc", "disturbance", "record", "report", "demo"]
+EXECUTABLES = ["plan", "simulator", "mpc", "planner", "disturbance", "record", "report", "demo"]
 
 
 @pytest.fixture(scope="module")

@@ -26,6 +26,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory  # noqa: E402
 from quad2d_mpc.closed_loop import tracking_rmse  # noqa: E402
 from quad2d_mpc.reference import TrajectoryReference  # noqa: E402
 from quad2d_mpc.ros.mpc_node import MpcNode  # noqa: E402
+from quad2d_mpc.ros.planner_node import PlannerNode  # noqa: E402
 from quad2d_mpc.ros.trajectory_topic import TRAJECTORY_QOS  # noqa: E402
 from quad2d_msgs_util import (  # noqa: E402
     LEVEL_OK,
@@ -35,7 +36,7 @@ from quad2d_msgs_util import (  # noqa: E402
     trajectory_to_msg,
 )
 from quad2d_msgs_util.topics import TRAJECTORY_TOPIC  # noqa: E402
-from quad2d_sim.model import PX, PY, QuadrotorParams  # noqa: E402
+from quad2d_sim.model import PX, PY, THETA, QuadrotorParams  # noqa: E402
 from quad2d_sim.ros.simulator_node import SimulatorNode  # noqa: E402
 from quad2d_sim.trajectory import Trajectory  # noqa: E402
 from tests.ros_helpers import Observer, ros_context, spin_until  # noqa: E402
@@ -82,9 +83,15 @@ def bad_messages() -> list[tuple[MultiDOFJointTrajectory, str]]:
 
 
 class TrajectoryWriter(Node):
+    """Publishes trajectories and keeps every one it reads (the planner's too)."""
+
     def __init__(self, **kwargs):
         super().__init__("test_trajectory_writer", **kwargs)
         self.pub = self.create_publisher(MultiDOFJointTrajectory, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+        self.read: list[MultiDOFJointTrajectory] = []
+        self.create_subscription(
+            MultiDOFJointTrajectory, TRAJECTORY_TOPIC, self.read.append, TRAJECTORY_QOS
+        )
 
 
 def fly(steps: int, first: list, later=None, planner_cls=None) -> dict:
@@ -137,6 +144,7 @@ def fly(steps: int, first: list, later=None, planner_cls=None) -> dict:
                 "u": np.array([msg_to_thrust(m) for m in observer.thrusts]),
                 "diag": list(observer.mpc_diag),
                 "counters": counters,
+                "trajectories": list(writer.read),
             }
         finally:
             executor.shutdown()
@@ -203,5 +211,20 @@ def test_bad_trajectories_are_refused_mid_run_and_a_replacement_takes_over(climb
     np.testing.assert_allclose(x[: HOVER_STEP - 50], climb_run["x"][: HOVER_STEP - 50], atol=1e-9)
     assert math.dist(x[-1, [PX, PY]], HOVER_POINT) < 0.05
     x_off, u_off = offline(steps, [trajectory_to_msg(climb()), replacement])
+    np.testing.assert_allclose(x, x_off, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(run["u"], u_off, atol=1e-9, rtol=0)
+
+
+def test_the_planner_nodes_loop_is_flown_with_its_thrusts_fed_forward():
+    steps = 175  # the plan (one loop, 50 steps of rest) and 25 steps more
+    run = fly(steps, [], planner_cls=PlannerNode)
+    (plan_msg,) = run["trajectories"]
+    plan, stamp_ns = msg_to_trajectory(plan_msg, theta_hint=0.0)
+    assert stamp_ns == 0 and plan.accelerations is not None and len(plan) == 151
+    x = run["x"]
+    d = x[: len(plan), [PX, PY]] - plan.poses[:, :2]
+    assert float(np.sqrt(np.mean(np.sum(d * d, axis=1)))) < 0.05
+    assert abs(x[len(plan) - 1, THETA] - plan.poses[-1, 2]) < 0.1
+    x_off, u_off = offline(steps, [plan_msg])
     np.testing.assert_allclose(x, x_off, atol=1e-9, rtol=0)
     np.testing.assert_allclose(run["u"], u_off, atol=1e-9, rtol=0)

@@ -9,7 +9,7 @@ import pytest
 
 from quad2d_mpc.closed_loop import run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController, trajectory_reference
-from quad2d_mpc.planner import PlanConfig, plan_loop
+from quad2d_mpc.planner import PlanConfig, plan_loop, plan_trajectory
 from quad2d_mpc.reference import (
     FileReference,
     HoverReference,
@@ -109,15 +109,6 @@ def test_a_schedule_switches_references_from_their_steps():
     np.testing.assert_array_equal(sched.states(25, 10), loop_reference(25, 10))
 
 
-def plan_trajectory(plan) -> Trajectory:
-    """A plan's states with the accelerations its thrusts give (Euler: (v(k+1) - v(k)) / dt)."""
-    x, dt = plan.sqp.x, plan.config.params.dt
-    a = np.zeros((x.shape[0], 3))
-    a[:-1] = np.diff(x[:, [VX, VY, OMEGA]], axis=0) / dt
-    a[-1] = a[-2]
-    return Trajectory(plan.t, x[:, [PX, PY, THETA]], x[:, [VX, VY, OMEGA]], a)
-
-
 @pytest.fixture(scope="module")
 def plan():
     return plan_loop(PlanConfig(solver="active-set"))
@@ -159,3 +150,12 @@ def test_a_plain_function_still_works_and_the_default_is_the_loop():
     np.testing.assert_array_equal(c.reference(95, 10), loop_reference(95, 10, "hold"))
     assert c.reference.controls(0, 10) is None
     assert isinstance(MPCController(PARAMS, MPCConfig(horizon=10)).reference, LoopReference)
+
+
+def test_the_planner_nodes_plan_without_rest_is_quad2d_plans():
+    from quad2d_mpc.planner import PlannerNodeSettings
+
+    node = plan_loop(PlannerNodeSettings(hold_steps=0).plan_config(PARAMS))
+    assert node.sqp.cost == pytest.approx(2117.97, abs=0.01)
+    with_rest = PlannerNodeSettings().plan_config(PARAMS)
+    assert with_rest.horizon == 150 and with_rest.hold_after == 100
