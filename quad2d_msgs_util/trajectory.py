@@ -19,12 +19,14 @@ accelerations are all there or all absent.  Invalid messages raise
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Transform, Twist
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
-from quad2d_msgs_util._validate import check_finite, finite_scalar
+from quad2d_msgs_util._validate import finite_scalar
 from quad2d_msgs_util.stamps import (
     NS_PER_S,
     nanoseconds_to_time,
@@ -126,7 +128,9 @@ def msg_to_trajectory(
         _one(point.transforms, i, "transform")
         tr = point.transforms[0]
         position = np.array([tr.translation.x, tr.translation.y])
-        check_finite(position, f"point {i} translation", ("x", "y"))
+        for name, value in zip(("x", "y"), position.tolist()):
+            if not math.isfinite(value):
+                raise InvalidInputError(f"point {i} translation: non-finite {name} = {value}")
         theta = quaternion_to_yaw(tr.rotation, f"point {i} rotation")
         if hint is not None:
             theta = unwrap_to_hint(theta, hint)

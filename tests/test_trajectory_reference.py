@@ -159,3 +159,26 @@ def test_the_planner_nodes_plan_without_rest_is_quad2d_plans():
     assert node.sqp.cost == pytest.approx(2117.97, abs=0.01)
     with_rest = PlannerNodeSettings().plan_config(PARAMS)
     assert with_rest.horizon == 150 and with_rest.hold_after == 100
+
+
+def test_the_node_parameters_choose_the_reference(tmp_path, plan):
+    from quad2d_mpc.node_settings import build_ticker, mpc_param_specs
+    from quad2d_sim.errors import InvalidParameterError
+
+    defaults = {s.name: s.default for s in mpc_param_specs()}
+    assert defaults["reference"] == "loop" and defaults["hover_point"] == [0.0, 0.0]
+
+    def reference(**values):
+        return build_ticker({**defaults, **values}).controller.reference
+
+    assert isinstance(reference(), LoopReference)
+    hover = reference(reference="hover", hover_point=[1.0, 2.0])
+    assert isinstance(hover, HoverReference) and tuple(hover.state[[PX, PY]]) == (1.0, 2.0)
+    path = tmp_path / "trajectory.npz"
+    np.savez(path, x=plan.sqp.x, u=plan.sqp.u)
+    assert isinstance(reference(trajectory_file=str(path)), FileReference)  # as before
+    assert isinstance(reference(reference="file", trajectory_file=str(path)), FileReference)
+    assert isinstance(reference(reference="topic"), ScheduledReference)
+    for bad in ({"reference": "file"}, {"reference": "topic", "trajectory_file": str(path)}):
+        with pytest.raises(InvalidParameterError, match="trajectory_file"):
+            reference(**bad)
