@@ -26,7 +26,7 @@ from quad2d_mpc.closed_loop import run_closed_loop, tracking_rmse
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.planner import PlannerNodeSettings, plan_loop, plan_trajectory
 from quad2d_mpc.reference import LoopReference, TrajectoryReference
-from quad2d_sim.model import QuadrotorParams
+from quad2d_sim.model import OMEGA, THETA, VY, QuadrotorParams
 from quad2d_sim.simulation import disturbance_schedule
 
 NAME = "trajectory_tracking"
@@ -43,6 +43,21 @@ def run_one(reference, params, steps: int, pushes: dict, plan_x, loop_x) -> dict
         "iterations": run.sqp_iterations.tolist(),
         "fallbacks": run.fallbacks,
     }
+
+
+def plan_end(params, hold_steps: int) -> list:
+    """A table row: the plan with ``hold_steps`` of rest flown without pushes, to its end."""
+    plan = plan_loop(PlannerNodeSettings(hold_steps=hold_steps).plan_config(params))
+    reference = TrajectoryReference(plan_trajectory(plan), params)
+    steps = plan.config.horizon
+    run = run_closed_loop(MPCController(params, MPCConfig(), reference), np.zeros(6), steps)
+    end = plan.sqp.x[-1]
+    return [
+        hold_steps,
+        fmt(tracking_rmse(run.x, plan.sqp.x), 3),
+        fmt(run.x[-1, THETA] - end[THETA], 3),
+        f"({end[VY]:.2f}, {end[THETA]:.2f}, {end[OMEGA]:.2f})",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
             MONITOR.line(),
             "",
             f"Plan: {steps} steps (one loop and {PlannerNodeSettings().hold_steps} of rest), "
-            f"cost {plan.sqp.cost:.2f}, {plan.sqp.status.value}. Medians over the runs; "
-            "ticks: median / p99 over every tick of every run.",
+            f"cost {plan.sqp.cost:.2f}, {plan.sqp.status.value}; the plan itself is "
+            f"{tracking_rmse(plan_x, loop_x):.3f} m RMSE from the raw reference. Medians over "
+            "the runs; ticks: median / p99 over every tick of every run.",
             "",
             table(
                 [
@@ -117,6 +133,20 @@ def main(argv: list[str] | None = None) -> int:
                 rows,
             ),
         ]
+    )
+    ends = table(
+        [
+            "hold_steps",
+            "RMSE to plan (m)",
+            "θ − plan's θ at its end (rad)",
+            "plan's end (vy, θ, ω)",
+        ],
+        [plan_end(params, h) for h in (0, PlannerNodeSettings().hold_steps)],
+    )
+    markdown += (
+        "\n\nThe plan's end, no pushes: `hold_steps` 0 is quad2d-plan's plan (it ends falling and "
+        "turning); the MPC holds a trajectory's last pose at rest after it and previews that.\n\n"
+        + ends
     )
     write_outputs(output_dir(args.out, NAME), NAME, {"runs": results}, markdown)
     return 0
