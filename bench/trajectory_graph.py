@@ -30,10 +30,12 @@ import numpy as np
 from bench.common import header_lines, output_dir, private_ros_env, write_outputs
 
 CLIMB_STEPS, PLAN_EXTRA_STEPS, NAN_STEP = 150, 25, 40
+CLIMB_END = (1.0, 2.0)
 NAME = "trajectory_graph"
 
 
 def climb():
+    """At rest at (0, 0) for 1 s, then a minimum-jerk 3 s climb to CLIMB_END (then held)."""
     from quad2d_sim.trajectory import Trajectory
 
     t = np.round(np.arange(0.0, 4.0001, 0.1), 10)
@@ -41,7 +43,7 @@ def climb():
     s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
     ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / 3.0
     dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / 9.0
-    end = np.array([1.0, 2.0, 0.0])
+    end = np.array([*CLIMB_END, 0.0])
     return Trajectory(t, np.outer(s, end), np.outer(ds, end), np.outer(dds, end))
 
 
@@ -164,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     xp = plan_run["x"][: len(plan)]
     d = xp[:, [PX, PY]] - plan.poses[:, :2]
     results = {
-        "climb_final_distance_m": math.dist(x[-1, [PX, PY]], (1.0, 2.0)),
+        "climb_final_distance_m": math.dist(x[-1, [PX, PY]], CLIMB_END),
         "climb_rmse_m": tracking_rmse(x, reference),
         "nan_refusals": [m for level, m in nan_run["diag"] if level == 1],
         "nan_final_difference": float(np.max(np.abs(nan_run["x"][-1] - x[-1]))),

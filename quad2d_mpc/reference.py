@@ -274,6 +274,13 @@ class ScheduledReference(Reference):
         kept = [(s, r) for s, r in self.pieces if s < step]
         self.pieces = [*kept, (int(step), as_reference(reference))]
 
+    def drop_before(self, step: int) -> None:
+        """Forget the references that ended before ``step`` (a stream of trajectories
+        would grow the schedule forever); earlier steps then get the one active at ``step``."""
+        starts = [s for s, _ in self.pieces]
+        first = max(i for i, s in enumerate(starts) if s <= step) if starts[0] <= step else 0
+        self.pieces = self.pieces[first:]
+
     @property
     def current(self) -> Reference:
         """The reference scheduled last."""
@@ -286,7 +293,7 @@ class ScheduledReference(Reference):
         out = []
         for i, (s, ref) in enumerate(self.pieces):
             nxt = self.pieces[i + 1][0] if i + 1 < len(self.pieces) else end
-            lo, hi = max(s, start), min(nxt, end)
+            lo, hi = (start if i == 0 else max(s, start)), min(nxt, end)  # the first: from 0
             if lo < hi:
                 out.append((ref, lo, hi - lo))
         return out

@@ -20,11 +20,15 @@ from quad2d_mpc.reference import (
     TrajectoryReference,
     step_nanoseconds,
 )
+from quad2d_sim.errors import InvalidInputError
 from quad2d_sim.model import PX, PY, THETA
 from quad2d_sim.trajectory import Trajectory
 
 # A first state this close (m) to the hover point is hovered at the hover point itself.
 HOVER_POINT_TOLERANCE = 1e-9
+# A stamp further ahead of the states' clock (sim time) than this, s, is refused: it
+# is most likely in another clock (wall time) and would never start.
+MAX_STAMP_AHEAD = 3600.0
 
 
 class TrajectoryInput:
@@ -47,12 +51,22 @@ class TrajectoryInput:
         self._pending: list[tuple[Trajectory, int]] = []
         self._ticked = False
 
-    def offer(self, trajectory: Trajectory, stamp_ns: int) -> int | None:
+    def offer(self, trajectory: Trajectory, stamp_ns: int, now_step: int = 0) -> int | None:
         """Fly ``trajectory`` from sim time ``stamp_ns`` (int ns; 0: from the next tick).
 
-        Returns the step it takes over from, or None when that is known at the next
-        tick only (a zero stamp, or one after it: they are scheduled in arrival order).
+        ``now_step``: the last step answered (0 before any).  Returns the step it
+        takes over from, or None when that is known at the next tick only (a zero
+        stamp, or one after it: they are scheduled in arrival order).
+
+        Raises:
+            InvalidInputError: the stamp is more than MAX_STAMP_AHEAD after now.
         """
+        ahead = (stamp_ns - int(step_nanoseconds(now_step, self.params.dt))) * 1e-9
+        if ahead > MAX_STAMP_AHEAD:
+            raise InvalidInputError(
+                f"stamp {stamp_ns * 1e-9:.3f} s is {ahead:.0f} s ahead of the states' clock "
+                "(sim time; a zero stamp starts at the next tick)"
+            )
         self._received = True
         if stamp_ns == 0 or self._pending:
             self._pending.append((trajectory, stamp_ns))
@@ -68,6 +82,7 @@ class TrajectoryInput:
 
     def before_tick(self, step: int, x: np.ndarray) -> None:
         """Called with the state ``x`` (6,) of ``step`` before it is solved."""
+        self.schedule.drop_before(step)
         if not self._ticked:
             self._ticked = True
             if not self._received:

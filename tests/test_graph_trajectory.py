@@ -23,6 +23,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from trajectory_msgs.msg import MultiDOFJointTrajectory  # noqa: E402
 
+from bench.trajectory_graph import CLIMB_END, climb  # noqa: E402
 from quad2d_mpc.closed_loop import tracking_rmse  # noqa: E402
 from quad2d_mpc.reference import TrajectoryReference  # noqa: E402
 from quad2d_mpc.ros.mpc_node import MpcNode  # noqa: E402
@@ -43,19 +44,7 @@ from tests.ros_helpers import Observer, ros_context, spin_until  # noqa: E402
 from tests.scenarios import offline_run, unwrapped_states  # noqa: E402
 
 DT = QuadrotorParams().dt
-CLIMB_END = (1.0, 2.0)
 HOVER_POINT, HOVER_STEP = (-0.5, 1.5), 110  # the replacement and the step it starts at
-
-
-def climb() -> Trajectory:
-    """At rest at (0, 0) for 1 s, then a minimum-jerk 3 s climb to CLIMB_END (then held)."""
-    t = np.round(np.arange(0.0, 4.0001, 0.1), 10)
-    tau = np.clip((t - 1.0) / 3.0, 0.0, 1.0)
-    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / 3.0
-    dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / 9.0
-    end = np.array([*CLIMB_END, 0.0])
-    return Trajectory(t, np.outer(s, end), np.outer(ds, end), np.outer(dds, end))
 
 
 def hover(point) -> Trajectory:
@@ -79,6 +68,7 @@ def bad_messages() -> list[tuple[MultiDOFJointTrajectory, str]]:
         ),  # fmt: skip
         (edited(lambda m: setattr(m.points[0], "transforms", [])), "missing transform"),
         (edited(lambda m: m.points[0].transforms.append(Transform())), "size mismatch"),
+        (edited(lambda m: setattr(m.header.stamp, "sec", 1_700_000_000)), "ahead of the states"),
     ]
 
 

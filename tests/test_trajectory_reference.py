@@ -107,6 +107,10 @@ def test_a_schedule_switches_references_from_their_steps():
     assert np.all(u[:5] == 0.0) and np.allclose(u[5:], PARAMS.hover_thrust)
     sched.replace_from(28, LoopReference())  # a later replacement drops what was after it
     np.testing.assert_array_equal(sched.states(25, 10), loop_reference(25, 10))
+    sched.replace_from(40, hover)
+    sched.drop_before(45)  # what ended before step 45 is forgotten
+    assert [start for start, _ in sched.pieces] == [40]
+    np.testing.assert_array_equal(sched.states(0, 47), hover.states(0, 47))
 
 
 @pytest.fixture(scope="module")

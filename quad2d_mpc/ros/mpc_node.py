@@ -206,18 +206,20 @@ class MpcNode(Node):
         try:
             hint = ticker.theta_hint(0 if ticker.last_step is None else ticker.last_step + 1)
             trajectory, start_ns = msg_to_trajectory(msg, theta_hint=hint)
-            step = ticker.reference_input.offer(trajectory, start_ns)
+            step = ticker.reference_input.offer(trajectory, start_ns, at)
         except Exception as exc:  # noqa: BLE001 - no message may stop the MPC
             c.trajectories_refused += 1
             level = LEVEL_WARN if isinstance(exc, InvalidInputError) else LEVEL_ERROR
             message = f"trajectory refused: {exc}"
-            self.get_logger().warning(f"{message}; the last good reference goes on")
+            self.get_logger().warning(
+                f"{message}; the last good reference goes on", throttle_duration_sec=1.0
+            )
             self._publish_diagnostics(stamp_ns, level, message, {**about, **self._counter_values()})
             return
         c.trajectories_accepted += 1
         start = "the next tick" if step is None else f"step {step}"
         message = f"trajectory accepted: {len(trajectory)} points, from {start}"
-        self.get_logger().info(message)
+        self.get_logger().info(message, throttle_duration_sec=1.0)
         values = {**about, "trajectory_start_step": -1 if step is None else step}
         self._publish_diagnostics(stamp_ns, LEVEL_OK, message, {**values, **self._counter_values()})
 
