@@ -186,3 +186,26 @@ def test_the_node_parameters_choose_the_reference(tmp_path, plan):
     for bad in ({"reference": "file"}, {"reference": "topic", "trajectory_file": str(path)}):
         with pytest.raises(InvalidParameterError, match="trajectory_file"):
             reference(**bad)
+
+
+def test_the_topic_input_hovers_where_it_is_then_flies_trajectories_in_order():
+    from quad2d_mpc.trajectory_input import TrajectoryInput
+
+    controller = MPCController(PARAMS, MPCConfig(horizon=10))
+    topic = TrajectoryInput(controller, (0.0, 0.0))
+    x = np.zeros(6)
+    x[PX], x[PY], x[THETA] = 0.5, 1.0, 2 * math.pi + 0.1
+    topic.before_tick(7, x)  # the first state: hover there, upright
+    np.testing.assert_array_equal(
+        controller.reference(7, 1)[0, [PX, PY, THETA]], [0.5, 1, 2 * math.pi]
+    )
+    climb = line()
+    assert topic.offer(climb, 0, now_step=7) is None  # the next tick's
+    assert topic.offer(line(end=(3.0, 3.0)), round(40 * PARAMS.dt * 1e9), now_step=7) is None
+    topic.before_tick(8, x)
+    ref = controller.reference
+    np.testing.assert_array_equal(ref(8, 1)[0, [PX, PY]], [0.0, 0.0])  # the climb from step 8
+    np.testing.assert_allclose(ref(8 + 25, 1)[0, [PX, PY]], [0.5, 1.0])
+    np.testing.assert_array_equal(ref(40, 1)[0, [PX, PY]], [0.0, 0.0])  # the second from 40
+    with pytest.raises(InvalidInputError, match="ahead of the states' clock"):
+        topic.offer(climb, 1_700_000_000 * 10**9, now_step=8)
