@@ -8,7 +8,8 @@ Three runs, each with its own DDS domain, observed by an rclpy client here:
   the RMSE of (px, py) to the trajectory sampled at dt.
 - ``nan``: the same, and at step 40 a trajectory with a NaN: the MPC's WARN
   on /diagnostics and the final state against the ``climb`` run's.
-- ``planner``: ``planner`` + MPC (``reference:=topic``) + simulator, no pushes:
+- ``planner``: ``planner`` + MPC (``reference:=topic``) + simulator started at
+  once, no pushes (the MPC holds state 0 for the plan: ``trajectory_wait``):
   the RMSE of the states to the published plan's positions and theta at the
   plan's end against the plan's.
 
@@ -97,15 +98,14 @@ def fly(case: str, steps: int, domain: int, logs: Path) -> dict:
     try:
         mpc_args = ["-p", "lockstep:=true", "-p", "reference:=topic"]
         procs.append(start("mpc", mpc_args, env, logs / f"{case}_mpc.log"))
-        if case == "planner":
+        if case == "planner":  # the three started at once: state 0 waits for the plan
             procs.append(start("planner", [], env, logs / f"{case}_planner.log"))
-            assert spin_until(lambda: plans, 120.0), "no plan published"
         else:
             assert spin_until(lambda: pub.get_subscription_count() >= 2, 120.0), "no MPC"
             pub.publish(trajectory_to_msg(climb()))
-        assert spin_until(
-            lambda: any(m.startswith("trajectory accepted") for _, m in warnings), 120
-        )
+            assert spin_until(
+                lambda: any(m.startswith("trajectory accepted") for _, m in warnings), 120
+            )
         sim_args = [
             "-p",
             "mode:=lockstep",
@@ -120,9 +120,14 @@ def fly(case: str, steps: int, domain: int, logs: Path) -> dict:
             bad = trajectory_to_msg(climb())
             bad.points[3].transforms[0].translation.x = math.nan
             pub.publish(bad)
-        assert spin_until(lambda: len(states) >= steps + 1, 600.0), f"stalled at {len(states)}"
+
+        def steps_seen() -> int:
+            return len({(m.header.stamp.sec, m.header.stamp.nanosec) for m in states})
+
+        assert spin_until(lambda: steps_seen() >= steps + 1, 600.0), f"stalled at {steps_seen()}"
+        by_stamp = {(m.header.stamp.sec, m.header.stamp.nanosec): m for m in states}
         hint, x = 0.0, []
-        for msg in states:
+        for msg in (by_stamp[k] for k in sorted(by_stamp)):  # a state re-sent: once
             x.append(odometry_to_state(msg, theta_hint=hint))
             hint = x[-1][4]
         return {"x": np.array(x), "diag": warnings, "plans": plans}

@@ -46,6 +46,11 @@ class MpcNodeSettings:
         "", description="reference file (or loop, as before): track this quad2d-plan "
         "trajectory.npz, its states and its thrusts fed forward",
     )  # fmt: skip
+    trajectory_wait: float = setting(
+        5.0, description="reference topic, lockstep: hold state 0 up to this long (wall s) for "
+        "the first trajectory, so one published at start-up is flown from step 0 (0: no wait)",
+        low=0.0, high=3600.0,
+    )  # fmt: skip
     hover_point: tuple[float, float] = setting(
         (0.0, 0.0), description="reference hover: the point held at rest, [px, py] m; reference "
         "topic: hovered at until the first state", low=-1e6, high=1e6,

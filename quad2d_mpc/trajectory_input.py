@@ -51,6 +51,11 @@ class TrajectoryInput:
         self._pending: list[tuple[Trajectory, int]] = []
         self._ticked = False
 
+    @property
+    def received(self) -> bool:
+        """Whether a trajectory was offered (accepted) yet."""
+        return self._received
+
     def offer(self, trajectory: Trajectory, stamp_ns: int, now_step: int = 0) -> int | None:
         """Fly ``trajectory`` from sim time ``stamp_ns`` (int ns; 0: from the next tick).
 

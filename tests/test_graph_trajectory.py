@@ -87,7 +87,8 @@ class TrajectoryWriter(Node):
 def fly(steps: int, first: list, later=None, planner_cls=None) -> dict:
     """Lockstep MPC (reference topic) + simulator; ``first`` messages are published (each
     taken) before the simulator starts, ``later(writer, spin, observer, mpc)`` mid-run;
-    ``planner_cls``: a planner node publishing before the start too."""
+    ``planner_cls``: a planner node started once state 0 is out (the MPC holds it for
+    the first trajectory: trajectory_wait)."""
     with ros_context() as ctx:
         observer = Observer(context=ctx)
         writer = TrajectoryWriter(context=ctx)
@@ -107,10 +108,6 @@ def fly(steps: int, first: list, later=None, planner_cls=None) -> dict:
             for i, msg in enumerate(first):
                 writer.pub.publish(msg)
                 spin(lambda i=i: counters.trajectories_accepted == i + 1, "a trajectory taken")
-            if planner_cls is not None:
-                nodes.append(planner_cls(context=ctx))
-                executor.add_node(nodes[-1])
-                spin(lambda: counters.trajectories_accepted == len(first) + 1, "the plan taken")
             sim = SimulatorNode(
                 context=ctx,
                 parameter_overrides=[
@@ -121,6 +118,11 @@ def fly(steps: int, first: list, later=None, planner_cls=None) -> dict:
             )
             nodes.append(sim)
             executor.add_node(sim)
+            if planner_cls is not None:  # after the simulator: state 0 waits for the plan
+                spin(lambda: observer.has_state(0), "state 0")
+                nodes.append(planner_cls(context=ctx))
+                executor.add_node(nodes[-1])
+                spin(lambda: counters.trajectories_accepted == len(first) + 1, "the plan taken")
             if later is not None:
                 later(writer, spin, observer, mpc)
             spin(
@@ -130,7 +132,10 @@ def fly(steps: int, first: list, later=None, planner_cls=None) -> dict:
             )
             spin_until(executor, lambda: False, timeout=0.3)  # let stragglers arrive
             return {
-                "x": unwrapped_states(observer.state_log),
+                # by step: a state 0 that waited for the plan was re-sent meanwhile
+                "x": unwrapped_states(
+                    [observer.state_msgs[k] for k in sorted(observer.state_msgs)]
+                ),
                 "u": np.array([msg_to_thrust(m) for m in observer.thrusts]),
                 "diag": list(observer.mpc_diag),
                 "counters": counters,
@@ -211,6 +216,7 @@ def test_the_planner_nodes_loop_is_flown_with_its_thrusts_fed_forward():
     (plan_msg,) = run["trajectories"]
     plan, stamp_ns = msg_to_trajectory(plan_msg, theta_hint=0.0)
     assert stamp_ns == 0 and plan.accelerations is not None and len(plan) == 151
+    assert run["counters"].ticks == steps + 1  # state 0 was answered once the plan was in
     x = run["x"]
     d = x[: len(plan), [PX, PY]] - plan.poses[:, :2]
     assert float(np.sqrt(np.mean(np.sum(d * d, axis=1)))) < 0.05

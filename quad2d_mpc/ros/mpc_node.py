@@ -14,6 +14,7 @@ thrust readers to match is retried by a timer.
 from __future__ import annotations
 
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
@@ -82,6 +83,7 @@ class MpcNode(Node):
         self.reference_pub = self.create_publisher(Path, REFERENCE_TOPIC, DEFAULT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
         self._last_command = None  # realtime: sent again for a re-sent state
+        self._trajectory_wait_started: float | None = None  # monotonic s
         # Overwritten every tick (building a Path's PoseStamped messages costs more
         # than publishing them: docs/benchmarks.md).
         self._plan_msg, self._reference_msg = Path(), Path()
@@ -137,6 +139,9 @@ class MpcNode(Node):
         if not enough_subscribers(self.thrust_pub, wanted, self.ticker.counters.ticks > 0):
             self._retry_timer.reset()
             return
+        if self._waiting_for_trajectory():
+            self._retry_timer.reset()
+            return
         msg, self._pending = self._pending, None
         ticker = self.ticker
         stamp_ns = time_to_nanoseconds(msg.header.stamp)
@@ -188,6 +193,20 @@ class MpcNode(Node):
         self._report(tick)
         if self._params.values["prepare_next"]:
             ticker.prepare_next()
+
+    def _waiting_for_trajectory(self) -> bool:
+        """Lockstep, reference topic: state 0 waits up to trajectory_wait s for the first
+        trajectory (time stands still meanwhile, as the lockstep hand-shake's does)."""
+        ticker = self.ticker
+        topic = ticker.reference_input
+        if topic is None or topic.received or not ticker.lockstep or ticker.counters.ticks > 0:
+            return False
+        wait = self._params.values["trajectory_wait"]
+        if self._trajectory_wait_started is None:
+            self._trajectory_wait_started = time.monotonic()
+            if wait > 0.0:
+                self.get_logger().info(f"waiting up to {wait} s for a trajectory")
+        return time.monotonic() - self._trajectory_wait_started < wait
 
     def _on_trajectory(self, msg: MultiDOFJointTrajectory) -> None:
         ticker = self.ticker
