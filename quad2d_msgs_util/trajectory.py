@@ -12,6 +12,8 @@ of :mod:`quad2d_msgs_util.state` (x right, y up)::
 theta is unwrapped along the trajectory: each point's angle is taken nearest
 the previous one (successive points must differ by less than pi), the first
 nearest ``theta_hint``.  A zero ``header.stamp`` means "from the next tick".
+``header.frame_id`` is not read: the points are in the fixed frame the states
+are in (``world``; a ``map`` or ``odom`` a sender names is taken as that).
 Points without velocities (all of them) get the slopes of the positions;
 accelerations are all there or all absent.  Invalid messages raise
 :class:`~quad2d_sim.errors.InvalidInputError` naming the reason.
@@ -110,15 +112,13 @@ def msg_to_trajectory(
             it, wrapped to (-pi, pi]).
 
     Raises:
-        InvalidInputError: more than one joint, a frame other than ``world``, a
-            missing transform, velocities or accelerations on some points only,
-            a non-finite value, a zero quaternion, fewer than two points, times
-            not increasing (the message names the point).
+        InvalidInputError: more than one joint, a missing transform, velocities
+            or accelerations on some points only, a non-finite value, a zero
+            quaternion, fewer than two points, times not increasing (the message
+            names the point).
     """
     if len(msg.joint_names) > 1:
         raise InvalidInputError(f"one joint expected, got {len(msg.joint_names)}")
-    if msg.header.frame_id not in ("", WORLD_FRAME):
-        raise InvalidInputError(f"frame {msg.header.frame_id!r}: expected {WORLD_FRAME!r}")
     n = len(msg.points)
     times, poses = np.empty(n), np.empty((n, 3))
     velocities, accelerations = np.zeros((n, 3)), np.zeros((n, 3))

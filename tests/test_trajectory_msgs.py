@@ -88,7 +88,6 @@ def _bad(edit):
         (lambda m: setattr(m.points[2], "accelerations", []), "size mismatch"),
         (lambda m: m.points[2].velocities.append(Twist()), "size mismatch"),
         (lambda m: setattr(m, "joint_names", ["a", "b"]), "one joint"),
-        (lambda m: setattr(m.header, "frame_id", "map"), "frame"),
     ],
 )
 def test_bad_messages_are_refused_with_the_reason(edit, reason):

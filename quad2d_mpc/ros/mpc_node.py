@@ -216,6 +216,7 @@ class MpcNode(Node):
         about = {
             "trajectory_stamp_ns": time_to_nanoseconds(msg.header.stamp),
             "trajectory_points": len(msg.points),
+            "trajectory_frame": msg.header.frame_id,
         }
         if ticker.reference_input is None:
             message = f"trajectory ignored: reference is {self._params.values['reference']}"
