@@ -1,1 +1,2 @@
-"""The controller's ROS 2 adapters: the MPC node and the planner node (only these import rclpy)."""
+"""The controller's ROS 2 adapters: the MPC node, the planner node and their trajectory QoS
+(the only modules of quad2d_mpc, with cli/, that import rclpy)."""
