@@ -10,10 +10,10 @@ import numpy as np
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.ocp_config import AltitudeConstraint, AltitudeMode, CostWeights
 from quad2d_mpc.qp import ActiveSetBackend, QPBackend, make_backend, solver_choices
-from quad2d_mpc.reference import ReferenceMode, loop_reference
+from quad2d_mpc.reference import N_WAVE, ReferenceMode, loop_reference
 from quad2d_mpc.sqp import Indefinite, SQPResult, SQPSettings, solve_sqp
 from quad2d_sim.errors import InvalidParameterError
-from quad2d_sim.model import STATE_DIM, QuadrotorParams
+from quad2d_sim.model import OMEGA, PX, PY, STATE_DIM, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.settings import (
     ParamSpec,
     check_settings,
@@ -21,6 +21,7 @@ from quad2d_sim.settings import (
     setting,
     settings_from_values,
 )
+from quad2d_sim.trajectory import Trajectory
 
 # Active-set corrections per QP for the plan (the MPC's default is 10): the plan's
 # first QPs from y = 0 move many bounds at once (docs/exact_hessian.md).
@@ -55,7 +56,10 @@ class InitialGuess(StrEnum):
 
 
 # Fields of PlanConfig (dotted paths) that are no option of quad2d-plan, and why.
-PLAN_FIELDS_NOT_OPTIONS = {"sqp.time_budget": "the offline plan runs to its stopping rule"}
+PLAN_FIELDS_NOT_OPTIONS = {
+    "sqp.time_budget": "the offline plan runs to its stopping rule",
+    "hold_after": "PlanConfig.loops sets it (the planner node's loops and hold_steps)",
+}
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,8 @@ class PlanConfig:
         params: the model.
         sqp: the SQP settings; ``None`` takes :func:`plan_settings` of ``solver``
             when the config is built (``dataclasses.replace`` keeps the resolved ones).
+        hold_after: from this step on the reference holds its state there (the
+            loop's end after whole loops: the plan ends at rest); None: never.
     """
 
     horizon: int = setting(
@@ -102,6 +108,21 @@ class PlanConfig:
     )  # fmt: skip
     params: QuadrotorParams = field(default_factory=QuadrotorParams)
     sqp: SQPSettings | None = None  # None: plan_settings(solver)
+    hold_after: int | None = setting(
+        None, description="from this step on the reference holds its state there (none: never)",
+        low=0, high=100_000, optional=True,
+    )  # fmt: skip
+
+    @classmethod
+    def loops(cls, loops: int = 1, hold_steps: int = 0, **kwargs) -> PlanConfig:
+        """``loops`` loops of design §3 (each a full flip), then ``hold_steps`` steps
+        held at their end, (0, 0) at theta = 2 pi loops."""
+        if loops < 1 or hold_steps < 0:
+            raise InvalidParameterError(
+                "loops", f"need loops >= 1, hold_steps >= 0: {loops}, {hold_steps}"
+            )
+        horizon = loops * N_WAVE + hold_steps
+        return cls(horizon=horizon, hold_after=loops * N_WAVE if hold_steps else None, **kwargs)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -166,7 +187,10 @@ def build_plan_problem(config: PlanConfig) -> TrajectoryProblem:
     problem = TrajectoryProblem(
         config.params, config.horizon, CostWeights.named(config.weights.value), altitude
     )
-    problem.set_reference(loop_reference(0, config.horizon + 1, config.reference_mode))
+    reference = loop_reference(0, config.horizon + 1, config.reference_mode)
+    if config.hold_after is not None:
+        reference[config.hold_after :] = reference[config.hold_after]
+    problem.set_reference(reference)
     problem.set_initial_state(np.asarray(config.x_init, dtype=float))
     return problem
 
@@ -179,3 +203,51 @@ def plan_loop(config: PlanConfig | None = None, backend=None) -> PlanResult:
     result = solve_sqp(problem, problem.initial_guess(config.initial_guess), config.sqp, backend)
     t = config.params.dt * np.arange(config.horizon + 1)
     return PlanResult(config, problem, result, t, problem.x_ref.copy())
+
+
+def plan_trajectory(result: PlanResult) -> Trajectory:
+    """The plan as a :class:`Trajectory`: its states at ``result.t`` and the accelerations
+    its thrusts give on the Euler model, (v(k+1) - v(k)) / dt, so that
+    :func:`~quad2d_sim.trajectory.feed_forward_thrusts` gives back the planned
+    thrusts; zero at the last point (at rest after it)."""
+    x, dt = result.sqp.x, result.config.params.dt
+    velocities = x[:, [VX, VY, OMEGA]]
+    accelerations = np.zeros_like(velocities)
+    accelerations[:-1] = np.diff(velocities, axis=0) / dt
+    return Trajectory(result.t, x[:, [PX, PY, THETA]], velocities, accelerations)
+
+
+@dataclass(frozen=True)
+class PlannerNodeSettings:
+    """The ``planner`` node's parameters (the plan of quad2d-plan: tuned weights, y = 0)."""
+
+    loops: int = setting(1, description="loops of design §3 to plan, each a full flip", low=1,
+                         high=100)  # fmt: skip
+    hold_steps: int = setting(
+        50, description="steps after the loops whose reference holds their end, (0, 0) upright: "
+        "the plan ends at rest, where the MPC holds it after the last point", low=0, high=10**5,
+    )  # fmt: skip
+    weights: WeightSet = setting(
+        WeightSet.TUNED, description="cost weights: tuned or identity (design §2)",
+        choices=WeightSet,
+    )  # fmt: skip
+    initial_guess: InitialGuess = setting(
+        InitialGuess.ZERO, description="SQP start: zero (y = 0) or hover", choices=InitialGuess
+    )
+    solver: str = setting(
+        "active-set", description="QP solver of the plan (quad2d-plan --solver; active-set: the "
+        "same plan as osqp, faster)", choices=solver_choices(),
+    )  # fmt: skip
+    start_time: float = setting(
+        0.0, description="sim time the trajectory starts at, s (its header.stamp); 0: the MPC's "
+        "next tick", low=0.0, high=1e9,
+    )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+    def plan_config(self, params: QuadrotorParams) -> PlanConfig:
+        return PlanConfig.loops(
+            self.loops, self.hold_steps, weights=self.weights, initial_guess=self.initial_guess,
+            solver=self.solver, params=params,
+        )  # fmt: skip

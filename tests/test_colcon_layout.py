@@ -11,7 +11,9 @@ import pytest
 pytestmark = pytest.mark.dds  # real DDS or processes: `make test-fast` skips these
 
 ROOT = Path(__file__).resolve().parents[1]
-EXECUTABLES = ["plan", "simulator", "mpc", "disturbance", "record", "report", "demo", "warm_up"]
+EXECUTABLES = [
+    "plan", "simulator", "mpc", "planner", "disturbance", "record", "report", "demo", "warm_up"
+]
 # A shell whose PATH lacks the venv: the wrappers must not depend on which python3 is first.
 CLEAN_PATH = "/usr/local/bin:/usr/bin:/bin"
 
