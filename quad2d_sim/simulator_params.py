@@ -69,15 +69,32 @@ def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpe
         wait_for_subscribers_spec(state_topic, "publish state 0 and start", read_only=False, low=0),
         ParamSpec(
             "wait_for_controller",
-            False,
+            True,
             "publish state 0 only once a thrust publisher has matched, and (realtime) "
-            "step only once its first command has arrived",
+            "step only once its first command has arrived (false: fly on hover thrust "
+            "without a controller)",
             read_only=True,
         ),
         ParamSpec(
             "start_resend_period",
             0.1,
             "wait_for_controller: re-send state 0 until the first command, every, s",
+            1e-3,
+            3600.0,
+        ),
+        ParamSpec(
+            "start_push_timeout",
+            1.0,
+            "realtime, wait_for_controller: with a disturbance publisher matched, hold "
+            "state 0 after the first command until the push stamped 0 came, at most, s",
+            0.0,
+            3600.0,
+        ),
+        ParamSpec(
+            "start_warn_timeout",
+            5.0,
+            "s without the first command (from the node's start) before WARN naming what "
+            "is missing",
             1e-3,
             3600.0,
         ),

@@ -22,10 +22,21 @@ In both modes a push stamped k dt is applied right after the step from k to
 k + 1; one that arrives later is applied after the next step and counted
 (``late_disturbances``), one stamped ahead waits for its step.  Nothing is
 sent until the ports report ``wait_for_subscribers`` state readers and (with
-``wait_for_controller``) a thrust writer; a realtime run with
+``wait_for_controller``, the default) a thrust writer; a realtime run with
 ``wait_for_controller`` then re-sends state 0 every ``start_resend_period``
-s and steps only once the first valid command has arrived: no discovery order
-loses the start of a run.
+s and steps only once the first valid command has arrived and, while a
+disturbance writer is matched, the push stamped 0 too (at most
+``start_push_timeout`` s after that command): no discovery order loses the
+start of a run.  Waiting for the first command is the start, not a fault: the
+status stays OK for ``start_warn_timeout`` s, then goes WARN naming what is
+missing.  Two controllers on one graph (more than one matched thrust writer
+while more than ``EXTRA_COMMANDS_RATIO`` commands arrive per step) are logged
+once and make the status WARN while they last; a second writer alone is not
+enough, since a killed controller's writer stays matched until its DDS lease
+runs out.
+
+``run_id`` names this simulator run in every status (a random hex string), so a
+report can tell the runs of a bag apart.
 
 With ``ground_enabled`` the core keeps the quadrotor above ``ground_height``
 and counts touchdowns and crashes (docs/ground.md); a crash makes the status
@@ -38,6 +49,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any, Protocol
@@ -65,6 +77,10 @@ LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
 MAX_PUSH_LEAD_S = 10.0
 # Re-sent pushes are recognised for this many steps after their stamp.
 PUSH_MEMORY_STEPS = 1000
+# Two controllers: with a second thrust writer matched, more commands per step than
+# this over at least CONTROLLER_WINDOW_STEPS steps (one controller sends one per state).
+EXTRA_COMMANDS_RATIO = 1.5
+CONTROLLER_WINDOW_STEPS = 10
 
 
 class SimulatorPorts(Protocol):
@@ -75,6 +91,9 @@ class SimulatorPorts(Protocol):
 
     def thrust_writers(self) -> int:
         """Matched writers of the thrust topic."""
+
+    def disturbance_writers(self) -> int:
+        """Matched writers of the disturbance topic."""
 
     def send_state(self, resend: bool) -> None:
         """Publish the core's current state (``resend``: the same state again)."""
@@ -121,8 +140,17 @@ class SimulatorStepper:
         self.unexpected_commands = 0
         self.resent_states = 0
         self.late_disturbances = 0  # pushes applied after a later step than their stamp
+        self.run_id = uuid.uuid4().hex[:12]
         self.started = False  # state 0 is out
         self.commanded = False  # a valid command has arrived since the start
+        self.stepping = False  # realtime: the start hand-shake is over
+        self.thrust_writer_count = 0  # matched thrust writers at the last look
+        self.max_thrust_writers = 0
+        self.valid_commands = 0
+        self._window = (0, 0)  # (valid commands, step) where the commands-per-step window began
+        self._extra_commands = False  # the last window had more than one controller sends
+        self.two_controllers = False  # now: a second writer that sends
+        self.second_controller = False  # latched: two controllers were seen in this run
         self.finished = False
         self.awaiting = False  # lockstep: a state is out, its answer not yet in
         self.answer: np.ndarray | None = None  # lockstep: the command for the state out
@@ -130,6 +158,8 @@ class SimulatorStepper:
         self._received_pushes: set[tuple[int, bytes]] = set()  # (stamped step, raw values)
         self._refused_push_steps: set[int] = set()
         now = clock()
+        self._created = now  # for start_warn_timeout before state 0 is out
+        self._first_command_wall = math.nan
         self.last_command_wall = now
         self._sent_at = 0.0
         self._start_wall = 0.0  # wall time and sim time at the start, for the real-time factor
@@ -152,10 +182,10 @@ class SimulatorStepper:
     def on_command(self, u: np.ndarray) -> bool:
         """A valid command ``u = [u1, u2]`` (N), shape (2,); True when lockstep may step now."""
         self.last_command_wall = self.clock()
+        self.valid_commands += 1
         if self.started and not self.commanded:
             self.commanded = True
-            if self.config["wait_for_controller"]:
-                self._start_wall = self.last_command_wall  # stepping starts now
+            self._first_command_wall = self.last_command_wall
         if self.lockstep:
             if self.awaiting and self.answer is None:
                 self.answer = np.array(u, dtype=float)
@@ -218,9 +248,10 @@ class SimulatorStepper:
             return
         if self._finish_if_done():
             return
-        if self.waiting_for_first_command():
+        if self.holding_start():
             if self.clock() - self._sent_at >= self.config["start_resend_period"]:
                 self._resend_state()
+            self.check_command_age()
             return
         if not self.fresh_command:
             self.stale_ticks += 1
@@ -263,9 +294,26 @@ class SimulatorStepper:
             return False
         return not self.config["wait_for_controller"] or self.ports.thrust_writers() > 0
 
-    def waiting_for_first_command(self) -> bool:
-        """Realtime with wait_for_controller: state 0 is out, no command has answered it."""
-        return self.config["wait_for_controller"] and not self.commanded
+    def holding_start(self) -> bool:
+        """Realtime with wait_for_controller: state 0 is held (and re-sent) until the first
+        command and, while a disturbance writer is matched, the push stamped 0 (at most
+        ``start_push_timeout`` s after that command) have come; latched once over."""
+        if self.lockstep or self.stepping or not self.config["wait_for_controller"]:
+            return False
+        if not self.commanded or self._awaiting_first_push():
+            return True
+        self.stepping = True
+        # the real-time factor from here: the step about to be taken is this period's
+        self._start_wall = self.clock() - self.core.params.dt
+        # the hold for the first push was ours: the command it held is not stale
+        self.last_command_wall = max(self.last_command_wall, self.clock() - self.core.params.dt)
+        return False
+
+    def _awaiting_first_push(self) -> bool:
+        if 0 in self.pushes or 0 in self._refused_push_steps or self.core.step_index > 0:
+            return False
+        waited = self.clock() - self._first_command_wall
+        return waited < self.config["start_push_timeout"] and self.ports.disturbance_writers() > 0
 
     def _done(self) -> bool:
         if self.core.stopped:
@@ -383,18 +431,51 @@ class SimulatorStepper:
         return LEVEL_ERROR, f"{first}; {message}"
 
     def _flight_status(self, age: float) -> tuple[int, str]:
+        """Level and message: the start, two controllers, or the command's age / the push."""
+        level, message = self._loop_status(age)
+        if self.two_controllers and not self.finished:
+            extra = (
+                f"{self.thrust_writer_count} publishers on quad2d/thrust, both sending: "
+                "two controllers; stop all but one"
+            )
+            return max(level, LEVEL_WARN), f"{extra}; {message}"
+        return level, message
+
+    def _start_status(self, age: float) -> tuple[int, str]:
+        """Before the first command: OK (the start), WARN past start_warn_timeout,
+        naming what is missing."""
+        cfg = self.config
+        late = (age if self.started else self.clock() - self._created) > cfg["start_warn_timeout"]
+        missing = []
+        readers, wanted = self.ports.state_readers(), cfg["wait_for_subscribers"]
+        if readers < wanted:
+            missing.append(f"{readers} of {wanted} subscribers on quad2d/state")
+        if self.ports.thrust_writers() == 0:
+            missing.append(
+                "no publisher on quad2d/thrust: start the MPC (same ROS_DOMAIN_ID and "
+                "namespace)" + (", or wait_for_controller:=false" if not self.started else "")
+            )
+        elif self.started:
+            missing.append("the thrust publisher has not answered state 0")
+        if not self.started:
+            message = "waiting for subscribers" + (
+                " and a controller" if cfg["wait_for_controller"] else ""
+            )
+        else:
+            message = f"state 0 out, waiting {age:.2f} s for the controller's first command"
+        if late and missing:
+            return LEVEL_WARN, f"{message}: {'; '.join(missing)}"
+        return LEVEL_OK, message
+
+    def _loop_status(self, age: float) -> tuple[int, str]:
         """Level and message: by the seconds since the last valid command, or the push awaited."""
         cfg = self.config
         if self.finished:
             return LEVEL_OK, f"finished after {self.core.step_index} steps"
-        if not self.started:
-            return LEVEL_OK, "waiting for subscribers" + (
-                " and a controller" if cfg["wait_for_controller"] else ""
-            )
-        if not self.lockstep and self.waiting_for_first_command():
-            # the hand-shake waits by design: WARN (not ERROR) once it takes long
-            level = LEVEL_WARN if age > cfg["command_warn_timeout"] else LEVEL_OK
-            return level, f"state 0 out, waiting {age:.2f} s for the controller's first command"
+        if not self.started or not self.commanded:
+            return self._start_status(age)
+        if not self.lockstep and not self.stepping and cfg["wait_for_controller"]:
+            return LEVEL_OK, "first command in; waiting for the push stamped 0.000 s"
         push_step = self.awaited_push()
         if push_step is not None:
             # The hand-shake waits for the disturbance node by design: WARN, naming it.
@@ -411,6 +492,25 @@ class SimulatorStepper:
             return LEVEL_WARN, f"no valid command for {age:.2f} s"
         return LEVEL_OK, "stepping"
 
+    def check_controllers(self) -> None:
+        """Two controllers: a second matched thrust writer while the commands per step
+        exceed EXTRA_COMMANDS_RATIO (logged once per run)."""
+        n = self.ports.thrust_writers()
+        self.thrust_writer_count = n
+        self.max_thrust_writers = max(self.max_thrust_writers, n)
+        commands, step = self.valid_commands, self.core.step_index
+        steps = step - self._window[1]
+        if steps >= CONTROLLER_WINDOW_STEPS:
+            self._extra_commands = commands - self._window[0] > EXTRA_COMMANDS_RATIO * steps
+            self._window = (commands, step)
+        self.two_controllers = n > 1 and self._extra_commands
+        if self.two_controllers and not self.second_controller:
+            self.log.warning(
+                f"{n} publishers on quad2d/thrust send commands to this simulator: two "
+                "controllers (an MPC left running?); stop all but one"
+            )
+        self.second_controller |= self.two_controllers
+
     def check_command_age(self) -> None:
         """Send the status when its level changed since the last one sent."""
         level, _ = self.status()
@@ -420,11 +520,13 @@ class SimulatorStepper:
     def report(self) -> tuple[int, str, dict[str, Any]]:
         """Level, message and the key values of the status about to be sent."""
         age = self.command_age()  # one reading: the message and the value agree
+        self.check_controllers()
         level, message = self.status(age)
         self._last_level = level
         push_step = self.awaited_push()
         c = self.core.counters
         values = {
+            "run_id": self.run_id,
             "mode": self.config["mode"],
             "step": self.core.step_index,
             "sim_time_s": self.core.time,
@@ -437,6 +539,9 @@ class SimulatorStepper:
             "unexpected_commands": self.unexpected_commands,
             "resent_states": self.resent_states,
             "started": self.started,
+            "thrust_writers": self.thrust_writer_count,
+            "max_thrust_writers": self.max_thrust_writers,
+            "second_controller": self.second_controller,
             "disturbances_applied": c.disturbances_applied,
             "rejected_disturbances": c.rejected_disturbances,
             "late_disturbances": self.late_disturbances,

@@ -87,6 +87,7 @@ def make_simulator(ctx, mode: str, **params) -> SimulatorNode:
         "wait_for_subscribers": 1,  # the tester
         "diagnostics_period": 1,  # diagnostics with every state: counters seen at once
         "publish_markers": False,
+        "wait_for_controller": False,  # realtime: steps on hover thrust until the tester sends
         **params,
     }
     if mode == "lockstep":

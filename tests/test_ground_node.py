@@ -51,6 +51,7 @@ def start(ctx, **params):
         "command_error_timeout": 600.0,
         "ground_enabled": True,
         "initial_state": FALLING,
+        "wait_for_controller": False,  # realtime: falls on hover thrust, no controller
         **params,
     }
     sim = SimulatorNode(

@@ -40,6 +40,7 @@ class FakePorts:
     def __init__(self, stepper_ref: list, state_readers: int = 1, thrust_writers: int = 1):
         self._stepper = stepper_ref
         self.readers, self.writers = state_readers, thrust_writers
+        self.push_writers = 0
         self.sent: list[tuple[int, np.ndarray, bool]] = []  # (step, state, resend)
         self.statuses: list[tuple[int, str, dict]] = []
 
@@ -48,6 +49,9 @@ class FakePorts:
 
     def thrust_writers(self) -> int:
         return self.writers
+
+    def disturbance_writers(self) -> int:
+        return self.push_writers
 
     def send_state(self, resend: bool) -> None:
         core = self._stepper[0].core
@@ -218,13 +222,110 @@ def test_state_0_waits_for_its_readers():
     assert ports.steps() == [0]
 
 
-def test_realtime_warns_while_the_start_hand_shake_waits_long():
-    sim, _, clock = make("realtime", wait_for_controller=True, command_warn_timeout=0.2)
-    start(sim)
-    assert sim.status()[0] == LEVEL_OK
-    clock.now += 0.5
+def test_a_realtime_simulator_waits_for_a_controller_by_default():
+    assert simulator_config()["wait_for_controller"]
+    sim, ports, clock = make("realtime", writers=0)
+    for _ in range(3):
+        clock.now += PARAMS.dt
+        sim.realtime_tick()
+    assert not sim.started and ports.sent == []
+    ports.writers = 1
+    sim.realtime_tick()
+    clock.now += PARAMS.dt
+    sim.realtime_tick()  # state 0 is held: no command yet
+    assert ports.steps(resend=False) == [0] and sim.core.step_index == 0
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_the_start_is_ok_until_start_warn_timeout_then_names_what_is_missing(mode):
+    sim, ports, clock = make(mode, writers=0, command_warn_timeout=0.2, start_warn_timeout=3.0)
+    tick = sim.lockstep_watchdog if sim.lockstep else sim.realtime_tick
+    clock.now += 2.0
+    tick()
+    assert sim.status() == (LEVEL_OK, "waiting for subscribers and a controller")
+    clock.now += 1.5
     level, message = sim.status()
-    assert level == LEVEL_WARN and "waiting 0.50 s for the controller's first command" in message
+    assert level == LEVEL_WARN and "no publisher on quad2d/thrust: start the MPC" in message
+    ports.writers = 1
+    tick()
+    assert sim.started
+    clock.now += 1.0  # past command_warn_timeout: still the start, not "no valid command"
+    assert sim.status() == (
+        LEVEL_OK,
+        "state 0 out, waiting 1.00 s for the controller's first command",
+    )
+    clock.now += 2.5
+    level, message = sim.status()
+    assert level == LEVEL_WARN and "has not answered state 0" in message
+    # after the first command the loop's own timeouts apply
+    if sim.lockstep:
+        answer(sim, HOVER)
+    else:
+        sim.on_command(HOVER)
+        tick()
+    assert sim.status()[0] == LEVEL_OK
+    clock.now += 0.3
+    assert sim.status() == (LEVEL_WARN, "no valid command for 0.30 s")
+
+
+def test_realtime_holds_state_0_for_the_first_push_while_a_disturbance_writer_is_matched():
+    sim, ports, clock = make("realtime", start_push_timeout=1.0)
+    ports.push_writers = 1
+    start(sim)
+    push = np.array([0.1, -0.2, 0.3])
+    sim.on_command(HOVER)
+    for _ in range(3):
+        clock.now += PARAMS.dt
+        sim.realtime_tick()
+    assert sim.core.step_index == 0 and sim.status()[0] == LEVEL_OK
+    sim.on_push(0, push)
+    clock.now += PARAMS.dt
+    sim.realtime_tick()
+    expected = euler_step(hover_state(), HOVER, PARAMS)
+    expected[[VX, VY, OMEGA]] += push
+    np.testing.assert_array_equal(sim.core.state, expected)  # applied after step 0, not late
+    assert sim.late_disturbances == 0
+    # a disturbance node that sends nothing (enabled false) holds the start at most 1 s
+    sim, ports, clock = make("realtime", start_push_timeout=1.0)
+    ports.push_writers = 1
+    start(sim)
+    sim.on_command(HOVER)
+    for _ in range(24):
+        clock.now += PARAMS.dt
+        sim.realtime_tick()
+    assert sim.core.step_index == 0
+    clock.now += 2 * PARAMS.dt
+    sim.realtime_tick()
+    assert sim.core.step_index == 1
+
+
+def test_two_controllers_sending_are_logged_once_and_warn_while_they_last(caplog):
+    sim, ports, clock = make("realtime")
+    start(sim)
+
+    def run(steps: int, answers: int) -> tuple[int, str, dict]:
+        for _ in range(steps):
+            for _ in range(answers):
+                sim.on_command(HOVER)
+            clock.now += PARAMS.dt
+            sim.realtime_tick()
+        return sim.report()
+
+    assert run(12, 1)[0] == LEVEL_OK
+    ports.writers = 2  # a killed controller's writer stays matched for a while: no warning
+    level, _, values = run(12, 1)
+    assert level == LEVEL_OK and not values["second_controller"]
+    assert values["thrust_writers"] == values["max_thrust_writers"] == 2
+    with caplog.at_level(logging.WARNING, logger="quad2d.simulator"):
+        level, message, values = run(12, 2)  # both answer every state
+        run(12, 2)
+    assert level == LEVEL_WARN and message.startswith("2 publishers on quad2d/thrust, both")
+    assert values["second_controller"]
+    assert sum("two controllers" in r.message for r in caplog.records) == 1
+    ports.writers = 1
+    level, _, values = run(12, 1)
+    assert level == LEVEL_OK and values["second_controller"]  # latched for the run
+    assert len(values["run_id"]) == 12
 
 
 # ------------------------------------------------------------------- pushes

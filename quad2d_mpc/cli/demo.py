@@ -12,7 +12,7 @@ disturbance node and the recorder), the recorder subscribes at start and the
 simulator is started only once the recorder reports (on /diagnostics) that
 it has matched the MPC's and the disturbance node's writers; the simulator
 waits for the MPC's thrust writer and, in realtime, for the first command
-before it steps (``wait_for_controller``).  At the end the demo waits until
+before it steps (``wait_for_controller``, its default).  At the end the demo waits until
 the MPC has answered the last state and the recorder holds what was sent,
 then checks the bag (:mod:`quad2d_mpc.report.completeness`) and exits 1 naming the
 topic and the gap when something is missing.
@@ -128,12 +128,10 @@ def node_args(name: str, args, out: Path) -> list[str]:
         f"mode:={'lockstep' if args.lockstep else 'realtime'}",
         "-p",
         f"lockstep_disturbance_period:={period}",
-        # mpc, disturbance and recorder must listen before state 0 goes out, and the
-        # MPC's thrust writer must be there (realtime: its first command, too)
+        # mpc, disturbance and recorder must listen before state 0 goes out (the
+        # simulator's wait_for_controller default then waits for the MPC's thrust writer)
         "-p",
         f"wait_for_subscribers:={2 + recorder}",
-        "-p",
-        "wait_for_controller:=true",
     ]
 
 

@@ -71,7 +71,9 @@ class SimulatorNode(Node):
         self.thrust_sub = self.create_subscription(
             Float64MultiArray, THRUST_TOPIC, self._on_thrust, thrust_qos
         )
-        self.create_subscription(TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS)
+        self.disturbance_sub = self.create_subscription(
+            TwistStamped, DISTURBANCE_TOPIC, self._on_disturbance, CONTROL_QOS
+        )
         self.stepper = SimulatorStepper(cfg, self, log=self.get_logger())
         # lockstep steps on a guard condition (EventsExecutor refuses them: run_node)
         self._advance_gc = (
@@ -85,8 +87,14 @@ class SimulatorNode(Node):
             self.create_timer(0.02, self.stepper.lockstep_watchdog)
         else:
             self.create_timer(dt, self.stepper.realtime_tick)
+        waits = f"{cfg['wait_for_subscribers']} subscriber(s) on {STATE_TOPIC}"
+        if cfg["wait_for_controller"]:
+            waits += f" and a publisher on {THRUST_TOPIC}"
+            if not self.stepper.lockstep:
+                waits += "; stepping starts with its first command"
         self.get_logger().info(
-            f"simulator ready: {cfg['mode']}, dt {dt} s, steps {cfg['steps'] or 'unbounded'}"
+            f"simulator ready: {cfg['mode']}, dt {dt} s, steps {cfg['steps'] or 'unbounded'}, "
+            f"run {self.stepper.run_id}; state 0 goes out with {waits}"
         )
 
     @property
@@ -127,6 +135,9 @@ class SimulatorNode(Node):
 
     def thrust_writers(self) -> int:
         return self.thrust_sub.get_publisher_count()
+
+    def disturbance_writers(self) -> int:
+        return self.disturbance_sub.get_publisher_count()
 
     def send_state(self, resend: bool) -> None:
         t = self.core.time
