@@ -90,6 +90,16 @@ class NodeProcess:
         text = self.log_path.read_text()
         return text if tail is None else text[-tail:]
 
+    def wait_for_output(self, text: str, timeout: float, poll: float = 0.05) -> bool:
+        """Until ``text`` is in the child's output (e.g. its "ready" line), it exits, or
+        ``timeout`` s pass; True if the text came."""
+        deadline = time.monotonic() + timeout
+        while text not in self.log():
+            if not self.running or time.monotonic() > deadline:
+                return text in self.log()
+            time.sleep(poll)
+        return True
+
     def send(self, sig: int = signal.SIGINT) -> None:
         """Send ``sig`` if the child still runs."""
         if self.running:

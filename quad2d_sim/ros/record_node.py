@@ -58,6 +58,12 @@ Choices, and why:
   A second signal interrupts at once (the writer is still closed).  A summary
   (per-topic counts, bag path) is printed at exit; the exit status is 0 on a
   clean stop, 2 on invalid options.
+- **Joining late.** A simulator run starts at sim time 0; when the first state
+  recorded on a ``quad2d/state`` topic is stamped later, the recorder joined
+  after the run began: it logs a warning at once and its summary says so (the
+  start is not in the bag; start the recorder before the simulator).  A state
+  stamp going back (a restarted simulator) is a new run in the same bag, and
+  the summary counts the runs (the report checks one run per bag).
 """
 
 from __future__ import annotations
@@ -75,6 +81,7 @@ from typing import Any
 import rclpy
 import rclpy.exceptions
 from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -87,6 +94,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
     qos_check_compatible,
 )
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
@@ -101,8 +109,14 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
-from quad2d_msgs_util import LEVEL_OK, diagnostic_array, diagnostic_status
-from quad2d_msgs_util.topics import CONTROL_TOPICS, TOPIC_TYPES, our_topic
+from quad2d_msgs_util import (
+    LEVEL_OK,
+    NS_PER_S,
+    diagnostic_array,
+    diagnostic_status,
+    time_to_nanoseconds,
+)
+from quad2d_msgs_util.topics import CONTROL_TOPICS, STATE_TOPIC, TOPIC_TYPES, our_topic
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.ros.common import (
     CLOCK_TOPIC,
@@ -181,6 +195,29 @@ def bag_qos(q: QoSProfile) -> Qos:
     )
 
 
+class StateSpan:
+    """The header stamps seen on one state topic: where the recording starts, and the
+    simulator runs in it (a stamp going back is a restarted simulator)."""
+
+    def __init__(self):
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+        self.runs = 0
+
+    def add(self, stamp_ns: int) -> bool:
+        """Take one state's stamp; True when it begins a run (the first, or after a restart)."""
+        new_run = self.last_ns is None or stamp_ns < self.last_ns
+        if self.first_ns is None:
+            self.first_ns = stamp_ns
+        self.runs += int(new_run)
+        self.last_ns = stamp_ns
+        return new_run
+
+    @property
+    def joined_late(self) -> bool:
+        return self.first_ns is not None and self.first_ns > 0
+
+
 def message_class(msgtype: str) -> type:
     """The Python class of ``pkg/msg/Name`` (needed for the type support, even raw)."""
     parts = msgtype.split("/")
@@ -230,6 +267,7 @@ class RecorderNode(Node):
             self._explicit = [self.resolve_topic_name(t) for t in topics]
         self._namespace_prefix = self.get_namespace().rstrip("/") + "/"
         self.message_counts: dict[str, int] = {}
+        self.state_spans: dict[str, StateSpan] = {}  # state topic -> its stamps
         self.topic_types: dict[str, str] = {}
         self.total = 0
         self.stop_requested = False
@@ -419,8 +457,23 @@ class RecorderNode(Node):
             self._writer.write(connection, stamp, data)
             self.message_counts[name] += 1
             self.total += 1
+            if is_state:
+                self._on_state_stamp(name, data)
 
+        is_state = (
+            our_topic(name) == STATE_TOPIC and self.topic_types[name] == TOPIC_TYPES[STATE_TOPIC]
+        )
         return on_message
+
+    def _on_state_stamp(self, name: str, data: bytes) -> None:
+        span = self.state_spans.setdefault(name, StateSpan())
+        stamp_ns = time_to_nanoseconds(deserialize_message(data, Odometry).header.stamp)
+        first = span.first_ns is None
+        if span.add(stamp_ns) and first and span.joined_late:
+            self.get_logger().warning(
+                f"joined late: the first state on {name} is stamped {stamp_ns / NS_PER_S:.3f} s; "
+                "the run's start is not in this bag (start the recorder before the simulator)"
+            )
 
     # --- closing ---------------------------------------------------------------
 
@@ -463,6 +516,19 @@ class RecorderNode(Node):
         for topic in self._explicit or ():
             if topic not in self.message_counts:
                 lines.append(f"  {topic:<{width}}  {'-':>8}  (never published)")
+        for topic, span in sorted(self.state_spans.items()):
+            if span.joined_late:
+                lines.append(
+                    f"  joined late: the first state on {topic} is stamped "
+                    f"{span.first_ns / NS_PER_S:.3f} s, not 0: the run's start is not in "
+                    "this bag (start the recorder before the simulator)"
+                )
+            if span.runs > 1:
+                lines.append(
+                    f"  {span.runs} simulator runs on {topic} (its stamps went back "
+                    f"{span.runs - 1} time(s)): a report checks one run; record each in its "
+                    "own bag"
+                )
         return "\n".join(lines)
 
 
