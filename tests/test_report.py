@@ -177,6 +177,9 @@ def write_bag(
     sim_mode: str = "lockstep",
     skipped: set[int] = frozenset(),
     repeated: set[int] = frozenset(),
+    ticks_before: int = 0,
+    repeats_before: int = 0,
+    foreign: set[int] = frozenset(),
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
@@ -188,10 +191,13 @@ def write_bag(
     ``sim_extra``: more values of the simulator's statuses, each a value or a
     function of the step.  ``repeated``: steps whose command the MPC sends again
     after its status (a re-sent state answered again), counted in ``repeated_answers``.
+    ``ticks_before``, ``repeats_before``: the MPC's counters before this run (an MPC
+    kept running across simulator runs).  ``foreign``: steps answered by a second
+    thrust publisher too (a command no MPC status counts).
     """
     drop = drop or {}
-    ticks = 0  # the MPC's count of commands published: it skips the ``skipped`` steps
-    repeats = 0
+    ticks = ticks_before  # the MPC's count of commands published: it skips ``skipped``
+    repeats = repeats_before
     ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
     own = writer is None
     if own:
@@ -248,6 +254,8 @@ def write_bag(
             if int(step) in repeated:
                 repeats += 1
                 put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 55_000)
+            if int(step) in foreign:
+                put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i] + 0.01), wall + 45_000)
         if int(step) % 25 == 0:
             sim_values = {"mode": sim_mode, "step": int(step), "clamped_commands": 1}
             # a push stamped j dt is applied after the step j -> j+1
@@ -633,8 +641,8 @@ def test_completeness_names_each_missing_message(tmp_path, sim_run):
     assert c["skipped_ticks"] == [60, 250]
     assert c["problems"] == [
         "/quad2d/state: 4 of 251 states missing (steps 30-32, 200)",
-        "/quad2d/thrust: 248 commands recorded, the MPC published 250 (2 missing)",
-        "/diagnostics: 249 of the MPC's 250 tick statuses recorded",
+        "/quad2d/thrust: 248 commands recorded, the MPC published 250 in this run (2 missing)",
+        "/diagnostics: 249 of the MPC's 250 tick statuses of this run recorded",
         "/quad2d/thrust: lockstep states not answered by the MPC (steps 60, 250)",
         "/quad2d/disturbance: 1 pushes recorded before the last state, the simulator took 2",
     ]
@@ -666,7 +674,6 @@ def test_a_resent_state_that_differs_is_a_conflict(tmp_path, sim_run):
     assert mixed.conflicting_states == 1
 
 
-
 def test_commands_sent_again_for_a_resent_state_count_as_published(tmp_path, sim_run):
     """A realtime MPC answers a re-sent state 0 with its command again (its
     repeated_answers counter): the bag then holds one command more than the ticks."""
@@ -677,6 +684,82 @@ def test_commands_sent_again_for_a_resent_state_count_as_published(tmp_path, sim
     assert c["repeated_answers"] == 1
     assert c["commands_recorded"] == c["commands_published"] == run.u.shape[0] + 1
     assert c["problems"] == []
+
+
+def test_a_kept_mpc_counts_this_runs_commands_not_its_lifetimes(tmp_path, sim_run):
+    """An MPC kept running across simulator runs: its counters include the earlier
+    runs; the run's share is the difference of its first and last tick status."""
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    write_bag(
+        tmp_path / "bag",
+        run,
+        sim_mode="realtime",
+        repeated={0},
+        ticks_before=715,
+        repeats_before=3,
+        sim_extra={"run_id": "5e1f00d2a1b3", "max_thrust_writers": 1},
+    )
+    c = build_report(tmp_path / "bag", tmp_path / "report", animation=False).completeness
+    assert c["mpc_ticks_before_run"] == 715 and c["repeated_answers"] == 1
+    assert c["commands_recorded"] == c["commands_published"] == run.u.shape[0] + 1
+    assert c["simulator_runs"] == ["5e1f00d2a1b3"] and c["thrust_publishers"] == 1
+    assert c["problems"] == []
+
+
+@pytest.mark.parametrize(
+    ("kind", "problem"),
+    [
+        (
+            "foreign",
+            "/quad2d/thrust: 253 commands recorded, the MPC published 250 in this run "
+            "(3 more: another publisher on the topic)",
+        ),
+        ("writers", "/quad2d/thrust: 2 publishers: two controllers on one graph"),
+        ("runs", "/diagnostics: 2 simulator runs in one bag (run_id aaaa, bbbb)"),
+        (
+            "late",
+            "/quad2d/state: 10 of 251 states missing (steps 0-9; the recording began "
+            "after the run: start the recorder first)",
+        ),
+    ],
+)
+def test_a_run_that_is_not_one_mpcs_or_not_whole_says_why(tmp_path, sim_run, kind, problem):
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    extra = {
+        "writers": {"max_thrust_writers": 2, "second_controller": lambda k: k >= 100},
+        "runs": {"run_id": lambda k: "aaaa" if k < 100 else "bbbb"},
+    }.get(kind, {})
+    write_bag(
+        tmp_path / "bag",
+        run,
+        sim_mode="realtime",
+        foreign={60, 61, 62} if kind == "foreign" else frozenset(),
+        sim_extra=extra,
+        drop={"state": set(range(10))} if kind == "late" else None,
+    )
+    summary = build_report(tmp_path / "bag", tmp_path / "report", animation=False)
+    assert not summary.complete
+    assert any(p.startswith(problem) for p in summary.completeness["problems"]), (
+        summary.completeness["problems"]
+    )
+
+
+def test_two_mpcs_statuses_interleave(tmp_path, sim_run):
+    """A second MPC with the same name answers every state too: two tick counters."""
+    run = Recorded(**{**sim_run.__dict__, "counts": {}})
+    writer = Writer(tmp_path / "bag", version=9)
+    writer.open()
+    conns: dict = {}
+    write_bag(tmp_path / "bag", run, writer=writer, conns=conns, sim_mode="realtime")
+    second = Recorded(**{**sim_run.__dict__, "counts": {}, "x": run.x[:51], "u": run.u[:50]})
+    write_bag(
+        tmp_path / "bag", second, writer=writer, conns=conns, offset_ns=5_000, with_state=False
+    )
+    writer.close()
+    c = build_report(tmp_path / "bag", tmp_path / "report", animation=False).completeness
+    assert c["mpc_statuses_interleaved"]
+    assert any("tick statuses of more than one MPC" in p for p in c["problems"]), c["problems"]
+
 
 @pytest.mark.parametrize(("outage", "problem"), [(24, False), (25, True)])
 def test_realtime_skipped_ticks_are_counted_and_an_outage_fails(tmp_path, sim_run, outage, problem):

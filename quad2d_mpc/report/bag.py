@@ -65,6 +65,7 @@ __all__ = ["DiagnosticRecord", "MpcTicks", "ReportError", "Run", "mpc_ticks", "r
 
 MPC_STATUS_SUFFIX = "mpc"
 SIMULATOR_STATUS_SUFFIX = "simulator"
+RECORDER_STATUS_SUFFIX = "quad2d_recorder"
 
 
 class ReportError(Quad2dError):
@@ -163,6 +164,10 @@ class Run:
     def simulator_diagnostics(self) -> list[DiagnosticRecord]:
         """The simulator's statuses (name ending with ``simulator``), in order."""
         return self._named(SIMULATOR_STATUS_SUFFIX)
+
+    def recorder_diagnostics(self) -> list[DiagnosticRecord]:
+        """The quad2d recorder's statuses (matched publishers and messages per topic)."""
+        return self._named(RECORDER_STATUS_SUFFIX)
 
     def recorded_model(self) -> dict[str, float]:
         """The simulator's model (``QuadrotorParams`` fields) from its last status

@@ -7,14 +7,26 @@ rclpy, no ROS graph).  What "complete" means:
   (the simulator always starts at step 0; its last diagnostics say where it
   stopped), each stamp with one state (a re-sent state must equal the first
   copy).
-* **Commands**: the bag holds as many thrust commands as the MPC says it
-  published (its ``ticks`` counter), and one MPC status per tick.
-* **Answers** (from the first recorded answer on: before it, a missing status
-  may be the recorder's gap, which the counts above already name): in
-  lockstep every state is answered; in realtime a state the
-  MPC did not answer (it was busy and a newer one superseded it) is a
-  *skipped tick*: counted and shown, not an error, unless the MPC answered
-  none of ``MAX_SKIPPED_RUN`` states in a row (an outage, e.g. a dead MPC).
+* **Commands**: the bag holds as many thrust commands as the MPC published in
+  this run, and one MPC status per tick of it.  The MPC's counters (``ticks``,
+  ``repeated_answers``) count over its lifetime, and an MPC kept running across
+  several simulator runs has counted the earlier runs too, so the run's share
+  is the difference between its last and its first tick status in the bag.
+  Fewer commands than that are missing; more were sent by someone else.
+* **One controller**: the simulator (``second_controller``: a second thrust
+  writer while more commands than states arrive) and the recorder
+  (``publishers <thrust topic>``) say whether the thrust topic had more than one
+  publisher; that, or the tick statuses of two MPCs (their ``ticks`` counters
+  interleave), is a second controller on the graph: the run is not the MPC's alone.
+* **One run**: the simulator's statuses carry its ``run_id``; a bag that holds
+  several simulator runs cannot be checked as one.
+* **Answers**: in lockstep every state is answered (from the first recorded
+  answer on: before it, a missing status may be the recorder's gap, which the
+  counts above name); in realtime a state the MPC did not answer (it was busy
+  and a newer one superseded it) is a *skipped tick*: counted and shown, not
+  an error, unless the MPC answered none of ``MAX_SKIPPED_RUN`` states in a row
+  (an outage, e.g. a dead MPC, or one that missed the start), counted from the
+  first recorded state.
 * **Pushes**: the pushes recorded before the last state (those stamped at
   or after it never land) are the ones the simulator applied or refused.
 
@@ -58,6 +70,10 @@ class Completeness:
     pushes_recorded: int  # distinct pushes stamped before the last state
     pushes_applied: int | None  # the simulator's applied + refused; None without its diagnostics
     repeated_answers: int = 0  # of commands_published: repeats for re-sent states
+    mpc_ticks_before_run: int = 0  # the MPC's ticks before this run's first (a kept MPC)
+    thrust_publishers: int | None = None  # most seen by the simulator or the recorder
+    mpc_statuses_interleaved: bool = False  # tick counters of two MPCs in one stream
+    simulator_runs: list[str] = field(default_factory=list)  # the run_ids in the bag
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -88,6 +104,15 @@ def _count(record, key: str) -> int | None:
     return int(value) if np.isfinite(value) else None
 
 
+def _flag(record, key: str) -> bool:
+    return record.values.get(key) == "True"
+
+
+def _most(records, key: str) -> int | None:
+    counts = [c for c in (_count(r, key) for r in records) if c is not None]
+    return max(counts, default=None)
+
+
 def check_run(run: Run, dt: float) -> Completeness:
     """The completeness of ``run`` (states stepped ``dt`` s apart)."""
     sim = run.simulator_diagnostics()
@@ -102,13 +127,45 @@ def check_run(run: Run, dt: float) -> Completeness:
     missing = [k for k in expected if k not in recorded]
 
     mpc = [r for r in run.mpc_diagnostics() if "solve_time_ms" in r.values]
-    ticks = _count(mpc[-1], "ticks") if mpc else None
-    repeats = (_count(mpc[-1], "repeated_answers") or 0) if mpc else 0
+    tick_counts = [_count(r, "ticks") for r in mpc]
+    ticks = before = None
+    if mpc and tick_counts[0] is not None and tick_counts[-1] is not None:
+        # this run's ticks: a kept MPC has counted earlier runs too
+        before = tick_counts[0] - 1
+        ticks = tick_counts[-1] - before
+    repeats = 0
+    if mpc:
+        repeats = (_count(mpc[-1], "repeated_answers") or 0) - (
+            _count(mpc[0], "repeated_answers") or 0
+        )
     published = None if ticks is None else ticks + repeats
+    known = [t for t in tick_counts if t is not None]
+    interleaved = any(b <= a for a, b in zip(known, known[1:]))
     answered = {int(s) for s in (r.number("step") for r in mpc) if np.isfinite(s)}
-    # from the first answer on: before it, a missing status may be the recorder's gap
+    # lockstep from the first answer on: before it, a missing status may be the
+    # recorder's gap; realtime outages from the first recorded state on
     first = min(answered, default=last_step + 1)
+    if not lockstep and answered:
+        first = min(first, int(steps.min()))
     skipped = [k for k in range(first, last_step + 1) if k not in answered]
+    thrust_topic = run.topics.get("thrust", THRUST_TOPIC)
+    writers = [
+        n
+        for n in (
+            _most(run.recorder_diagnostics(), f"publishers {thrust_topic}"),
+            # the simulator's count, where it saw the second writer send
+            max(
+                (
+                    _count(r, "max_thrust_writers") or 2
+                    for r in sim
+                    if _flag(r, "second_controller")
+                ),
+                default=None,
+            ),
+        )
+        if n is not None
+    ]
+    runs = list(dict.fromkeys(r.values["run_id"] for r in sim if "run_id" in r.values))
 
     landable = int(np.sum(run.push_stamps < (last_step - 0.5) * dt))
     applied = _count(sim_last, "disturbances_applied")
@@ -124,6 +181,10 @@ def check_run(run: Run, dt: float) -> Completeness:
         commands_recorded=int(run.commands.shape[0]),
         commands_published=published,
         repeated_answers=repeats,
+        mpc_ticks_before_run=before or 0,
+        thrust_publishers=max(writers, default=None),
+        mpc_statuses_interleaved=interleaved,
+        simulator_runs=runs,
         tick_statuses_recorded=len(mpc),
         skipped_ticks=skipped,
         pushes_recorded=landable,
@@ -131,12 +192,18 @@ def check_run(run: Run, dt: float) -> Completeness:
     )
     total = last_step + 1
     state_topic = run.topics.get("state", STATE_TOPIC)
-    thrust_topic = run.topics.get("thrust", THRUST_TOPIC)
     push_topic = run.topics.get("disturbance", DISTURBANCE_TOPIC)
+    if len(runs) > 1:
+        c.problems.append(
+            f"{DIAGNOSTICS_TOPIC}: {len(runs)} simulator runs in one bag (run_id "
+            f"{', '.join(runs)}): record each run into its own bag"
+        )
     if missing:
+        late = missing[0] == 0 and int(steps.min()) > 0
         c.problems.append(
             f"{state_topic}: {len(missing)} of {total} states missing "
-            f"(steps {step_ranges(missing)})"
+            f"(steps {step_ranges(missing)}"
+            + ("; the recording began after the run: start the recorder first)" if late else ")")
         )
     if run.conflicting_states:
         c.problems.append(
@@ -151,15 +218,32 @@ def check_run(run: Run, dt: float) -> Completeness:
             f"{DIAGNOSTICS_TOPIC}: no simulator status recorded, so the last step and the "
             "pushes cannot be checked"
         )
-    if published is not None:
+    if c.thrust_publishers is not None and c.thrust_publishers > 1:
+        c.problems.append(
+            f"{thrust_topic}: {c.thrust_publishers} publishers: two controllers on one graph "
+            "(an MPC left running?); the commands are not one MPC's"
+        )
+    if interleaved:
+        c.problems.append(
+            f"{DIAGNOSTICS_TOPIC}: tick statuses of more than one MPC (their tick counters "
+            "interleave)"
+        )
+    if published is not None and not interleaved:  # two MPCs' counters: no count of either
         if c.commands_recorded < published:
             c.problems.append(
                 f"{thrust_topic}: {c.commands_recorded} commands recorded, the MPC published "
-                f"{published} ({published - c.commands_recorded} missing)"
+                f"{published} in this run ({published - c.commands_recorded} missing)"
+            )
+        elif c.commands_recorded > published:
+            c.problems.append(
+                f"{thrust_topic}: {c.commands_recorded} commands recorded, the MPC published "
+                f"{published} in this run ({c.commands_recorded - published} more: another "
+                "publisher on the topic)"
             )
         if len(mpc) < ticks:
             c.problems.append(
-                f"{DIAGNOSTICS_TOPIC}: {len(mpc)} of the MPC's {ticks} tick statuses recorded"
+                f"{DIAGNOSTICS_TOPIC}: {len(mpc)} of the MPC's {ticks} tick statuses of "
+                "this run recorded"
             )
     if lockstep and skipped:
         c.problems.append(
