@@ -114,3 +114,63 @@ def test_realtime_graph_over_dds(tmp_path, events_executor):
     # counted on the simulator's side, where its own timer also stalls
     assert int(sim_last["stale_ticks"]) <= 2 * allowance
     assert int(sim_last["rejected_commands"]) == 0
+
+
+# --------------------------------------------------------------- started by hand
+HAND_STEPS = 40
+
+
+def _hand_run(procs: ProcessGroup, tmp_path, name: str):
+    """A recorder first, then the simulator (the README's order and parameters); the
+    report of the bag once the simulator has finished."""
+    from quad2d_mpc.report.summary import build_report
+
+    bag = tmp_path / name
+    recorder = procs.start(f"record_{name}", "quad2d_sim.ros.record_node", "-o", str(bag))
+    assert recorder.wait_for_output("recording /quad2d/state", 60.0), recorder.log()
+    sim = procs.start(
+        f"sim_{name}",
+        "quad2d_sim.ros.simulator_node",
+        *("--ros-args", "-p", f"steps:={HAND_STEPS}", "-p", "wait_for_subscribers:=3"),
+    )
+    assert sim.wait_for_output("finished:", HAND_STEPS * DT + 60.0), sim.log()
+    assert sim.stop() == 0 and recorder.stop() == 0, sim.log() + recorder.log()
+    return build_report(bag, tmp_path / f"{name}_report", animation=False), sim.log()
+
+
+def test_hand_started_runs_with_a_kept_mpc_are_complete_and_a_second_mpc_is_named(tmp_path):
+    """One process at a time, each once the previous says it is ready (recorder, MPC,
+    disturbance, simulator); the MPC and the disturbance node are kept for a second
+    run; a third run with a second MPC left on the graph is not complete, and says why."""
+    procs = ProcessGroup(ros_env(fresh_domain_id(), tmp_path), tmp_path)
+    try:
+        mpc = procs.start("mpc", "quad2d_mpc.ros.mpc_node")
+        assert mpc.wait_for_output("mpc ready", 90.0), mpc.log()
+        disturbance = procs.start(
+            "disturbance", "quad2d_sim.ros.disturbance_node", "--ros-args", "-p", "seed:=3"
+        )
+        assert disturbance.wait_for_output("disturbance ready", 60.0), disturbance.log()
+        reports = []
+        for name in ("first", "kept"):
+            summary, sim_log = _hand_run(procs, tmp_path, name)
+            c = summary.completeness
+            assert summary.complete, (name, c["problems"])
+            assert (summary.first_step, summary.last_step, summary.states) == (0, 40, 41)
+            assert c["commands_recorded"] == c["commands_published"]
+            assert summary.pushes_applied == 2  # stamped 0 and 25, none late
+            # nothing to act on from the start to the finish (no late push, no timeout)
+            running = sim_log.split("finished:")[0]
+            assert "[WARN]" not in running and "[ERROR]" not in running, sim_log
+            reports.append(summary)
+        # the kept MPC's counters include the first run; the second report counts its own
+        assert reports[1].completeness["mpc_ticks_before_run"] >= 41
+        second = procs.start("mpc_left_running", "quad2d_mpc.ros.mpc_node")
+        assert second.wait_for_output("mpc ready", 90.0), second.log()
+        summary, sim_log = _hand_run(procs, tmp_path, "second_mpc")
+        assert not summary.complete
+        problems = "; ".join(summary.completeness["problems"])
+        assert "/quad2d/thrust: 2 publishers: two controllers on one graph" in problems
+        assert "two controllers" in sim_log  # the simulator's warning
+    finally:
+        codes = procs.stop_all()
+    assert all(code == 0 for code in codes.values()), codes

@@ -65,6 +65,11 @@ class DisturbanceNode(Node):
         self._unsent: list[TwistStamped] = []
         # Pushes wait until the simulator's subscription has matched (no loss).
         self.create_timer(0.02, self._flush)
+        cfg = self._params.config
+        self.get_logger().info(
+            f"disturbance ready: seed {cfg['seed']}, amplitude {cfg['amplitude']}, a push every "
+            f"{cfg['period_steps']} steps" + ("" if cfg["enabled"] else " (disabled)")
+        )
 
     def _flush(self) -> None:
         wanted = self._params.config["wait_for_subscribers"]
