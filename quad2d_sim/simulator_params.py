@@ -77,7 +77,7 @@ def simulator_param_specs(state_topic: str = "the state topic") -> list[ParamSpe
         ),
         ParamSpec(
             "start_resend_period",
-            0.1,
+            0.25,
             "wait_for_controller: re-send state 0 until the first command, every, s",
             1e-3,
             3600.0,

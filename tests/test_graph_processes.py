@@ -118,6 +118,7 @@ def test_realtime_graph_over_dds(tmp_path, events_executor):
 
 # --------------------------------------------------------------- started by hand
 HAND_STEPS = 40
+MPC_ARGS = ("--ros-args", "-p", "wait_for_subscribers:=2")  # the README's: simulator, recorder
 
 
 def _hand_run(procs: ProcessGroup, tmp_path, name: str):
@@ -144,10 +145,12 @@ def test_hand_started_runs_with_a_kept_mpc_are_complete_and_a_second_mpc_is_name
     run; a third run with a second MPC left on the graph is not complete, and says why."""
     procs = ProcessGroup(ros_env(fresh_domain_id(), tmp_path), tmp_path)
     try:
-        mpc = procs.start("mpc", "quad2d_mpc.ros.mpc_node")
+        mpc = procs.start("mpc", "quad2d_mpc.ros.mpc_node", *MPC_ARGS)
         assert mpc.wait_for_output("mpc ready", 90.0), mpc.log()
         disturbance = procs.start(
-            "disturbance", "quad2d_sim.ros.disturbance_node", "--ros-args", "-p", "seed:=3"
+            "disturbance",
+            "quad2d_sim.ros.disturbance_node",
+            *("--ros-args", "-p", "seed:=3", "-p", "wait_for_subscribers:=2"),
         )
         assert disturbance.wait_for_output("disturbance ready", 60.0), disturbance.log()
         reports = []
@@ -164,7 +167,7 @@ def test_hand_started_runs_with_a_kept_mpc_are_complete_and_a_second_mpc_is_name
             reports.append(summary)
         # the kept MPC's counters include the first run; the second report counts its own
         assert reports[1].completeness["mpc_ticks_before_run"] >= 41
-        second = procs.start("mpc_left_running", "quad2d_mpc.ros.mpc_node")
+        second = procs.start("mpc_left_running", "quad2d_mpc.ros.mpc_node", *MPC_ARGS)
         assert second.wait_for_output("mpc ready", 90.0), second.log()
         summary, sim_log = _hand_run(procs, tmp_path, "second_mpc")
         assert not summary.complete

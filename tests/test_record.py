@@ -451,3 +451,33 @@ def test_a_message_is_stamped_when_it_arrived_not_when_the_executor_got_to_it(tm
     with Reader(bag) as reader:
         ((_, stamp, _),) = list(reader.messages())
     assert 0 <= stamp - sent < 200_000_000, (stamp - sent) / 1e9  # not the 0.5 s later
+
+
+def test_a_recorder_that_joined_late_or_saw_a_restart_says_so(tmp_path):
+    """The first state stamped after 0: the run's start is not in the bag; a stamp going
+    back: a restarted simulator, a second run in the same bag."""
+    with ros_context() as ctx:
+        recorder = RecorderNode(tmp_path / "bag", publish_status=False, context=ctx)
+        talker = Node("talker", context=ctx)
+        pub = talker.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(recorder)
+        executor.add_node(talker)
+        try:
+            assert spin_until(executor, lambda: pub.get_subscription_count() >= 1, 20.0)
+            assert spin_until(
+                executor, lambda: recorder.matched_publishers().get(f"/{STATE_TOPIC}", 0) >= 1, 20.0
+            )
+            for sec in (1, 2, 0, 1):  # stamped 1.04 s, 2.04 s, then a new run from 0.04 s
+                pub.publish(odometry(sec))
+            assert spin_until(executor, lambda: recorder.total >= 4, 20.0), recorder.total
+        finally:
+            recorder.close()
+            executor.shutdown()
+            recorder.destroy_node()
+            talker.destroy_node()
+    span = recorder.state_spans[f"/{STATE_TOPIC}"]
+    assert span.joined_late and span.first_ns == 1_040_000_000 and span.runs == 2
+    summary = recorder.summary()
+    assert f"joined late: the first state on /{STATE_TOPIC} is stamped 1.040 s, not 0" in summary
+    assert f"2 simulator runs on /{STATE_TOPIC}" in summary

@@ -702,7 +702,7 @@ def test_a_kept_mpc_counts_this_runs_commands_not_its_lifetimes(tmp_path, sim_ru
     c = build_report(tmp_path / "bag", tmp_path / "report", animation=False).completeness
     assert c["mpc_ticks_before_run"] == 715 and c["repeated_answers"] == 1
     assert c["commands_recorded"] == c["commands_published"] == run.u.shape[0] + 1
-    assert c["simulator_runs"] == ["5e1f00d2a1b3"] and c["thrust_publishers"] == 1
+    assert c["simulator_runs"] == ["5e1f00d2a1b3"] and c["thrust_publishers"] is None
     assert c["problems"] == []
 
 

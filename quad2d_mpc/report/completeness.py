@@ -62,8 +62,9 @@ class Completeness:
     conflicting_states: int  # stamps recorded twice with different states
     resent_states: int  # extra identical copies of a state (re-sends)
     commands_recorded: int
-    # the thrust messages the MPC sent: its ticks plus the commands it sent again for
-    # re-sent states (repeated_answers); None without its diagnostics
+    # the thrust messages the MPC sent in this run: its ticks plus the commands it sent
+    # again for re-sent states (repeated_answers); None without its diagnostics or with
+    # two MPCs' statuses
     commands_published: int | None
     tick_statuses_recorded: int
     skipped_ticks: list[int]  # steps the MPC did not answer
@@ -138,9 +139,10 @@ def check_run(run: Run, dt: float) -> Completeness:
         repeats = (_count(mpc[-1], "repeated_answers") or 0) - (
             _count(mpc[0], "repeated_answers") or 0
         )
-    published = None if ticks is None else ticks + repeats
     known = [t for t in tick_counts if t is not None]
     interleaved = any(b <= a for a, b in zip(known, known[1:]))
+    # two MPCs' interleaved counters count neither
+    published = None if ticks is None or interleaved else ticks + repeats
     answered = {int(s) for s in (r.number("step") for r in mpc) if np.isfinite(s)}
     # lockstep from the first answer on: before it, a missing status may be the
     # recorder's gap; realtime outages from the first recorded state on
@@ -228,7 +230,7 @@ def check_run(run: Run, dt: float) -> Completeness:
             f"{DIAGNOSTICS_TOPIC}: tick statuses of more than one MPC (their tick counters "
             "interleave)"
         )
-    if published is not None and not interleaved:  # two MPCs' counters: no count of either
+    if published is not None:
         if c.commands_recorded < published:
             c.problems.append(
                 f"{thrust_topic}: {c.commands_recorded} commands recorded, the MPC published "

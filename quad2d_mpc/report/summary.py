@@ -494,7 +494,7 @@ def _fmt(value, spec: str = ".4f", unit: str = "") -> str:
 
 def _skipped_text(c: dict) -> str:
     skipped = c["skipped_ticks"]
-    if c["commands_published"] is None:
+    if not c["tick_statuses_recorded"]:
         return "n/a (no MPC diagnostics)"
     return f"{len(skipped)}" + (f" (steps {step_ranges(skipped)})" if skipped else "")
 

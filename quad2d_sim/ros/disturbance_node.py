@@ -60,6 +60,7 @@ class DisturbanceNode(Node):
         self._sequence = self._new_sequence()
         self._last_step: int | None = None
         self.published = 0
+        self._run_published = 0  # pushes of this simulator run: a new run waits for its readers
         self.pub = self.create_publisher(TwistStamped, DISTURBANCE_TOPIC, CONTROL_QOS)
         self.create_subscription(Odometry, STATE_TOPIC, self._on_state, CONTROL_QOS)
         self._unsent: list[TwistStamped] = []
@@ -73,10 +74,11 @@ class DisturbanceNode(Node):
 
     def _flush(self) -> None:
         wanted = self._params.config["wait_for_subscribers"]
-        if self._unsent and enough_subscribers(self.pub, wanted, self.published > 0):
+        if self._unsent and enough_subscribers(self.pub, wanted, self._run_published > 0):
             for msg in self._unsent:
                 self.pub.publish(msg)
             self.published += len(self._unsent)
+            self._run_published += len(self._unsent)
             self._unsent.clear()
 
     def _new_sequence(self) -> PushSequence:
@@ -93,6 +95,7 @@ class DisturbanceNode(Node):
         step = step_of_stamp(stamp_ns, cfg["dt"])
         if self._last_step is not None and step < self._last_step:
             self._sequence = self._new_sequence()  # the simulator restarted
+            self._run_published = 0
         elif step == self._last_step and self._unsent:
             return  # a re-sent state whose push still waits for a subscriber
         # A re-sent state otherwise (lockstep: the simulator still waits) gets its push
