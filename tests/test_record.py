@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -426,28 +427,36 @@ def test_own_topics_are_subscribed_at_start_others_when_they_appear(tmp_path):
     assert conns[state_topic].msgtype == "nav_msgs/msg/Odometry"
 
 
-def test_a_message_is_stamped_when_it_arrived_not_when_the_executor_got_to_it(tmp_path):
-    """An executor busy elsewhere (here: not spun for 0.5 s) does not move a message's
-    bag time: it is the middleware's receive time, so the bag keeps the arrival order."""
-    bag = tmp_path / "bag"
+@contextmanager
+def state_talker_and_recorder(bag: Path, namespace: str = NS):
+    """A recorder (no status) and a talker's state publisher, on one executor; both
+    closed afterwards.  Yields (recorder, publisher, executor)."""
     with ros_context() as ctx:
-        recorder = RecorderNode(bag, publish_status=False, namespace=NS, context=ctx)
-        talker = Node("talker", namespace=NS, context=ctx)
+        recorder = RecorderNode(bag, publish_status=False, namespace=namespace, context=ctx)
+        talker = Node("talker", namespace=namespace, context=ctx)
         pub = talker.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(recorder)
         executor.add_node(talker)
         try:
             assert spin_until(executor, lambda: pub.get_subscription_count() >= 1, 20.0)
-            sent = time.time_ns()
-            pub.publish(odometry(0))
-            time.sleep(0.5)  # the executor does not run: the callback comes later
-            assert spin_until(executor, lambda: recorder.total >= 1, 20.0)
+            yield recorder, pub, executor
         finally:
             recorder.close()
             executor.shutdown()
             recorder.destroy_node()
             talker.destroy_node()
+
+
+def test_a_message_is_stamped_when_it_arrived_not_when_the_executor_got_to_it(tmp_path):
+    """An executor busy elsewhere (here: not spun for 0.5 s) does not move a message's
+    bag time: it is the middleware's receive time, so the bag keeps the arrival order."""
+    bag = tmp_path / "bag"
+    with state_talker_and_recorder(bag) as (recorder, pub, executor):
+        sent = time.time_ns()
+        pub.publish(odometry(0))
+        time.sleep(0.5)  # the executor does not run: the callback comes later
+        assert spin_until(executor, lambda: recorder.total >= 1, 20.0)
     with Reader(bag) as reader:
         ((_, stamp, _),) = list(reader.messages())
     assert 0 <= stamp - sent < 200_000_000, (stamp - sent) / 1e9  # not the 0.5 s later
@@ -456,28 +465,15 @@ def test_a_message_is_stamped_when_it_arrived_not_when_the_executor_got_to_it(tm
 def test_a_recorder_that_joined_late_or_saw_a_restart_says_so(tmp_path):
     """The first state stamped after 0: the run's start is not in the bag; a stamp going
     back: a restarted simulator, a second run in the same bag."""
-    with ros_context() as ctx:
-        recorder = RecorderNode(tmp_path / "bag", publish_status=False, context=ctx)
-        talker = Node("talker", context=ctx)
-        pub = talker.create_publisher(Odometry, STATE_TOPIC, CONTROL_QOS)
-        executor = SingleThreadedExecutor(context=ctx)
-        executor.add_node(recorder)
-        executor.add_node(talker)
-        try:
-            assert spin_until(executor, lambda: pub.get_subscription_count() >= 1, 20.0)
-            assert spin_until(
-                executor, lambda: recorder.matched_publishers().get(f"/{STATE_TOPIC}", 0) >= 1, 20.0
-            )
-            for sec in (1, 2, 0, 1):  # stamped 1.04 s, 2.04 s, then a new run from 0.04 s
-                pub.publish(odometry(sec))
-            assert spin_until(executor, lambda: recorder.total >= 4, 20.0), recorder.total
-        finally:
-            recorder.close()
-            executor.shutdown()
-            recorder.destroy_node()
-            talker.destroy_node()
-    span = recorder.state_spans[f"/{STATE_TOPIC}"]
+    topic = f"{NS}/{STATE_TOPIC}"
+    with state_talker_and_recorder(tmp_path / "bag") as (recorder, pub, executor):
+        matched = recorder.matched_publishers
+        assert spin_until(executor, lambda: matched().get(topic, 0) >= 1, 20.0)
+        for sec in (1, 2, 0, 1):  # stamped 1.04 s, 2.04 s, then a new run from 0.04 s
+            pub.publish(odometry(sec))
+        assert spin_until(executor, lambda: recorder.total >= 4, 20.0), recorder.total
+    span = recorder.state_spans[topic]
     assert span.joined_late and span.first_ns == 1_040_000_000 and span.runs == 2
     summary = recorder.summary()
-    assert f"joined late: the first state on /{STATE_TOPIC} is stamped 1.040 s, not 0" in summary
-    assert f"2 simulator runs on /{STATE_TOPIC}" in summary
+    assert f"joined late: the first state on {topic} is stamped 1.040 s, not 0" in summary
+    assert f"2 simulator runs on {topic}" in summary
