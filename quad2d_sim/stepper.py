@@ -461,8 +461,10 @@ class SimulatorStepper:
             message = "waiting for subscribers" + (
                 " and a controller" if cfg["wait_for_controller"] else ""
             )
-        else:
+        elif self.lockstep or cfg["wait_for_controller"]:
             message = f"state 0 out, waiting {age:.2f} s for the controller's first command"
+        else:
+            message = f"stepping on hover thrust, no command for {age:.2f} s since the start"
         if late and missing:
             return LEVEL_WARN, f"{message}: {'; '.join(missing)}"
         return LEVEL_OK, message

@@ -704,6 +704,8 @@ def test_a_kept_mpc_counts_this_runs_commands_not_its_lifetimes(tmp_path, sim_ru
     assert c["commands_recorded"] == c["commands_published"] == run.u.shape[0] + 1
     assert c["simulator_runs"] == ["5e1f00d2a1b3"] and c["thrust_publishers"] is None
     assert c["problems"] == []
+    md = (tmp_path / "report" / "summary.md").read_text()
+    assert "kept from earlier runs) | 5e1f00d2a1b3; 715 |" in md
 
 
 @pytest.mark.parametrize(

@@ -564,6 +564,11 @@ def summary_markdown(s: RunSummary) -> str:
         ),
         ("budget", _fmt(s.budget_ms, ".3f", "ms")),
         ("simulator mode", s.simulator_mode or "n/a"),
+        (
+            "simulator run (run_id); the MPC's ticks before it (kept from earlier runs)",
+            f"{', '.join(s.completeness.get('simulator_runs') or ['n/a'])}; "
+            f"{s.completeness.get('mpc_ticks_before_run', 0)}",
+        ),
         ("SQP iterations median / max", f"{_fmt(its['median'], 'g')} / {_fmt(its['max'], 'g')}"),
         ("deadline misses", _fmt(s.deadline_misses, "d")),
         ("fallbacks", _fmt(s.fallbacks, "d")),
