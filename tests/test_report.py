@@ -23,6 +23,7 @@ from quad2d_mpc.cli import report as report_main
 from quad2d_mpc.closed_loop import loop_metrics, tracking_rmse
 from quad2d_mpc.reference import loop_reference
 from quad2d_mpc.report.bag import read_run
+from quad2d_mpc.report.completeness import check_run
 from quad2d_mpc.report.summary import RunSummary, build_report
 from quad2d_sim.model import PX, PY, STATE_DIM, STATE_NAMES, THETA, VX, VY, QuadrotorParams
 from quad2d_sim.simulation import SimulatorCore
@@ -739,11 +740,9 @@ def test_a_run_that_is_not_one_mpcs_or_not_whole_says_why(tmp_path, sim_run, kin
         sim_extra=extra,
         drop={"state": set(range(10))} if kind == "late" else None,
     )
-    summary = build_report(tmp_path / "bag", tmp_path / "report", animation=False)
-    assert not summary.complete
-    assert any(p.startswith(problem) for p in summary.completeness["problems"]), (
-        summary.completeness["problems"]
-    )
+    c = check_run(read_run(tmp_path / "bag"), DT_NS / 1e9)  # the report's check, no figures
+    assert not c.complete
+    assert any(p.startswith(problem) for p in c.problems), c.problems
 
 
 def test_two_mpcs_statuses_interleave(tmp_path, sim_run):
@@ -758,9 +757,9 @@ def test_two_mpcs_statuses_interleave(tmp_path, sim_run):
         tmp_path / "bag", second, writer=writer, conns=conns, offset_ns=5_000, with_state=False
     )
     writer.close()
-    c = build_report(tmp_path / "bag", tmp_path / "report", animation=False).completeness
-    assert c["mpc_statuses_interleaved"]
-    assert any("tick statuses of more than one MPC" in p for p in c["problems"]), c["problems"]
+    c = check_run(read_run(tmp_path / "bag"), DT_NS / 1e9)
+    assert c.mpc_statuses_interleaved and c.commands_published is None
+    assert any("tick statuses of more than one MPC" in p for p in c.problems), c.problems
 
 
 @pytest.mark.parametrize(("outage", "problem"), [(24, False), (25, True)])
