@@ -124,6 +124,7 @@ from quad2d_sim.ros.common import (
     DEFAULT_QOS,
     DIAGNOSTICS_TOPIC,
     SignalFlag,
+    warn_unknown_parameters,
 )
 
 RECORD_DEPTH = 1000
@@ -589,6 +590,7 @@ def main(argv: list[str] | None = None) -> int:
             max_messages=opts.max_messages,
             publish_status=not opts.no_status,
         )
+        warn_unknown_parameters(node)  # it declares none: any -p is a mistake
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while flag.received is None and not node.done:
