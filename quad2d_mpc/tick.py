@@ -108,6 +108,10 @@ class MPCTicker:
         """The step of the newest state answered (None before the first)."""
         return self._last_step
 
+    def starts_new_run(self, stamp_ns: int) -> bool:
+        """A state at step 0 after later ones: a restarted simulator's first state."""
+        return bool(self._last_step) and self.step_of(stamp_ns) == 0
+
     def is_duplicate(self, stamp_ns: int) -> bool:
         return self._last_step is not None and self.step_of(stamp_ns) == self._last_step
 

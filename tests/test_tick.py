@@ -70,3 +70,15 @@ def test_a_late_state_is_not_answered_and_a_restart_still_is():
     out = t.on_state(0, x)
     assert out is not None and out.time_jump and t.counters.time_jumps == 2
     assert t.counters.late_states == 2
+
+
+def test_a_state_at_step_0_after_later_ones_starts_a_new_run():
+    t = ticker()
+    dt_ns = 40_000_000
+    assert not t.starts_new_run(0)  # nothing answered yet: the first run
+    t.on_state(0, np.zeros(6))
+    assert not t.starts_new_run(0)  # step 0 again: a duplicate, not a new run
+    t.on_state(dt_ns, np.zeros(6))
+    assert t.starts_new_run(0) and not t.starts_new_run(dt_ns)
+    tick = t.on_state(0, np.zeros(6))
+    assert tick.time_jump and tick.step == 0

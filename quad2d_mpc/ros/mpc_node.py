@@ -137,7 +137,12 @@ class MpcNode(Node):
         wanted = self._params.values["wait_for_subscribers"]
         if self._pending is None:
             return
-        if not enough_subscribers(self.thrust_pub, wanted, self.ticker.counters.ticks > 0):
+        # the first answer of every run (a restarted simulator's state 0 too) waits for
+        # its readers: a recorder started for the new run must not miss command 0
+        first_of_run = self.ticker.counters.ticks == 0 or self.ticker.starts_new_run(
+            time_to_nanoseconds(self._pending.header.stamp)
+        )
+        if not enough_subscribers(self.thrust_pub, wanted, not first_of_run):
             self._retry_timer.reset()
             return
         if self._waiting_for_trajectory():
@@ -271,6 +276,8 @@ class MpcNode(Node):
             level, message = LEVEL_WARN, "deadline missed"
         elif not r.converged and self.ticker.controller.config.mode is MPCMode.SQP:
             level, message = LEVEL_WARN, f"SQP {r.status.value}, best iterate used"
+        elif tick.time_jump and tick.step == 0:
+            level, message = LEVEL_OK, "a new run from step 0: converged, warm start reset"
         elif tick.time_jump:
             level, message = LEVEL_WARN, "time jumped backwards: warm start reset"
         else:
