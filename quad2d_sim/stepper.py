@@ -78,8 +78,9 @@ MAX_PUSH_LEAD_S = 10.0
 # Re-sent pushes are recognised for this many steps after their stamp.
 PUSH_MEMORY_STEPS = 1000
 # Two controllers: with a second thrust writer matched, more commands per step than
-# this over at least CONTROLLER_WINDOW_STEPS steps (one controller sends one per state).
-EXTRA_COMMANDS_RATIO = 1.5
+# this over at least CONTROLLER_WINDOW_STEPS steps after step 0 (one controller sends
+# one per state; two that each skip a state now and then, under load, still send more).
+EXTRA_COMMANDS_RATIO = 1.25
 CONTROLLER_WINDOW_STEPS = 10
 
 
@@ -501,6 +502,8 @@ class SimulatorStepper:
         self.thrust_writer_count = n
         self.max_thrust_writers = max(self.max_thrust_writers, n)
         commands, step = self.valid_commands, self.core.step_index
+        if step == 0:  # the start's answers to a re-sent state 0 are one controller's
+            self._window = (commands, step)
         steps = step - self._window[1]
         if steps >= CONTROLLER_WINDOW_STEPS:
             self._extra_commands = commands - self._window[0] > EXTRA_COMMANDS_RATIO * steps

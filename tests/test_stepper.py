@@ -328,6 +328,18 @@ def test_two_controllers_sending_are_logged_once_and_warn_while_they_last(caplog
     assert len(values["run_id"]) == 12
 
 
+def test_two_controllers_that_skip_states_under_load_are_still_named():
+    sim, ports, clock = make("realtime")
+    start(sim)
+    ports.writers = 2
+    for step in range(30):  # each MPC answers only every other state's command twice
+        for _ in range(2 if step % 2 else 1):
+            sim.on_command(HOVER)
+        clock.now += PARAMS.dt
+        sim.realtime_tick()
+    assert sim.report()[2]["second_controller"]
+
+
 # ------------------------------------------------------------------- pushes
 def push_step(sim: SimulatorStepper, u, push=None) -> None:
     """Lockstep step with ``u``; the state after it is exactly Euler (+ the push)."""
