@@ -8,14 +8,15 @@ import warnings
 import numpy as np
 import qpsolvers
 
+from quad2d_mpc.qp.osqp_backend import ActiveSetPolish, stacked_rows
 from quad2d_mpc.qp.result import QPResult
 from quad2d_mpc.qp_data import Multipliers, QPData
 from quad2d_sim.errors import InvalidParameterError
 
 # OSQP settings chosen for these SQP subproblems: tight tolerances so the
 # multipliers are good enough for a 1e-4 KKT test, polishing for an
-# active-set-accurate answer, and a fixed rho schedule (OSQP's default
-# adaptive rho stalled for thousands of iterations on the MPC QPs, design §4).
+# active-set-accurate answer, and adaptive rho started at 10 (with OSQP's
+# defaults it stalled for thousands of iterations on these QPs, design §4).
 DEFAULT_SOLVER_SETTINGS: dict[str, dict] = {
     "osqp": {
         "eps_abs": 1e-5,
@@ -27,6 +28,18 @@ DEFAULT_SOLVER_SETTINGS: dict[str, dict] = {
         "verbose": False,
     },
 }
+# The first, loose pass when the answer is polished (ActiveSetPolish makes it exact):
+# no duality-gap test, whose terms the exact penalty's w1 = 1e4 dominates
+# (docs/qp_solvers.md); the settings above solve again where that polish fails.
+POLISHED_FIRST_PASS: dict[str, dict] = {
+    "osqp": {
+        "eps_abs": 1e-3,
+        "eps_rel": 1e-3,
+        "check_dualgap": False,
+        "polishing": False,
+        "max_iter": 4000,
+    },
+}
 
 
 class QpsolversBackend:
@@ -36,9 +49,16 @@ class QpsolversBackend:
         solver: a qpsolvers solver name (``osqp`` by default).
         settings: keyword arguments forwarded to the solver (merged over the
             defaults above for that solver).
+        polish: polish the solution on the active set it suggests
+            (:class:`~quad2d_mpc.qp.osqp_backend.ActiveSetPolish`); default: for OSQP.
+
+    qpsolvers builds a new solver on every call and passes it only a primal
+    start, so nothing else is carried between solves (docs/qp_solvers.md).
     """
 
-    def __init__(self, solver: str = "osqp", settings: dict | None = None):
+    def __init__(
+        self, solver: str = "osqp", settings: dict | None = None, polish: bool | None = None
+    ):
         if solver not in qpsolvers.available_solvers:
             raise InvalidParameterError(
                 "solver",
@@ -47,6 +67,11 @@ class QpsolversBackend:
             )
         self.solver = solver
         self.settings = {**DEFAULT_SOLVER_SETTINGS.get(solver, {}), **(settings or {})}
+        self.polish = solver == "osqp" if polish is None else polish
+        # the loose first pass, under the caller's own settings
+        first = POLISHED_FIRST_PASS.get(solver, {}) if self.polish else {}
+        self._first_pass = {**self.settings, **first, **(settings or {})}
+        self._polishers: dict = {}
 
     def reset(self) -> None:
         """Nothing is carried between solves."""
@@ -62,16 +87,34 @@ class QpsolversBackend:
 
         ``time_limit`` (s) is passed to OSQP; other solvers ignore it.
         """
-        settings = dict(self.settings)
-        if time_limit is not None and self.solver == "osqp":
-            settings["time_limit"] = max(time_limit, 1e-4)
-        problem = qpsolvers.Problem(qp.P, qp.g, qp.G, qp.h, qp.A, qp.b, qp.lb, qp.ub)
         start = time.perf_counter()
+        result = self._run(qp, self._first_pass, warm_step, time_limit, start)
+        if not self.polish or not result.found:
+            return result
+        x, multipliers, polished = self._polished(qp, result.step, result.multipliers)
+        if polished < 0 and self._first_pass != self.settings:
+            again = self._run(qp, self.settings, result.step, time_limit, start)
+            if not again.found:
+                return again
+            x, multipliers, polished = self._polished(qp, again.step, again.multipliers)
+            result.iterations += max(again.iterations, 0)
+            result.status = again.status
+        result.step, result.multipliers = x, multipliers
+        result.solve_time = time.perf_counter() - start
+        result.extras["polish"] = polished
+        return result
+
+    def _run(self, qp, settings, initvals, time_limit, start) -> QPResult:
+        """One qpsolvers call with ``settings``; times from ``start``."""
+        if time_limit is not None and self.solver == "osqp":
+            remaining = time_limit - (time.perf_counter() - start)
+            settings = {**settings, "time_limit": max(remaining, 1e-4)}
+        problem = qpsolvers.Problem(qp.P, qp.g, qp.G, qp.h, qp.A, qp.b, qp.lb, qp.ub)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 sol = qpsolvers.solve_problem(
-                    problem, solver=self.solver, initvals=warm_step, **settings
+                    problem, solver=self.solver, initvals=initvals, **settings
                 )
         except Exception as exc:  # a solver crash is a failed QP, reported as a status
             return QPResult(False, None, None, f"exception: {exc}", time.perf_counter() - start)
@@ -90,3 +133,20 @@ class QpsolversBackend:
         return QPResult(
             True, np.asarray(sol.x, dtype=float), multipliers, status, elapsed, iterations
         )
+
+    def _polished(self, qp: QPData, x: np.ndarray, m: Multipliers):
+        """(x, m, 1) from :class:`ActiveSetPolish` when the solver's answer suggests a
+        KKT point, else the solver's own (x, m, -1)."""
+        A, l, u, bounded = stacked_rows(qp)
+        key = (qp.g.size, qp.P.nnz, A.nnz)
+        if key not in self._polishers:
+            self._polishers[key] = ActiveSetPolish(qp.P, A, qp.b.size)
+        y = np.concatenate([m.eq, m.ineq, m.box[bounded]])
+        out = self._polishers[key].polish(qp.P, qp.g, A.data, l, u, x, y)
+        if out is None:
+            return x, m, -1
+        xp, yp = out
+        ne, ni = qp.b.size, m.ineq.size
+        box = np.zeros(qp.g.size)
+        box[bounded] = yp[ne + ni :]
+        return xp, Multipliers(yp[:ne], yp[ne : ne + ni], box), 1
