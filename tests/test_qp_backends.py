@@ -5,7 +5,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from quad2d_mpc.mpc import MPCConfig
+from quad2d_mpc.closed_loop import run_closed_loop
+from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
 from quad2d_mpc.qp import QpsolversBackend, make_backend, solver_choices
@@ -13,6 +14,7 @@ from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import QuadrotorParams
+from quad2d_sim.simulation import disturbance_schedule
 from tests.qp_checks import objective
 
 # A tight reference through qpsolvers.  The QPs are nearly flat along some
@@ -103,3 +105,26 @@ def test_a_workspace_follows_new_curvature_values(solver):
         np.testing.assert_allclose(
             persistent.solve(qp).step, reference.solve(qp).step, atol=TOLERANCE.get(solver, 1e-3)
         )
+
+
+@pytest.fixture(scope="module")
+def active_set_flight():
+    return fly("active-set")
+
+
+def fly(solver: str, ticks: int = 40):
+    """A short closed loop on our Euler plant with the default MPC, only ``solver`` changed."""
+    controller = MPCController(QuadrotorParams(), replace(MPCConfig(), solver=solver))
+    controller.reset()
+    return run_closed_loop(controller, np.zeros(6), ticks, disturbance_schedule(ticks, 5))
+
+
+@pytest.mark.parametrize("solver", ["osqp-persistent", "osqp"])
+def test_osqp_flies_the_active_sets_trajectory(solver, active_set_flight):
+    """Both OSQP paths converge every tick, a push included, along the active set's
+    trajectory: their polished steps are the QPs' KKT points to the polish's test
+    (POLISH_FEASIBILITY, 1e-7), so the SQP takes the same iterates."""
+    run = fly(solver)
+    assert run.converged.all() and run.fallbacks == 0
+    np.testing.assert_allclose(run.u, active_set_flight.u, atol=1e-6)
+    np.testing.assert_allclose(run.x, active_set_flight.x, atol=1e-6)
