@@ -30,7 +30,8 @@ DEFAULT_SOLVER_SETTINGS: dict[str, dict] = {
 }
 # The first, loose pass when the answer is polished (ActiveSetPolish makes it exact):
 # no duality-gap test, whose terms the exact penalty's w1 = 1e4 dominates
-# (docs/qp_solvers.md); the settings above solve again where that polish fails.
+# (docs/qp_solvers.md); where that polish fails, a second pass from its answer at
+# the tolerances above polishes again.
 POLISHED_FIRST_PASS: dict[str, dict] = {
     "osqp": {
         "eps_abs": 1e-3,
@@ -71,6 +72,8 @@ class QpsolversBackend:
         # the loose first pass, under the caller's own settings
         first = POLISHED_FIRST_PASS.get(solver, {}) if self.polish else {}
         self._first_pass = {**self.settings, **first, **(settings or {})}
+        tight = {k: self.settings[k] for k in ("eps_abs", "eps_rel") if k in self.settings}
+        self._second_pass = {**self._first_pass, **tight}
         self._polishers: dict = {}
 
     def reset(self) -> None:
@@ -92,8 +95,8 @@ class QpsolversBackend:
         if not self.polish or not result.found:
             return result
         x, multipliers, polished = self._polished(qp, result.step, result.multipliers)
-        if polished < 0 and self._first_pass != self.settings:
-            again = self._run(qp, self.settings, result.step, time_limit, start)
+        if polished < 0 and self._second_pass != self._first_pass:
+            again = self._run(qp, self._second_pass, result.step, time_limit, start)
             if not again.found:
                 return again
             x, multipliers, polished = self._polished(qp, again.step, again.multipliers)
