@@ -9,7 +9,13 @@ from quad2d_mpc.closed_loop import run_closed_loop
 from quad2d_mpc.mpc import MPCConfig, MPCController
 from quad2d_mpc.ocp import TrajectoryProblem
 from quad2d_mpc.planner import PlanConfig, build_plan_problem
-from quad2d_mpc.qp import QpsolversBackend, make_backend, solver_choices
+from quad2d_mpc.qp import (
+    MEASURED_TICKS,
+    QpsolversBackend,
+    budget_warning,
+    make_backend,
+    solver_choices,
+)
 from quad2d_mpc.qp_data import Multipliers
 from quad2d_mpc.reference import loop_reference
 from quad2d_sim.errors import InvalidParameterError
@@ -128,3 +134,13 @@ def test_osqp_flies_the_active_sets_trajectory(solver, active_set_flight):
     assert run.converged.all() and run.fallbacks == 0
     np.testing.assert_allclose(run.u, active_set_flight.u, atol=1e-6)
     np.testing.assert_allclose(run.x, active_set_flight.x, atol=1e-6)
+
+
+def test_a_solver_over_the_budget_is_warned_about_with_its_measured_tick():
+    slow = max(MEASURED_TICKS, key=lambda s: MEASURED_TICKS[s].p99_ms)
+    p99 = MEASURED_TICKS[slow].p99_ms
+    warning = budget_warning(slow, 0.5e-3 * p99)
+    assert warning is not None and f"{p99:g} ms p99" in warning and repr(slow) in warning
+    assert budget_warning(slow, 2e-3 * p99) is None
+    assert budget_warning("auto", 0.040) is None  # the default keeps the node's period
+    assert budget_warning("a-solver-never-measured", 1e-6) is None

@@ -3,7 +3,8 @@
 ``make_backend(name)`` builds one by name: ``active-set`` (our banded active-set
 solver, :mod:`quad2d_mpc.qp.active_set`), ``piqp-persistent`` and
 ``osqp-persistent`` (persistent workspaces), or any qpsolvers solver name.
-One module per backend; this package only names them.
+One module per backend; this package only names them.  ``budget_warning``
+(:mod:`quad2d_mpc.qp.budget`) says when a solver's measured tick misses a budget.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import qpsolvers
 
 from quad2d_mpc.qp.active_set import ActiveSetBackend
+from quad2d_mpc.qp.budget import MEASURED_TICKS, budget_warning
 from quad2d_mpc.qp.osqp_backend import OsqpBackend
 from quad2d_mpc.qp.piqp_backend import PiqpBackend
 from quad2d_mpc.qp.qpsolvers_backend import DEFAULT_SOLVER_SETTINGS, QpsolversBackend
@@ -19,6 +21,7 @@ from quad2d_sim.errors import InvalidParameterError
 
 __all__ = [
     "DEFAULT_SOLVER_SETTINGS",
+    "MEASURED_TICKS",
     "PERSISTENT_BACKENDS",
     "ActiveSetBackend",
     "OsqpBackend",
@@ -26,6 +29,7 @@ __all__ = [
     "QPBackend",
     "QPResult",
     "QpsolversBackend",
+    "budget_warning",
     "make_backend",
     "solver_choices",
 ]
