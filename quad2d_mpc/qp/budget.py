@@ -20,11 +20,11 @@ class MeasuredTick:
 
 # The worse of the two runs (no pushes, seed 5) of docs/results/backends.md.
 MEASURED_TICKS: dict[str, MeasuredTick] = {
-    "active-set": MeasuredTick(1.4, 7.8),
-    "piqp-persistent": MeasuredTick(7.2, 37.9),
-    "osqp-persistent": MeasuredTick(7.4, 57.1),
-    "osqp": MeasuredTick(23.6, 166.9),
-    "piqp": MeasuredTick(8.7, 49.4),
+    "active-set": MeasuredTick(1.4, 7.7),
+    "piqp-persistent": MeasuredTick(6.8, 33.7),
+    "osqp-persistent": MeasuredTick(5.9, 42.2),
+    "osqp": MeasuredTick(19.4, 152.9),
+    "piqp": MeasuredTick(8.4, 41.5),
 }
 # "auto" resolves to the active set in both MPC modes (mpc.AUTO_SOLVER)
 MEASURED_TICKS["auto"] = MEASURED_TICKS["active-set"]
