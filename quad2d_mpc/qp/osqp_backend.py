@@ -253,8 +253,8 @@ class ActiveSetPolish:
 
     def polish(self, P, g, a_values, l, u, x, y):
         """(x, y) of the equality-constrained QP on the rows ADMM's ``x`` (n,), ``y`` (m,)
-        suggest are active (OSQP's own guess: Stellato et al. 2020, §4), corrected up to
-        POLISH_CORRECTIONS times; None when no KKT point of the QP comes out.
+        suggest are active (OSQP's own guess: Stellato et al. 2020, "solution polishing"),
+        corrected up to POLISH_CORRECTIONS times; None when no KKT point of the QP comes out.
 
         ``P`` (n, n) and the values ``a_values`` of A (CSC, the set-up pattern), ``g`` (n,),
         ``l``, ``u`` (m,) are the QP's.
