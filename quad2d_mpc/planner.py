@@ -95,8 +95,9 @@ class PlanConfig:
     )  # fmt: skip
     altitude: bool = setting(True, description="the hard constraint py >= 0")
     solver: str = setting(
-        "osqp", description="QP solver: a qpsolvers solver or a persistent workspace "
-        "(active-set, osqp-persistent, piqp-persistent)", choices=solver_choices(),
+        "active-set", description="QP solver: a persistent workspace (active-set, "
+        "osqp-persistent, piqp-persistent) or a qpsolvers solver (osqp: the report's; the "
+        "same plan, slower: docs/qp_solvers.md)", choices=solver_choices(),
     )  # fmt: skip
     x_init: tuple[float, ...] = setting(
         (0.0,) * STATE_DIM, description="initial state [px, vx, py, vy, theta, omega]",

@@ -22,7 +22,8 @@ def test_quad2d_plan_writes_every_output(tmp_path, capsys):
         assert key in summary
     assert summary["status"] == "converged"
     assert summary["parameters"]["horizon"] == 100
-    assert summary["parameters"]["sqp"]["indefinite"] == "gauss-newton"  # OSQP's default
+    assert summary["parameters"]["solver"] == "active-set"  # the default: the fastest plan
+    assert summary["parameters"]["sqp"]["indefinite"] == "shift"
     assert summary["cost"] == pytest.approx(2117.97, abs=0.01)  # the loop, not the stop
     data = np.load(out / "trajectory.npz")
     assert data["t"].shape == (101,) and data["x"].shape == (101, 6)

@@ -132,7 +132,7 @@ def test_one_gauss_newton_step_first_puts_the_exact_plan_on_the_loop(loop_plan):
     # where the reduced Hessian was indefinite the iteration took the shifted exact QP
     # (the planner's inertia correction with the active set), not the Gauss-Newton QP
     assert PlanConfig(solver="active-set").sqp.indefinite == "shift"
-    assert PlanConfig().sqp.indefinite == "gauss-newton"  # OSQP: faster that way
+    assert PlanConfig(solver="osqp").sqp.indefinite == "gauss-newton"  # OSQP: faster that way
     # (an exact QP the planner's active set cannot factor, now that it hands no QP to
     # PIQP early, takes the SQP's Gauss-Newton retry: rare)
     assert hessians[1:].count("gauss-newton") <= 0.1 * len(hessians)

@@ -24,6 +24,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from quad2d_mpc.mpc import MPCMode
 from quad2d_mpc.node_settings import build_ticker, mpc_param_specs
+from quad2d_mpc.qp import budget_warning
 from quad2d_mpc.reference import step_nanoseconds
 from quad2d_mpc.ros.trajectory_topic import TRAJECTORY_QOS
 from quad2d_mpc.tick import MPCTicker
@@ -103,6 +104,16 @@ class MpcNode(Node):
             f"{'lockstep' if self.ticker.lockstep else 'realtime'}, "
             f"solver {self.ticker.controller.config.qp_solver}"
         )
+        self._warn_if_over_budget()
+
+    def _warn_if_over_budget(self) -> None:
+        """Realtime: say at once when the QP solver's measured tick cannot keep the budget."""
+        ticker = self.ticker
+        if ticker.lockstep or ticker.tick_budget is None:
+            return
+        warning = budget_warning(ticker.controller.config.qp_solver, ticker.tick_budget)
+        if warning is not None:
+            self.get_logger().warning(warning)
 
     def _reconfigure(self, ticker: MPCTicker) -> None:
         values = self._params.values
@@ -120,6 +131,8 @@ class MpcNode(Node):
             return
         ticker.continue_from(self.ticker)
         self.ticker = ticker
+        if "solver" in changed or "tick_budget_fraction" in changed:
+            self._warn_if_over_budget()
         self.get_logger().info("parameters changed: controller rebuilt, warm start reset")
 
     def _on_state(self, msg: Odometry) -> None:
