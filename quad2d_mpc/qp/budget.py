@@ -20,11 +20,11 @@ class MeasuredTick:
 
 # The worse of the two runs (no pushes, seed 5) of docs/results/backends.md.
 MEASURED_TICKS: dict[str, MeasuredTick] = {
-    "active-set": MeasuredTick(1.4, 7.7),
-    "piqp-persistent": MeasuredTick(6.8, 33.7),
-    "osqp-persistent": MeasuredTick(5.9, 42.2),
-    "osqp": MeasuredTick(19.4, 152.9),
-    "piqp": MeasuredTick(8.4, 41.5),
+    "active-set": MeasuredTick(1.4, 7.9),
+    "piqp-persistent": MeasuredTick(7.0, 33.8),
+    "osqp-persistent": MeasuredTick(6.2, 44.4),
+    "osqp": MeasuredTick(19.7, 150.2),
+    "piqp": MeasuredTick(8.5, 42.1),
 }
 # "auto" resolves to the active set in both MPC modes (mpc.AUTO_SOLVER)
 MEASURED_TICKS["auto"] = MEASURED_TICKS["active-set"]
