@@ -39,6 +39,7 @@ THRUST = "std_msgs/msg/Float64MultiArray"
 TWIST = "geometry_msgs/msg/TwistStamped"
 DIAG = "diagnostic_msgs/msg/DiagnosticArray"
 CLOCK = "rosgraph_msgs/msg/Clock"
+PATH = "nav_msgs/msg/Path"
 
 
 # --------------------------------------------------------------------------- messages
@@ -71,6 +72,21 @@ def odometry(x: np.ndarray, stamp_ns: int):
         pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
         twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
     )
+
+
+def reference_path(window: np.ndarray, stamp_ns: int):
+    """The MPC's reference window as it publishes it: poses (px, py, theta) stamped k dt on."""
+    poses = []
+    for j, (px, py, theta) in enumerate(window):
+        pose = T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(px), y=float(py), z=0.0),
+            orientation=T["geometry_msgs/msg/Quaternion"](
+                x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2)
+            ),
+        )
+        header = _header(stamp_ns + j * DT_NS)
+        poses.append(T["geometry_msgs/msg/PoseStamped"](header=header, pose=pose))
+    return T["nav_msgs/msg/Path"](header=_header(stamp_ns), poses=poses)
 
 
 def thrust(u: np.ndarray):
@@ -181,6 +197,8 @@ def write_bag(
     ticks_before: int = 0,
     repeats_before: int = 0,
     foreign: set[int] = frozenset(),
+    reference: np.ndarray | None = None,
+    horizon: int = 5,
 ) -> None:
     """Record ``run`` the way the lockstep graph publishes it, in bag-time order.
 
@@ -194,7 +212,9 @@ def write_bag(
     after its status (a re-sent state answered again), counted in ``repeated_answers``.
     ``ticks_before``, ``repeats_before``: the MPC's counters before this run (an MPC
     kept running across simulator runs).  ``foreign``: steps answered by a second
-    thrust publisher too (a command no MPC status counts).
+    thrust publisher too (a command no MPC status counts).  ``reference``: (px, py,
+    theta) per step from the first one on, (T + horizon, 3): each tick also publishes
+    its reference window of ``horizon`` + 1 poses on quad2d/reference.
     """
     drop = drop or {}
     ticks = ticks_before  # the MPC's count of commands published: it skips ``skipped``
@@ -252,6 +272,9 @@ def write_bag(
                 put(
                     "/diagnostics", DIAG, diagnostics(mpc_full, level, values, stamp), wall + 50_000
                 )
+            if reference is not None:
+                window = reference[i : i + horizon + 1]
+                put(f"{ns}/quad2d/reference", PATH, reference_path(window, stamp), wall + 47_000)
             if int(step) in repeated:
                 repeats += 1
                 put(f"{ns}/quad2d/thrust", THRUST, thrust(run.u[i]), wall + 55_000)
@@ -862,3 +885,18 @@ def _run_of(n, dt, commands, received, ticks, state_arrival=None):
         pushes=np.zeros((0, 3)),
         diagnostics=ticks,
     )
+
+
+def test_tracking_is_measured_against_the_reference_the_mpc_flew(tmp_path, sim_run):
+    """A run whose MPC held a hover point: the RMSE is to that point, not to the loop."""
+    n = sim_run.x.shape[0]
+    hover = np.tile([0.5, 1.0, 0.0], (n + 5, 1))
+    write_bag(tmp_path / "bag", sim_run, reference=hover)
+    s = build_report(tmp_path / "bag", tmp_path / "out", animation=False)
+    d = sim_run.x[:, [PX, PY]] - hover[:n, :2]
+    assert s.rmse_m == pytest.approx(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), rel=1e-12)
+    assert s.reference_source.startswith("the MPC's quad2d/reference")
+    # without the reference topic: the loop, as before
+    write_bag(tmp_path / "loop", sim_run)
+    loop = build_report(tmp_path / "loop", tmp_path / "out2", animation=False)
+    assert loop.reference_source == "the loop (repeat)" and loop.rmse_m != s.rmse_m

@@ -42,6 +42,7 @@ from quad2d_msgs_util import (
     msg_to_disturbance,
     msg_to_thrust,
     odometry_to_state,
+    path_to_states,
     time_to_nanoseconds,
     unwrap_to_hint,
 )
@@ -52,6 +53,7 @@ from quad2d_msgs_util.topics import (
     DISTURBANCE_TOPIC,
     DISTURBANCE_TYPE,
     ODOMETRY_TYPE,
+    PATH_TYPE,
     PLAN_TOPIC,
     REFERENCE_TOPIC,
     STATE_TOPIC,
@@ -59,7 +61,7 @@ from quad2d_msgs_util.topics import (
     THRUST_TYPE,
 )
 from quad2d_sim.errors import InvalidInputError, Quad2dError
-from quad2d_sim.model import THETA, QuadrotorParams
+from quad2d_sim.model import PX, PY, THETA, QuadrotorParams
 
 __all__ = ["DiagnosticRecord", "MpcTicks", "ReportError", "Run", "mpc_ticks", "read_run"]
 
@@ -134,6 +136,27 @@ class Run:
     conflicting_states: int = 0  # of those, copies that differ from the first one
     duplicate_pushes: int = 0  # a push again, same stamp and values (re-sent; applied once)
     rejected: dict[str, int] = field(default_factory=dict)  # role -> unreadable messages
+    # the MPC's reference windows (quad2d/reference): per message, the poses' stamps (W,)
+    # in s and their (px, py, theta) (W, 3)
+    reference_windows: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def recorded_reference(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The reference the MPC flew at each state: (``covered`` (T,) bool, ``xr`` (T, 6)
+        with px, py, theta where covered, zeros else).
+
+        Each window gives the reference from its tick's step on; a later window
+        overrides what an earlier one said of the same steps (the reference the tick
+        of that step was solved with)."""
+        steps = np.rint(self.stamps / dt).astype(np.int64)
+        at: dict[int, np.ndarray] = {}
+        for times, poses in sorted(self.reference_windows, key=lambda w: w[0][0]):
+            for step, pose in zip(np.rint(times / dt).astype(np.int64), poses):
+                at[int(step)] = pose
+        covered = np.array([int(k) in at for k in steps], dtype=bool)
+        xr = np.zeros((steps.size, 6))
+        for i in np.flatnonzero(covered):
+            xr[i, [PX, PY, THETA]] = at[int(steps[i])]
+        return covered, xr
 
     def infer_dt(self) -> float | None:
         """Median spacing of the state stamps, s (None with fewer than two states)."""
@@ -282,6 +305,7 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
             "thrust": THRUST_TYPE,
             "disturbance": DISTURBANCE_TYPE,
             "diagnostics": DIAGNOSTICS_TYPE,
+            "reference": PATH_TYPE,
         }
         connections = [
             c
@@ -295,7 +319,8 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
         seen_pushes: set[tuple[int, bytes]] = set()
         duplicate_pushes = 0
         diagnostics: list[DiagnosticRecord] = []
-        rejected = {"state": 0, "thrust": 0, "disturbance": 0}
+        rejected = {"state": 0, "thrust": 0, "disturbance": 0, "reference": 0}
+        reference_windows: list[tuple[np.ndarray, np.ndarray]] = []
         last_state_stamp = math.nan
         for conn, timestamp, raw in reader.messages(connections=connections):
             role = by_topic[conn.topic]
@@ -328,6 +353,10 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
                         seen_pushes.add(key)
                         pushes.append(push)
                         push_stamps.append(stamp_ns / NS_PER_S)
+                elif role == "reference":
+                    times, px, py, theta = path_to_states(msg)
+                    if times.size:
+                        reference_windows.append((times, np.column_stack([px, py, theta])))
                 else:
                     stamp_s = time_to_nanoseconds(msg.header.stamp) / NS_PER_S
                     for status in msg.status:
@@ -382,6 +411,7 @@ def read_run(bag_path: str | Path, namespace: str | None = None) -> Run:
         conflicting_states=conflicting,
         duplicate_pushes=duplicate_pushes,
         rejected=rejected,
+        reference_windows=reference_windows,
     )
 
 

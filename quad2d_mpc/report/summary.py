@@ -71,8 +71,9 @@ class RunSummary:
     sim_time_end_s: float
     sim_time_span_s: float
     reference_mode: str
+    reference_source: str  # what the figures and the RMSE compare with (recorded or the loop)
     theta_shift_turns: int  # whole turns the recorded theta was shifted by
-    rmse_m: float  # position RMSE against the loop reference
+    rmse_m: float  # position RMSE against the reference flown
     rmse_per_loop_m: list[float]
     loop_first_steps: list[int]
     max_abs_theta_error_rad: float
@@ -333,6 +334,15 @@ def build_report(
     steps = run.steps(dt)
     first, last = int(steps[0]), int(steps[-1])
     x_ref = loop_reference(first, last - first + 1, mode)[steps - first]
+    reference_source = f"the loop ({mode.value})"
+    covered, recorded_ref = run.recorded_reference(dt)
+    if covered.any():
+        # the reference the MPC flew (its quad2d/reference windows), the loop elsewhere
+        x_ref[covered] = recorded_ref[covered]
+        for i in range(1, x_ref.shape[0]):
+            x_ref[i, THETA] = unwrap_to_hint(x_ref[i, THETA], x_ref[i - 1, THETA])
+        reference_source = f"the MPC's quad2d/reference ({int(covered.sum())} of {covered.size}"
+        reference_source += " states)" if covered.all() else " states; the loop at the rest)"
     x = run.states.copy()
     # The whole sequence by whole turns, its first angle nearest the reference.
     turns = round((unwrap_to_hint(x[0, THETA], x_ref[0, THETA]) - x[0, THETA]) / math.tau)
@@ -426,6 +436,7 @@ def build_report(
         sim_time_end_s=float(t[-1]),
         sim_time_span_s=float(t[-1] - t[0]),
         reference_mode=mode.value,
+        reference_source=reference_source,
         theta_shift_turns=int(turns),
         rmse_m=metrics["rmse_m"],
         rmse_per_loop_m=metrics["rmse_per_loop_m"],
@@ -594,7 +605,7 @@ def summary_markdown(s: RunSummary) -> str:
         "# quad2d run report",
         "",
         f"Bag `{s.bag}` ({s.storage or 'unknown storage'}), namespace `{ns}`, "
-        f"reference `{s.reference_mode}`.",
+        f"reference: {s.reference_source}.",
         "",
         "| quantity | value |",
         "|---|---|",
