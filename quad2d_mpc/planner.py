@@ -14,6 +14,7 @@ from quad2d_mpc.reference import N_WAVE, ReferenceMode, loop_reference
 from quad2d_mpc.sqp import Indefinite, SQPResult, SQPSettings, solve_sqp
 from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.model import OMEGA, PX, PY, STATE_DIM, THETA, VX, VY, QuadrotorParams
+from quad2d_sim.params import model_param_specs
 from quad2d_sim.settings import (
     ParamSpec,
     check_settings,
@@ -252,3 +253,8 @@ class PlannerNodeSettings:
             self.loops, self.hold_steps, weights=self.weights, initial_guess=self.initial_guess,
             solver=self.solver, params=params,
         )  # fmt: skip
+
+
+def planner_param_specs() -> list[ParamSpec]:
+    """The ``planner`` node's parameters: the model's and :class:`PlannerNodeSettings`'."""
+    return model_param_specs() + param_specs(PlannerNodeSettings())

@@ -15,6 +15,7 @@ result), :class:`HoverReference`, :class:`TrajectoryReference` (a sampled
 from __future__ import annotations
 
 import math
+import zipfile
 from collections.abc import Callable
 from enum import StrEnum
 
@@ -333,7 +334,11 @@ class FileReference(Reference):
     @classmethod
     def load(cls, path, params: QuadrotorParams, mode: str | ReferenceMode = "hold"):
         """From a ``trajectory.npz`` (``x``, and ``u`` when present)."""
-        data = np.load(path)
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                data = {name: npz[name] for name in npz.files}
+        except (OSError, ValueError, zipfile.BadZipFile, AttributeError) as exc:
+            raise InvalidParameterError("trajectory_file", f"{path}: not an npz: {exc}") from None
         if "x" not in data:
             raise InvalidParameterError("trajectory_file", f"{path} has no array 'x'")
         x = np.asarray(data["x"], dtype=float)

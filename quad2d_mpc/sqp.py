@@ -104,7 +104,7 @@ class SQPSettings:
     )  # fmt: skip
     rho: float = setting(
         0.5, description="step reduction factor of the line search, in (0, 1)",
-        param="line_search_rho", low=0.0, high=1.0, positive=True,
+        param="line_search_rho", low=0.0, high=0.999, positive=True,
     )  # fmt: skip
     alpha_min: float = setting(
         1e-6, description="smallest step length tried, in (0, 1)",
@@ -143,10 +143,6 @@ class SQPSettings:
 
     def __post_init__(self) -> None:
         check_settings(self)
-        if self.alpha_min >= 1.0:
-            raise InvalidParameterError("alpha_min", f"must be < 1, got {self.alpha_min!r}")
-        if self.rho >= 1.0:
-            raise InvalidParameterError("rho", f"must be in (0, 1), got {self.rho!r}")
 
 
 class Filter:

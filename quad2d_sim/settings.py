@@ -157,6 +157,18 @@ def _check_field(name: str, info: SettingInfo, value: Any, default: Any) -> Any:
         _check_number(name, value, info.low, info.high, info.positive)
     elif isinstance(default, str) and not isinstance(value, str):
         raise InvalidParameterError(name, f"expected a string, got {value!r}")
+    elif isinstance(default, tuple):
+        try:
+            entries = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise InvalidParameterError(name, f"expected numbers, got {value!r}") from None
+        if len(entries) != len(default):
+            raise InvalidParameterError(
+                name, f"expected {len(default)} values, got {len(entries)}"
+            )
+        for v in entries:
+            _check_number(name, v, info.low, info.high, info.positive)
+        return entries
     return value
 
 

@@ -18,7 +18,7 @@ PAGE = Path(__file__).resolve().parents[1] / "docs" / "parameters.md"
 def node_specs() -> dict:
     """{node name: its ParamSpecs}, in the order the nodes declare them."""
     from quad2d_mpc.node_settings import mpc_param_specs
-    from quad2d_mpc.planner import plan_specs
+    from quad2d_mpc.planner import plan_specs, planner_param_specs
     from quad2d_sim.ros.disturbance_node import disturbance_param_specs
     from quad2d_sim.simulator_params import simulator_param_specs
 
@@ -26,6 +26,7 @@ def node_specs() -> dict:
         "`mpc`": mpc_param_specs(),
         "`simulator`": simulator_param_specs("quad2d/state"),
         "`disturbance`": disturbance_param_specs(),
+        "`planner`": planner_param_specs(),
         "`quad2d-plan` (the options are `--name-with-dashes`)": plan_specs(),
     }
 

@@ -25,7 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
         "Every option not given keeps PlanConfig's default (the SQP's: plan_settings of the "
         "solver); docs/parameters.md lists them.",
     )
-    add_setting_options(parser, plan_specs(), aliases={"horizon": "-N"})
+    # -N and --max-iterations: the options' names before they were derived from PlanConfig
+    aliases = {"horizon": "-N", "max_sqp_iterations": "--max-iterations"}
+    add_setting_options(parser, plan_specs(), aliases=aliases)
     parser.add_argument(
         "--out", type=Path, default=Path("plan"), help="output folder (default ./plan)"
     )

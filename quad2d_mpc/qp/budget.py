@@ -37,8 +37,8 @@ def budget_warning(solver: str, budget: float) -> str | None:
     if tick is None or tick.p99_ms <= 1e3 * budget:
         return None
     return (
-        f"QP solver {solver!r}: its measured MPC tick is {tick.p50_ms:g} ms median, "
-        f"{tick.p99_ms:g} ms p99 (bench/backends.py, docs/results/backends.md), over the "
+        f"QP solver {solver!r}: its MPC tick measured on a 2-core VM is {tick.p50_ms:g} ms "
+        f"median, {tick.p99_ms:g} ms p99 (docs/results/backends.md), over the "
         f"{1e3 * budget:g} ms budget: its slowest ticks will end on the budget; 'active-set' "
         f"({MEASURED_TICKS['active-set'].p99_ms:g} ms p99) keeps it"
     )

@@ -19,7 +19,7 @@ from quad2d_mpc.qp_data import Multipliers, QPData
 PERSISTENT_OSQP_SETTINGS = {
     "eps_abs": 1e-3,
     "eps_rel": 1e-3,
-    "polishing": False,  # ours instead (OsqpBackend._polish)
+    "polishing": False,  # ours instead (ActiveSetPolish)
     "check_dualgap": False,
     "check_termination": 5,
     "max_iter": 20000,
@@ -53,7 +53,7 @@ class OsqpBackend(QPBackend):
     exact-Hessian QP expects (``QPData.eq_multiplier_shift``).  OSQP's polish
     keeps its answer only when both residuals fall below ADMM's, which fails here
     whenever ADMM already holds the dynamics to 1e-10; so a rejected polish is
-    redone here (:meth:`_polish`): the equality-constrained QP on the active
+    redone here (:class:`ActiveSetPolish`): the equality-constrained QP on the active
     set ADMM suggests, accepted only when it is a KKT point of the QP.
     """
 

@@ -97,11 +97,10 @@ class QpsolversBackend(QPBackend):
         x, multipliers, polished = self._polished(qp, result.step, result.multipliers)
         if polished < 0 and self._second_pass != self._first_pass:
             again = self._run(qp, self._second_pass, result.step, time_limit, start)
-            if not again.found:
-                return again
-            x, multipliers, polished = self._polished(qp, again.step, again.multipliers)
+            if again.found:  # else the first pass's answer stands, unpolished
+                x, multipliers, polished = self._polished(qp, again.step, again.multipliers)
+                result.status = again.status
             result.iterations += max(again.iterations, 0)
-            result.status = again.status
         result.step, result.multipliers = x, multipliers
         result.solve_time = time.perf_counter() - start
         result.extras["polish"] = polished

@@ -18,7 +18,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from quad2d_mpc.planner import PlannerNodeSettings, PlanResult, plan_loop, plan_trajectory
+from quad2d_mpc.planner import (
+    PlannerNodeSettings,
+    PlanResult,
+    plan_loop,
+    plan_trajectory,
+    planner_param_specs,
+)
 from quad2d_mpc.ros.trajectory_topic import TRAJECTORY_QOS
 from quad2d_msgs_util import (
     LEVEL_ERROR,
@@ -29,9 +35,9 @@ from quad2d_msgs_util import (
     trajectory_to_msg,
 )
 from quad2d_msgs_util.topics import TRAJECTORY_TOPIC
-from quad2d_sim.params import model_param_specs, params_from
+from quad2d_sim.params import params_from
 from quad2d_sim.ros.common import DEFAULT_QOS, DIAGNOSTICS_TOPIC, ParameterSet, run_node
-from quad2d_sim.settings import param_specs, settings_from_values
+from quad2d_sim.settings import settings_from_values
 
 __all__ = ["PlannerNode", "main"]
 
@@ -57,8 +63,7 @@ class PlannerNode(Node):
             MultiDOFJointTrajectory, TRAJECTORY_TOPIC, TRAJECTORY_QOS
         )
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DEFAULT_QOS)
-        specs = model_param_specs() + param_specs(PlannerNodeSettings())
-        self._params = ParameterSet(self, specs, build_plan, self._publish)
+        self._params = ParameterSet(self, planner_param_specs(), build_plan, self._publish)
         self._publish(self._params.config)
 
     def _publish(self, plan: Plan) -> None:

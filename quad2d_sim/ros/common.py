@@ -160,6 +160,11 @@ class ParameterSet:
             config = self._build(candidate)
         except InvalidParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        except Exception as exc:  # noqa: BLE001 - a set-parameters callback must not raise
+            names = ", ".join(p.name for p in params)
+            return SetParametersResult(
+                successful=False, reason=f"cannot apply {names}: {type(exc).__name__}: {exc}"
+            )
         self.values, self.config = candidate, config
         if self._on_change is not None:
             self._on_change(config)

@@ -26,6 +26,7 @@ from quad2d_sim.ros.common import (
     ParameterSet,
     ParamSpec,
     enough_subscribers,
+    model_param_specs,
     run_node,
     wait_for_subscribers_spec,
 )
@@ -33,8 +34,10 @@ from quad2d_sim.simulation import PushSequence, step_of_stamp
 
 
 def disturbance_param_specs() -> list[ParamSpec]:
+    """The disturbance node's parameters; ``dt`` is the model's (:class:`QuadrotorParams`)."""
+    (dt,) = [s for s in model_param_specs() if s.name == "dt"]
     return [
-        ParamSpec("dt", 0.04, "simulator step, s (structural)", 1e-4, 1.0, read_only=True),
+        dt,
         ParamSpec("period_steps", 25, "steps between pushes", 1, 10**6),
         ParamSpec(
             "amplitude", 1.0, "pushes are U(-amplitude, amplitude) on vx, vy, omega", 0.0, 1e3
