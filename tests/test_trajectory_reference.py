@@ -209,3 +209,14 @@ def test_the_topic_input_hovers_where_it_is_then_flies_trajectories_in_order():
     np.testing.assert_array_equal(ref(40, 1)[0, [PX, PY]], [0.0, 0.0])  # the second from 40
     with pytest.raises(InvalidInputError, match="ahead of the states' clock"):
         topic.offer(climb, 1_700_000_000 * 10**9, now_step=8)
+
+
+def test_a_trajectory_file_that_is_no_npz_is_refused_by_name(tmp_path):
+    from quad2d_mpc.reference import FileReference
+    from quad2d_sim.errors import InvalidParameterError
+
+    for name, content in (("text.npz", b"not a zip"), ("pickled.npy", b"\x93NUMPY")):
+        path = tmp_path / name
+        path.write_bytes(content)
+        with pytest.raises(InvalidParameterError, match="trajectory_file"):
+            FileReference.load(path, QuadrotorParams())
