@@ -24,28 +24,12 @@ __all__ = [
     "config_from",
     "model_param_specs",
     "params_from",
-    "wait_for_subscribers_spec",
 ]
 
 
 def params_from(values: dict[str, Any]) -> QuadrotorParams:
     """The model parameters among a node's parameter values."""
     return settings_from_values(QuadrotorParams(), values)
-
-
-def wait_for_subscribers_spec(
-    topic: str, what: str, read_only: bool = True, low: int = 1
-) -> ParamSpec:
-    """``wait_for_subscribers``: publish on ``topic`` only once it has this many matched
-    subscribers (the writer's side of the match: a sample written then reaches them)."""
-    return ParamSpec(
-        "wait_for_subscribers",
-        1,
-        f"{what} only once {topic} has this many matched subscribers",
-        low,
-        1000,
-        read_only=read_only,
-    )
 
 
 class LoopReliability(StrEnum):
@@ -58,18 +42,6 @@ class LoopReliability(StrEnum):
 
 
 LOOP_RELIABILITY_CHOICES = tuple(m.value for m in LoopReliability)
-
-
-def loop_reliability_spec(name: str, topic: str) -> ParamSpec:
-    """The read-only reliability choice of the node's ``topic`` reader."""
-    return ParamSpec(
-        name,
-        "auto",
-        f"{topic} reader: auto (reliable in lockstep, best effort in realtime), "
-        "reliable or best_effort",
-        choices=LOOP_RELIABILITY_CHOICES,
-        read_only=True,
-    )
 
 
 def model_param_specs() -> list[ParamSpec]:

@@ -13,6 +13,7 @@ import numpy as np
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
 from quad2d_sim.ground import CrashedError, GroundConfig, resolve_contact
 from quad2d_sim.model import CONTROL_DIM, OMEGA, PY, STATE_DIM, VX, VY, QuadrotorParams, euler_step
+from quad2d_sim.settings import check_settings, setting
 
 # Disturbances act on these state entries (velocities and angular rate).
 DISTURBED_STATES = (VX, VY, OMEGA)
@@ -235,6 +236,29 @@ class PushSequence:
         while len(self._draws) <= n:
             self._draws.append(self._rng.uniform(-self.amplitude, self.amplitude, 3))
         return self._draws[n].copy()
+
+
+@dataclass(frozen=True)
+class DisturbanceSettings:
+    """The disturbance node's settings (each a node parameter of the same name): push n
+    of the run, after the state stamped n * period_steps * dt, is :class:`PushSequence`'s
+    n-th draw."""
+
+    period_steps: int = setting(25, description="steps between pushes", low=1, high=10**6)
+    amplitude: float = setting(
+        1.0, description="pushes are U(-amplitude, amplitude) on vx, vy, omega", low=0.0,
+        high=1e3,
+    )  # fmt: skip
+    seed: int = setting(0, description="random seed (reproducible sequence)", low=0,
+                        high=2**31 - 1)  # fmt: skip
+    enabled: bool = setting(True, description="publish pushes at all")
+    wait_for_subscribers: int = setting(
+        1, description="publish pushes only once quad2d/disturbance has this many matched "
+        "subscribers", low=1, high=1000, read_only=True,
+    )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 def disturbance_schedule(

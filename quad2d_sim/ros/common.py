@@ -44,10 +44,8 @@ from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.params import (  # noqa: F401 - the nodes take them from here
     LOOP_RELIABILITY_CHOICES,
     ParamSpec,
-    loop_reliability_spec,
     model_param_specs,
     params_from,
-    wait_for_subscribers_spec,
 )
 
 # State, thrust and disturbance: reliable and deep enough that a lockstep

@@ -18,7 +18,6 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 
 from quad2d_msgs_util import disturbance_to_msg, time_to_nanoseconds
-from quad2d_sim.errors import InvalidParameterError
 from quad2d_sim.ros.common import (
     CONTROL_QOS,
     DISTURBANCE_TOPIC,
@@ -28,29 +27,20 @@ from quad2d_sim.ros.common import (
     enough_subscribers,
     model_param_specs,
     run_node,
-    wait_for_subscribers_spec,
 )
-from quad2d_sim.simulation import PushSequence, step_of_stamp
+from quad2d_sim.settings import param_specs, settings_from_values
+from quad2d_sim.simulation import DisturbanceSettings, PushSequence, step_of_stamp
 
 
 def disturbance_param_specs() -> list[ParamSpec]:
     """The disturbance node's parameters; ``dt`` is the model's (:class:`QuadrotorParams`)."""
     (dt,) = [s for s in model_param_specs() if s.name == "dt"]
-    return [
-        dt,
-        ParamSpec("period_steps", 25, "steps between pushes", 1, 10**6),
-        ParamSpec(
-            "amplitude", 1.0, "pushes are U(-amplitude, amplitude) on vx, vy, omega", 0.0, 1e3
-        ),
-        ParamSpec("seed", 0, "random seed (reproducible sequence)", 0, 2**31 - 1),
-        ParamSpec("enabled", True, "publish pushes at all"),
-        wait_for_subscribers_spec(DISTURBANCE_TOPIC, "publish pushes"),
-    ]
+    return [dt, *param_specs(DisturbanceSettings())]
 
 
 def build_disturbance_config(values: dict[str, Any]) -> dict[str, Any]:
-    if values["period_steps"] < 1:
-        raise InvalidParameterError("period_steps", "must be >= 1")
+    """The values, checked by :class:`DisturbanceSettings`."""
+    settings_from_values(DisturbanceSettings(), values)
     return dict(values)
 
 
