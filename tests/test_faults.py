@@ -372,8 +372,11 @@ def test_simulator_restarted_while_the_mpc_runs(graph):
     states = [k for _, k in obs.states[n_states:]]
     restart = states.index(0)
     assert all(k > 2 for k in states[:restart])
-    # The second run went from state 0 to the end.
-    assert states[restart:] == list(range(steps + 1))
+    # The second run went from state 0 to the end (state 0 re-sent until its answer came:
+    # the start hand-shake, wait_for_controller).
+    second = states[restart:]
+    resent = next(i for i, k in enumerate(second) if k != 0) - 1
+    assert second[resent:] == list(range(steps + 1))
 
     # The MPC noticed time going backwards once, started cold, and answered on.
     new = second_run()
