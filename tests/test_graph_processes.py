@@ -121,9 +121,10 @@ HAND_STEPS = 40
 MPC_ARGS = ("--ros-args", "-p", "wait_for_subscribers:=2")  # the README's: simulator, recorder
 
 
-def _hand_run(procs: ProcessGroup, tmp_path, name: str):
-    """A recorder first, then the simulator (the README's order and parameters); the
-    report of the bag once the simulator has finished."""
+def _hand_run(procs: ProcessGroup, tmp_path, name: str, state_readers: int = 3):
+    """A recorder first, then the simulator (the README's order and parameters: it starts
+    once ``state_readers`` have matched its state topic); the report of the bag once the
+    simulator has finished."""
     from quad2d_mpc.report.summary import build_report
 
     bag = tmp_path / name
@@ -132,7 +133,8 @@ def _hand_run(procs: ProcessGroup, tmp_path, name: str):
     sim = procs.start(
         f"sim_{name}",
         "quad2d_sim.ros.simulator_node",
-        *("--ros-args", "-p", f"steps:={HAND_STEPS}", "-p", "wait_for_subscribers:=3"),
+        *("--ros-args", "-p", f"steps:={HAND_STEPS}"),
+        *("-p", f"wait_for_subscribers:={state_readers}"),
     )
     assert sim.wait_for_output("finished:", HAND_STEPS * DT + 60.0), sim.log()
     assert sim.stop() == 0 and recorder.stop() == 0, sim.log() + recorder.log()
@@ -169,7 +171,8 @@ def test_hand_started_runs_with_a_kept_mpc_are_complete_and_a_second_mpc_is_name
         assert reports[1].completeness["mpc_ticks_before_run"] >= 41
         second = procs.start("mpc_left_running", "quad2d_mpc.ros.mpc_node", *MPC_ARGS)
         assert second.wait_for_output("mpc ready", 90.0), second.log()
-        summary, sim_log = _hand_run(procs, tmp_path, "second_mpc")
+        # both MPCs matched before state 0 (a second MPC that matches late sends little)
+        summary, sim_log = _hand_run(procs, tmp_path, "second_mpc", state_readers=4)
         assert not summary.complete
         problems = "; ".join(summary.completeness["problems"])
         assert "/quad2d/thrust: 2 publishers: two controllers on one graph" in problems
