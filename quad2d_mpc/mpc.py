@@ -265,12 +265,10 @@ class MPCController:
     def set_reference(self, reference: Reference | ReferenceFn) -> None:
         """Track ``reference`` from the next tick on; the warm start stays (the plan is
         the best start there is), a solve ahead made for the old reference is dropped.
-        Before the first tick the solvers are primed again at the new reference's start."""
+        Before the first tick, :meth:`prime_solvers` solves step 0 of the new reference
+        ahead again; a caller off the tick's path calls it (it is a whole SQP solve)."""
         self.reference = as_reference(reference)
-        if self._last_step is None:
-            self.prime_solvers()
-        else:
-            self._prepared = None
+        self._prepared = None
 
     def reset(self) -> None:
         """Forget the warm start and any solve ahead (cold start on the next tick)."""
@@ -454,9 +452,8 @@ class MPCController:
         Biegler (2009), without the sensitivity update.
         """
         self._prepared = None
-        if self.config.mode is not MPCMode.SQP or self._last_command is None:
-            return False
-        if self._last_state is None:
+        not_sqp = self.config.mode is not MPCMode.SQP
+        if not_sqp or self._last_command is None or self._last_state is None:
             return False
         start = time.perf_counter()
         step = self._last_step + 1

@@ -45,11 +45,11 @@ class TrajectoryInput:
         self.params = controller.params
         self.hover = HoverReference(*hover_point, self.params)
         self.schedule = ScheduledReference(self.hover)
-        self.controller.set_reference(self.schedule)
         self._received = False
         # in arrival order, from a zero stamp (the next tick's) on: (trajectory, stamp_ns)
         self._pending: list[tuple[Trajectory, int]] = []
         self._ticked = False
+        self._set_reference()
 
     @property
     def received(self) -> bool:
@@ -77,7 +77,7 @@ class TrajectoryInput:
             self._pending.append((trajectory, stamp_ns))
             return None
         step = self._schedule(TrajectoryReference(trajectory, self.params, stamp_ns))
-        self.controller.set_reference(self.schedule)  # drops a solve ahead for the old one
+        self._set_reference()
         return step
 
     def _schedule(self, reference: TrajectoryReference) -> int:
@@ -113,4 +113,11 @@ class TrajectoryInput:
         self.schedule.pieces = list(previous.schedule.pieces)
         self._received, self._pending = previous._received, list(previous._pending)
         self._ticked = previous._ticked
+        self._set_reference()
+
+    def _set_reference(self) -> None:
+        """The schedule as the controller's reference; before the first tick (outside it:
+        a message or parameter callback) step 0 is solved ahead for it again."""
         self.controller.set_reference(self.schedule)
+        if not self._ticked:
+            self.controller.prime_solvers()
