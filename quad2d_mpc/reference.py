@@ -22,7 +22,18 @@ from enum import StrEnum
 import numpy as np
 
 from quad2d_sim.errors import InvalidInputError, InvalidParameterError
-from quad2d_sim.model import CONTROL_DIM, OMEGA, PX, PY, STATE_DIM, THETA, VX, VY, QuadrotorParams
+from quad2d_sim.model import (
+    CONTROL_DIM,
+    OMEGA,
+    PX,
+    PY,
+    STATE_DIM,
+    THETA,
+    VX,
+    VY,
+    QuadrotorParams,
+    hover_state,
+)
 from quad2d_sim.trajectory import Trajectory, feed_forward_thrusts
 
 N_WAVE = 100
@@ -148,13 +159,6 @@ def rest_thrusts(theta: np.ndarray, params: QuadrotorParams) -> np.ndarray:
     return feed_forward_thrusts(theta, np.zeros((theta.size, 3)), params)
 
 
-def rest_state(px: float, py: float, theta: float = 0.0) -> np.ndarray:
-    """The state (6,) at rest at (px, py) with angle theta."""
-    x = np.zeros(STATE_DIM)
-    x[PX], x[PY], x[THETA] = px, py, theta
-    return x
-
-
 class HoverReference(Reference):
     """Hold (px, py) at rest at angle ``theta`` (rad), hover thrusts fed forward."""
 
@@ -162,7 +166,7 @@ class HoverReference(Reference):
         values = np.array([px, py, theta], dtype=float)
         if not np.all(np.isfinite(values)):
             raise InvalidInputError(f"hover point must be finite, got {values.tolist()}")
-        self.state = rest_state(*values)
+        self.state = hover_state(*values)
         self.thrust = rest_thrusts(values[2:], params)[0]
 
     def states(self, start: int, count: int) -> np.ndarray:
@@ -199,7 +203,7 @@ class TrajectoryReference(Reference):
         self._point_ns = self.start_ns + np.round(trajectory.times * 1e9).astype(np.int64)
         t, p, v = trajectory.times, trajectory.poses, trajectory.velocities
         self._slopes = np.diff(v, axis=0) / np.diff(t)[:, None]  # (T-1, 3)
-        self._end = rest_state(p[-1, 0], p[-1, 1], p[-1, 2])
+        self._end = hover_state(p[-1, 0], p[-1, 1], p[-1, 2])
 
     @property
     def first_step(self) -> int:

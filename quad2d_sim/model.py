@@ -126,9 +126,8 @@ def discrete_jacobians(
     return np.eye(STATE_DIM) + params.dt * a, params.dt * b
 
 
-def hover_state(px: float = 0.0, py: float = 0.0) -> np.ndarray:
-    """A level state at rest at (px, py), shape (6,)."""
+def hover_state(px: float = 0.0, py: float = 0.0, theta: float = 0.0) -> np.ndarray:
+    """A state at rest at (px, py) with angle ``theta`` (rad; default level), shape (6,)."""
     x = np.zeros(STATE_DIM)
-    x[PX] = px
-    x[PY] = py
+    x[PX], x[PY], x[THETA] = px, py, theta
     return x
