@@ -192,6 +192,15 @@ class Observer(Node):
     def steps_seen(self) -> set[int]:
         return {step for _, step in self.states}
 
+    def state_steps(self) -> list[int]:
+        """The states' steps in arrival order, a run's state 0 once: the simulator re-sends
+        it until the first command comes (the start hand-shake, wait_for_controller)."""
+        steps: list[int] = []
+        for _, step in self.states:
+            if not (step == 0 and steps and steps[-1] == 0):
+                steps.append(step)
+        return steps
+
     def last_step(self) -> int:
         return self.states[-1][1] if self.states else -1
 

@@ -239,7 +239,7 @@ def test_mpc_killed_and_restarted_mid_run(graph):
     assert g.procs["mpc1"].returncode == -signal.SIGKILL
 
     # The simulator kept stepping through the outage: every state, at its rate.
-    steps = [k for _, k in obs.states]
+    steps = obs.state_steps()
     assert steps == list(range(steps[-1] + 1)), "the state stream has gaps or repeats"
     # (a starting MPC process loads both cores for a few seconds; rcl's wall
     # timer skips periods it is late for, so the rate may dip: 91 % was seen
@@ -374,9 +374,9 @@ def test_simulator_restarted_while_the_mpc_runs(graph):
     assert all(k > 2 for k in states[:restart])
     # The second run went from state 0 to the end (state 0 re-sent until its answer came:
     # the start hand-shake, wait_for_controller).
-    second = states[restart:]
-    resent = next(i for i, k in enumerate(second) if k != 0) - 1
-    assert second[resent:] == list(range(steps + 1))
+    folded = obs.state_steps()
+    second = folded[len(folded) - 1 - folded[::-1].index(0) :]  # from the last state 0 on
+    assert second == list(range(steps + 1))
 
     # The MPC noticed time going backwards once, started cold, and answered on.
     new = second_run()
@@ -419,7 +419,7 @@ def test_disturbance_node_absent_nothing_waits(graph):
     assert_clean_exit(g, "mpc")
     assert_clean_exit(g, "sim")
 
-    assert [k for _, k in obs.states] == list(range(steps + 1))
+    assert obs.state_steps() == list(range(steps + 1))
     rate = rate_hz(obs.states)
     assert abs(rate - 1.0 / DT) <= RATE_TOLERANCE / DT, f"state rate {rate:.2f} Hz"
     answered = obs.answered()
@@ -654,7 +654,7 @@ def test_disturbance_node_started_late_realtime(graph):
     for name in ("dist", "mpc", "sim"):
         assert_clean_exit(g, name)
 
-    assert [k for _, k in obs.states] == list(range(end + 1))
+    assert obs.state_steps() == list(range(end + 1))
     answered = obs.answered()
     assert len(answered) >= end + 1 - max(2, MISS_FRACTION * (end + 1))
     # What the simulator applied: each state minus the Euler step from the one before
